@@ -1,0 +1,3 @@
+from sdlmvs_colmap.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,81 @@
+"""Camera conventions and small numpy geometry helpers shared by every stage.
+
+Conventions (see the package docstring):
+
+* ``K`` in the pixel-centre convention: pixel (col, row) has its centre at (col, row).
+* COLMAP's ``K``: pixel (col, row) has its centre at (col + 0.5, row + 0.5).
+* ``cam_from_world``: 4x4, OpenCV axes (x right, y down, z forward), depth = z.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+def colmap_to_centre_K(K: np.ndarray) -> np.ndarray:
+    """COLMAP (corner-origin) intrinsics -> pixel-centre intrinsics: cx - 0.5, cy - 0.5."""
+    K = np.array(K, dtype=np.float64, copy=True)
+    K[0, 2] -= 0.5
+    K[1, 2] -= 0.5
+    return K
+
+
+def centre_to_colmap_K(K: np.ndarray) -> np.ndarray:
+    """Pixel-centre intrinsics -> COLMAP (corner-origin) intrinsics: cx + 0.5, cy + 0.5."""
+    K = np.array(K, dtype=np.float64, copy=True)
+    K[0, 2] += 0.5
+    K[1, 2] += 0.5
+    return K
+
+
+def scale_centre_K(K: np.ndarray, sx: float, sy: float | None = None) -> np.ndarray:
+    """Intrinsics of an image resized by (sx, sy), in the pixel-centre convention.
+
+    Resizing maps pixel edges to edges, so a centre-convention coordinate u becomes
+    (u + 0.5) * s - 0.5; the focal length scales by s.
+    """
+    sy = sx if sy is None else sy
+    K = np.array(K, dtype=np.float64, copy=True)
+    K[0, 0] *= sx
+    K[0, 1] *= sx
+    K[1, 1] *= sy
+    K[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
+    K[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
+    return K
+
+
+def invert_rigid(T: np.ndarray) -> np.ndarray:
+    """Inverse of a 4x4 rigid transform."""
+    R, t = T[:3, :3], T[:3, 3]
+    out = np.eye(4, dtype=T.dtype)
+    out[:3, :3] = R.T
+    out[:3, 3] = -R.T @ t
+    return out
+
+
+def camera_centre(cam_from_world: np.ndarray) -> np.ndarray:
+    """World position of the camera centre."""
+    R, t = cam_from_world[:3, :3], cam_from_world[:3, 3]
+    return -R.T @ t
+
+
+def backproject(depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray) -> np.ndarray:
+    """World points (H, W, 3) of a depth map (H, W); pixel-centre ``K``; depth <= 0 gives NaN."""
+    h, w = depth.shape
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    Kinv = np.linalg.inv(K)
+    rays = np.stack([u, v, np.ones_like(u)], -1) @ Kinv.T
+    pts_cam = rays * depth[..., None]
+    world_from_cam = invert_rigid(cam_from_world)
+    pts = pts_cam @ world_from_cam[:3, :3].T + world_from_cam[:3, 3]
+    pts[depth <= 0] = np.nan
+    return pts
+
+
+def project(points: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray):
+    """Project world points (..., 3): returns pixel-centre (u, v) arrays and depth z."""
+    pc = points @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
+    z = pc[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = (K[0, 0] * pc[..., 0] + K[0, 1] * pc[..., 1]) / z + K[0, 2]
+        v = K[1, 1] * pc[..., 1] / z + K[1, 2]
+    return u, v, z
