@@ -26,7 +26,9 @@ def _verb_modules():
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="sdlmvs", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="sdlmvs",
+        description="SDL-MVS deep multi-view stereo for COLMAP: drone photos to point cloud, mesh and DSM.")
     parser.add_argument("--version", action="version", version=f"sdlmvs-colmap {__version__}")
     parser.add_argument("--debug", action="store_true", help="show tracebacks and debug logging")
     parser.add_argument("-q", "--quiet", action="store_true", help="only warnings and errors")

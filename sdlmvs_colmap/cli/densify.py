@@ -1,0 +1,33 @@
+"""``sdlmvs densify WS``: SDL-MVS depth maps for a COLMAP dense workspace (WS or WS/dense)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+ORDER = 30
+
+
+def register(subparsers) -> None:
+    from ..densify import DensifyOptions
+
+    d = DensifyOptions()
+    p = subparsers.add_parser("densify", help="SDL-MVS depth/normal maps in COLMAP's dense format",
+                              description=__doc__.splitlines()[0])
+    p.add_argument("ws", type=Path, help="workspace (WS/dense is used when present) or a COLMAP dense folder")
+    p.add_argument("--views", type=int, default=d.views, help="views per reference, reference included")
+    p.add_argument("--max-size", type=int, default=d.max_size, help="long side of the network input (px)")
+    p.add_argument("--weights", default=d.weights, help="default, baseline or a weights file")
+    p.add_argument("--device", default=d.device, help="auto, cpu or cuda")
+    p.add_argument("--force", action="store_true", help="recompute images whose outputs exist")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    import pycolmap
+
+    if not args.debug:  # COLMAP's own per-image log lines; ours summarise them
+        pycolmap.logging.minloglevel = int(pycolmap.logging.WARNING)
+    from ..densify import DensifyOptions, densify
+
+    densify(args.ws, DensifyOptions(views=args.views, max_size=args.max_size, weights=args.weights,
+                                    device=args.device, force=args.force))
+    return 0

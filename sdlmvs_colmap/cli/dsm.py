@@ -1,0 +1,52 @@
+"""``sdlmvs dsm WS -o dsm.tif``: georeferenced DSM (COG) with uncertainty, mask and hillshade."""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+ORDER = 44
+
+
+def _gsd(text: str) -> float | None:
+    """``--gsd``: "auto" (None) or a positive number of metres."""
+    if text == "auto":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"takes 'auto' or metres, not {text!r}") from None
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"must be positive, not {value}")
+    return value
+
+
+def register(subparsers) -> None:
+    from ..dsm import DsmOptions
+    from ..fusion import FusionOptions
+    from .fuse import add_fusion_arguments
+
+    d = DsmOptions()
+    p = subparsers.add_parser("dsm", help="rasterise the fused cloud into a georeferenced DSM",
+                              description=__doc__.splitlines()[0])
+    p.add_argument("ws", type=Path, help="georeferenced dense workspace: WS or WS/dense")
+    p.add_argument("-o", "--output", type=Path, required=True, help="output .tif")
+    p.add_argument("--gsd", type=_gsd, default=None, metavar="auto|M",
+                   help="cell size in metres (default auto: the depth maps' ground sample distance)")
+    p.add_argument("--percentile", type=float, default=d.percentile, help="per-cell height percentile")
+    p.add_argument("--no-fill", action="store_true", help="leave gaps as nodata")
+    p.add_argument("--points", type=Path, default=None, help="a fused .ply from `sdlmvs fuse` (default: fuse now)")
+    p.add_argument("--no-images", action="store_true", help="skip the hillshade and colour-relief PNGs")
+    add_fusion_arguments(p, FusionOptions())
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from ..dsm import DsmOptions, make_dsm
+    from .fuse import fusion_options
+
+    r = make_dsm(args.ws, args.output, DsmOptions(
+        gsd=args.gsd, percentile=args.percentile, fill=not args.no_fill, points=args.points,
+        fusion=fusion_options(args), images=not args.no_images))
+    print(f"DSM {r.shape[1]}x{r.shape[0]} cells at {r.gsd:.3f} m, {r.crs}, "
+          f"{100 * r.completeness:.1f} % measured -> {r.dsm}")
+    return 0

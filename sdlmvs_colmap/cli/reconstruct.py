@@ -1,0 +1,43 @@
+"""``sdlmvs reconstruct IMAGES -o OUT``: photos -> georeferenced DSM, mesh and point cloud."""
+from __future__ import annotations
+
+from pathlib import Path
+
+ORDER = 5
+
+
+def _gsd(text: str):
+    if text == "auto":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        raise __import__("argparse").ArgumentTypeError(f"expected 'auto' or metres, got {text!r}") from None
+    if value <= 0:
+        raise __import__("argparse").ArgumentTypeError("the DSM cell size must be positive")
+    return value
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("reconstruct", help="photos -> DSM, mesh and cloud in one command (all stages)",
+                              description=__doc__.splitlines()[0])
+    p.add_argument("images", type=Path, help="folder of overlapping photos (EXIF GPS for a georeferenced DSM)")
+    p.add_argument("-o", "--output", type=Path, required=True, help="output folder (fixed layout, resumable)")
+    p.add_argument("--views", type=int, default=5, help="views per reference in densify, reference included")
+    p.add_argument("--max-size", type=int, default=1600, help="long side of the dense images (px)")
+    p.add_argument("--device", default="auto", help="auto (CUDA when present), cpu or cuda")
+    p.add_argument("--dsm-gsd", type=_gsd, default=None, metavar="auto|M", help="DSM cell size (default: image GSD)")
+    p.add_argument("--weights", default="default", help="default, baseline or a weights file")
+    p.add_argument("--mesh", choices=("tsdf", "poisson"), default="tsdf", help="meshing method")
+    p.add_argument("--force", action="store_true",
+                   help="redo every stage; also allows writing into a folder that holds something else")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from ..reconstruct import ReconstructOptions, reconstruct
+
+    reconstruct(args.images, args.output, ReconstructOptions(
+        views=args.views, max_size=args.max_size, device=args.device, dsm_gsd=args.dsm_gsd,
+        weights=args.weights, force=args.force, mesh_method=args.mesh))
+    return 0

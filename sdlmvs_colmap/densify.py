@@ -1,0 +1,355 @@
+"""SDL-MVS depth maps for every image of a COLMAP dense workspace, in COLMAP's own format.
+
+``densify`` leaves exactly what COLMAP's PatchMatch would have left (so ``colmap
+stereo_fusion`` and ``pycolmap.stereo_fusion`` read it unchanged), plus our extras::
+
+    stereo/depth_maps/<name>.photometric.bin   raw network depth (camera z, metres, 0 = none)
+    stereo/depth_maps/<name>.geometric.bin     after the multi-view geometric-consistency filter
+    stereo/normal_maps/<name>.{photometric,geometric}.bin   from depth gradients, camera frame,
+                                                             unit, facing the camera
+    stereo/confidence_maps/<name>.bin          network confidence in [0, 1]
+    stereo/sigma_maps/<name>.bin               DHD standard deviation of the last stage, metres
+    stereo/patch-match.cfg  stereo/fusion.cfg  stereo/densify.json
+
+Memory is bounded by ``max_size``: every view is resized so its long side is at most that
+many pixels (and both sides are multiples of the network stride) before it enters the
+network, so the cost per image does not depend on the photo's resolution. Depth maps are
+therefore usually smaller than the undistorted images; COLMAP scales K by the size ratio.
+
+Pixel conventions: COLMAP's PINHOLE K has (0, 0) at the top-left pixel corner; everything
+here uses the pixel-centre K (``geometry.colmap_to_centre_K`` at the boundary).
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from . import logger
+from .atomic import write_json, write_text
+from .errors import SdlmvsError
+from .geometry import backproject, colmap_to_centre_K, invert_rigid, project, scale_centre_K
+from .io.colmap_bin import read_array, write_array
+from .views import ViewOptions, ViewSelection, select_views
+
+
+@dataclass
+class DensifyOptions:
+    """Options of :func:`densify`.
+
+    ``views``: views per network call including the reference (3 or 5 in the paper).
+    ``max_size``: long side of the network input in pixels (the memory bound).
+    ``weights``: "default", "baseline", a file, or None (random init; tests only).
+    ``device``: "auto" (CUDA when present), "cpu" or "cuda".
+    ``min_consistent``: sources that must agree for a pixel to survive the geometric filter
+    (capped at the number of sources); agreement = reprojection error below
+    ``max_reproj_px`` (depth-map pixels) and relative depth difference below ``max_rel_depth``.
+    """
+
+    views: int = 5
+    max_size: int = 1600
+    weights: str | None = "default"
+    device: str = "auto"
+    force: bool = False
+    min_consistent: int = 2
+    max_reproj_px: float = 1.0
+    max_rel_depth: float = 0.01
+    view_options: ViewOptions = field(default_factory=ViewOptions)
+
+
+@dataclass
+class DensifyResult:
+    dense: Path
+    n_images: int
+    computed: list[str]  # network run this time
+    reused: list[str]  # outputs already there (skipped; --force redoes)
+    no_sources: list[str]  # no source view with parallax: no depth map
+    fallback_ranges: list[str]  # depth range borrowed from neighbours
+    input_size: dict[str, tuple[int, int]]  # network input (width, height) per image
+    mean_valid_photometric: float  # fraction of pixels with a depth, over computed/reused images
+    mean_valid_geometric: float
+    seconds_per_image: float  # network + writing, mean over computed images
+    seconds: float
+    device: str
+
+
+def find_dense_workspace(path: Path) -> Path:
+    """The COLMAP dense workspace at ``path`` or ``path/dense`` (undistorted images + sparse/)."""
+    path = Path(path)
+    for cand in (path / "dense", path):
+        if (cand / "sparse").is_dir() and (cand / "images").is_dir():
+            if any((cand / "sparse" / f"cameras.{ext}").exists() for ext in ("bin", "txt")):
+                return cand
+    if not path.exists():
+        raise SdlmvsError(f"workspace does not exist: {path}")
+    raise SdlmvsError(f"no COLMAP dense workspace (images/ + sparse/) at {path} or {path / 'dense'}; "
+                      "run `sdlmvs undistort` or `colmap image_undistorter` first")
+
+
+def resolve_device(device: str) -> str:
+    import torch
+
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if device == "cuda" and not torch.cuda.is_available():
+        raise SdlmvsError("--device cuda requested but CUDA is not available (torch has no GPU here)")
+    if device not in ("cpu", "cuda") and not device.startswith("cuda:"):
+        raise SdlmvsError(f"unknown device {device!r}; use auto, cpu or cuda")
+    return device
+
+
+def network_size(width: int, height: int, max_size: int, stride: int) -> tuple[int, int]:
+    """Network input (w, h): long side <= max_size, both sides multiples of ``stride``."""
+    s = min(1.0, max_size / max(width, height))
+    w = max(stride, int(width * s) // stride * stride)
+    h = max(stride, int(height * s) // stride * stride)
+    return w, h
+
+
+@dataclass
+class _View:
+    name: str
+    K: np.ndarray  # pixel-centre K at the full undistorted image size
+    cam_from_world: np.ndarray  # 4x4
+    width: int
+    height: int
+
+
+def _views_from_model(rec) -> dict[str, _View]:
+    out = {}
+    for img_id in rec.reg_image_ids():
+        im = rec.image(img_id)
+        cam = rec.camera(im.camera_id)
+        if cam.model_name not in ("PINHOLE", "SIMPLE_PINHOLE"):
+            raise SdlmvsError(f"camera of {im.name} is {cam.model_name}, not PINHOLE: the workspace is not "
+                              "undistorted (run `sdlmvs undistort` or `colmap image_undistorter`)")
+        T = np.eye(4)
+        T[:3, :4] = im.cam_from_world().matrix()
+        out[im.name] = _View(im.name, colmap_to_centre_K(cam.calibration_matrix()), T, cam.width, cam.height)
+    return out
+
+
+def _read_rgb(path: Path) -> np.ndarray:
+    data = np.fromfile(path, dtype=np.uint8)  # np.fromfile + imdecode: non-ASCII paths are fine
+    img = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
+    if img is None:
+        raise SdlmvsError(f"cannot read image {path}")
+    return img[..., ::-1]
+
+
+def normals_from_depth(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Camera-frame unit normals (H, W, 3) of a depth map (H, W), pixel-centre K.
+
+    n = (dX/dv x dX/du) of the back-projected points, oriented towards the camera (n . X < 0,
+    so z <= 0 for surfaces seen from the front). Pixels whose neighbours have no depth get
+    the normal facing the camera along the ray; pixels without depth get 0.
+    """
+    h, w = depth.shape
+    d = np.where(depth > 0, depth, np.nan).astype(np.float64)
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K).T
+    X = rays * d[..., None]
+    dXdv, dXdu = np.gradient(X, axis=(0, 1)) if min(h, w) > 1 else (np.full_like(X, np.nan),) * 2
+    n = np.cross(dXdv, dXdu)
+    norm = np.linalg.norm(n, axis=-1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        n = n / norm
+    bad = ~np.isfinite(n).all(-1) | (norm[..., 0] < 1e-12)
+    ray_n = -rays / np.linalg.norm(rays, axis=-1, keepdims=True)
+    n[bad] = ray_n[bad]
+    flip = np.sum(n * rays, -1) > 0
+    n[flip] = -n[flip]
+    n[~(depth > 0)] = 0.0
+    return n.astype(np.float32)
+
+
+def geometric_filter(depth: np.ndarray, K: np.ndarray, T: np.ndarray,
+                     sources: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
+                     min_consistent: int, max_reproj_px: float, max_rel_depth: float) -> np.ndarray:
+    """Consistency mask (H, W) of a reference depth map against source depth maps.
+
+    depth: (H, W) reference depth, K (pixel-centre, at H x W), T cam_from_world.
+    sources: (depth_s, K_s, T_s) with K_s at the source map's own size. A reference pixel is
+    consistent with a source when going ref -> source (at the nearest source pixel, using its
+    depth) -> ref lands within ``max_reproj_px`` of where it started with a relative depth
+    difference below ``max_rel_depth``. Returns pixels consistent with >= ``min_consistent``.
+    """
+    h, w = depth.shape
+    valid = depth > 0
+    pts = backproject(depth, K, T)
+    u0, v0 = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    count = np.zeros((h, w), np.int32)
+    for ds, Ks, Ts in sources:
+        hs, ws = ds.shape
+        us, vs, zs = project(pts, Ks, Ts)
+        ui, vi = np.rint(us), np.rint(vs)
+        inside = valid & (zs > 0) & (ui >= 0) & (vi >= 0) & (ui < ws) & (vi < hs)
+        ui = np.where(inside, ui, 0).astype(np.int64)
+        vi = np.where(inside, vi, 0).astype(np.int64)
+        dsrc = np.where(inside, ds[vi, ui], 0.0)
+        ok = inside & (dsrc > 0)
+        # back-project the sampled source pixel with its own depth, then into the reference
+        rays = np.stack([ui, vi, np.ones_like(ui)], -1).astype(np.float64) @ np.linalg.inv(Ks).T
+        src_world = (rays * dsrc[..., None]) @ invert_rigid(Ts)[:3, :3].T + invert_rigid(Ts)[:3, 3]
+        ur, vr, zr = project(src_world, K, T)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            err = np.hypot(ur - u0, vr - v0)
+            rel = np.abs(zr - depth) / depth
+        count += (ok & (err < max_reproj_px) & (rel < max_rel_depth)).astype(np.int32)
+    return valid & (count >= max(1, min(min_consistent, len(sources))))
+
+
+def _paths(stereo: Path, name: str) -> dict[str, Path]:
+    return {
+        "depth_photometric": stereo / "depth_maps" / f"{name}.photometric.bin",
+        "normal_photometric": stereo / "normal_maps" / f"{name}.photometric.bin",
+        "confidence": stereo / "confidence_maps" / f"{name}.bin",
+        "sigma": stereo / "sigma_maps" / f"{name}.bin",
+        "depth_geometric": stereo / "depth_maps" / f"{name}.geometric.bin",
+        "normal_geometric": stereo / "normal_maps" / f"{name}.geometric.bin",
+    }
+
+
+_PHOTOMETRIC = ("depth_photometric", "normal_photometric", "confidence", "sigma")
+_GEOMETRIC = ("depth_geometric", "normal_geometric")
+
+
+def _run_network(model, device: str, views: list[_View], dense: Path, max_size: int,
+                 depth_range: tuple[float, float]):
+    """One network call: returns depth, confidence, sigma (h, w) and the input size (w, h)."""
+    import torch
+
+    ref = views[0]
+    w, h = network_size(ref.width, ref.height, max_size, model.stride)
+    imgs, Ks, Ts = [], [], []
+    for v in views:
+        rgb = _read_rgb(dense / "images" / v.name)
+        if rgb.shape[:2] != (v.height, v.width):
+            raise SdlmvsError(f"{v.name}: image is {rgb.shape[1]}x{rgb.shape[0]}, model says {v.width}x{v.height}")
+        # every view at the reference's input size; K follows each view's own resize factors
+        imgs.append(cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA))
+        Ks.append(scale_centre_K(v.K, w / v.width, h / v.height))
+        Ts.append(v.cam_from_world)
+    images = torch.from_numpy(np.stack(imgs)).permute(0, 3, 1, 2).float().div(255.0)[None]
+    intr = torch.from_numpy(np.stack(Ks)).float()[None]
+    cfw = torch.from_numpy(np.stack(Ts)).float()[None]
+    dmin = torch.tensor([depth_range[0]], dtype=torch.float32)
+    dmax = torch.tensor([depth_range[1]], dtype=torch.float32)
+    with torch.inference_mode():
+        out = model(images.to(device), intr.to(device), cfw.to(device), dmin.to(device), dmax.to(device))
+    depth = out["depth"][0].float().cpu().numpy()
+    conf = out["confidence"][0].float().cpu().numpy()
+    sigma = out["sigma"][0].float().cpu().numpy()
+    depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
+    return depth, conf.astype(np.float32), sigma.astype(np.float32), (w, h)
+
+
+def _map_K(view: _View, shape: tuple[int, int]) -> np.ndarray:
+    """Pixel-centre K of ``view`` at a map of shape (h, w): the same scaling COLMAP applies."""
+    h, w = shape
+    return scale_centre_K(view.K, w / view.width, h / view.height)
+
+
+def write_config_files(stereo: Path, selections: dict[str, ViewSelection], names: list[str]) -> None:
+    """``patch-match.cfg`` (explicit source lists) and ``fusion.cfg`` (images to fuse)."""
+    pm = "".join(f"{n}\n{', '.join(selections[n].sources)}\n" for n in names)
+    write_text(stereo / "patch-match.cfg", pm)
+    write_text(stereo / "fusion.cfg", "".join(f"{n}\n" for n in names))
+
+
+def densify(ws: Path, opts: DensifyOptions = DensifyOptions(), model=None) -> DensifyResult:
+    """Run SDL-MVS on every image of the dense workspace at ``ws`` (or ``ws/dense``).
+
+    ``model``: an already loaded network (reused across calls); by default
+    ``load_model(opts.weights, device)``. Images whose outputs exist are skipped unless
+    ``opts.force``. Raises SdlmvsError on a missing or distorted workspace.
+    """
+    import pycolmap
+    from tqdm import tqdm
+
+    t0 = time.perf_counter()
+    dense = find_dense_workspace(ws)
+    stereo = dense / "stereo"
+    rec = pycolmap.Reconstruction(dense / "sparse")
+    views = _views_from_model(rec)
+    selections = select_views(rec, dataclasses.replace(opts.view_options, num_views=opts.views))
+    device = resolve_device(opts.device)
+    names = sorted(n for n, s in selections.items() if s.sources)
+    no_sources = sorted(n for n, s in selections.items() if not s.sources)
+    if not names:
+        raise SdlmvsError("no image has a source view with enough parallax; nothing to densify")
+
+    todo = [n for n in names if opts.force or not all(_paths(stereo, n)[k].exists() for k in _PHOTOMETRIC)]
+    reused = [n for n in names if n not in todo]
+    weights_used = "caller-supplied model" if model is not None else opts.weights
+    if todo and model is None:
+        from .model import load_model
+
+        model = load_model(opts.weights, device=device)
+    input_size: dict[str, tuple[int, int]] = {}
+    net_seconds = []
+    for name in tqdm(todo, desc="densify", unit="img", disable=None):
+        t = time.perf_counter()
+        sel = selections[name]
+        group = [views[name]] + [views[s] for s in sel.sources]
+        depth, conf, sigma, size = _run_network(model, device, group, dense, opts.max_size,
+                                                (sel.depth_min, sel.depth_max))
+        input_size[name] = size
+        p = _paths(stereo, name)
+        write_array(p["depth_photometric"], depth)
+        write_array(p["normal_photometric"], normals_from_depth(depth, _map_K(views[name], depth.shape)))
+        write_array(p["confidence"], conf)
+        write_array(p["sigma"], sigma)
+        net_seconds.append(time.perf_counter() - t)
+        logger.debug("densified %s (%dx%d, %d views) in %.1f s", name, *size, len(group), net_seconds[-1])
+    if reused:
+        logger.info("%d images already densified, skipped (use --force to redo)", len(reused))
+
+    # Maps are read per reference (not all kept in memory), so memory stays flat with many images.
+    valid_photo, valid_geo = [], []
+    for name in names:
+        p = _paths(stereo, name)
+        depth = read_array(p["depth_photometric"])
+        valid_photo.append(float(np.mean(depth > 0)))
+        fresh = name in todo or any(s in todo for s in selections[name].sources)
+        if not fresh and all(p[k].exists() for k in _GEOMETRIC):
+            valid_geo.append(float(np.mean(read_array(p["depth_geometric"]) > 0)))
+            continue
+        K = _map_K(views[name], depth.shape)
+        srcs = []
+        for s in selections[name].sources:
+            ds = read_array(_paths(stereo, s)["depth_photometric"])
+            srcs.append((ds, _map_K(views[s], ds.shape), views[s].cam_from_world))
+        mask = geometric_filter(depth, K, views[name].cam_from_world, srcs, opts.min_consistent,
+                                opts.max_reproj_px, opts.max_rel_depth)
+        geo = np.where(mask, depth, 0.0).astype(np.float32)
+        write_array(p["depth_geometric"], geo)
+        write_array(p["normal_geometric"], normals_from_depth(geo, K))
+        valid_geo.append(float(mask.mean()))
+    write_config_files(stereo, selections, names)
+
+    fallback = sorted(n for n, s in selections.items() if s.fallback)
+    result = DensifyResult(
+        dense=dense, n_images=len(views), computed=todo, reused=reused, no_sources=no_sources,
+        fallback_ranges=fallback, input_size=input_size,
+        mean_valid_photometric=float(np.mean(valid_photo)),
+        mean_valid_geometric=float(np.mean(valid_geo)),
+        seconds_per_image=float(np.mean(net_seconds)) if net_seconds else 0.0,
+        seconds=time.perf_counter() - t0, device=device)
+    write_json(stereo / "densify.json", {
+        "weights": None if weights_used is None else str(weights_used),
+        "views": opts.views, "max_size": opts.max_size, "device": device,
+        "min_consistent": opts.min_consistent, "max_reproj_px": opts.max_reproj_px,
+        "max_rel_depth": opts.max_rel_depth,
+        "images": {n: {"sources": selections[n].sources, "depth_range": [selections[n].depth_min,
+                                                                          selections[n].depth_max],
+                       "fallback_range": selections[n].fallback} for n in names},
+        "no_sources": no_sources})
+    logger.info("densified %d images (%d computed, %d reused) in %.1f s; %.0f%% pixels kept by the "
+                "geometric filter", len(names), len(todo), len(reused), result.seconds,
+                100 * result.mean_valid_geometric)
+    return result

@@ -1,0 +1,363 @@
+"""Georeferenced DSM from the fused cloud: COG height raster, uncertainty, mask, hillshade.
+
+Grid: cells of ``gsd`` metres in the georef CRS, edges on multiples of ``gsd`` (so DSMs of
+one area line up), north up. Default ``gsd`` is the ground sample distance of the depth maps
+(median camera depth / focal length in map pixels), as ODM caps DEM resolution to the GSD:
+a finer grid only adds interpolated cells.
+
+Per cell with points p (heights z_p, per-point vertical sigma_p, confidence c_p):
+
+* height ``h`` = the ``percentile``-th percentile of z_p (linear between order statistics).
+  A high percentile keeps roof edges (cells that also hold wall and ground points) at the roof
+  instead of the mean, while being robust to the few high outliers a raw max would keep.
+* uncertainty (1-sigma, metres) ``u = sqrt(s_net^2 + s_spread^2)`` with
+  ``s_net^2 = mean_p(sigma_p^2 / max(c_p, c_min))`` -- the network's DHD sigma propagated to
+  height in fusion, inflated where its confidence is low (confidence as an inverse-variance
+  factor); not divided by the point count, because one network's errors are correlated
+  between neighbouring pixels -- and ``s_spread = 1.4826 MAD(z_p)``, the robust spread of the
+  points in the cell (surface roughness, edges, residual misfit). Points without a sigma
+  (NaN) contribute only to the spread.
+* gaps inside the data's convex hull are filled by linear interpolation over a Delaunay
+  triangulation of the gap-border cells; a filled cell's uncertainty is
+  ``sqrt(u_lin^2 + s_tri^2)``: ``u_lin`` the interpolated uncertainty of the corners and
+  ``s_tri^2 = sum_k w_k (h_k - h)^2`` the variance of the triangle's corner heights h_k under
+  the barycentric weights w_k (0 at a corner, largest mid-gap, about half the height range
+  across a gap between roof and ground: the truth may be anywhere in it). The filled height
+  itself interpolates the border after a ``fill_low_radius_m`` minimum filter: gaps in nadir
+  DSMs are mostly ground occluded by buildings and trees, and a ramp from roof to ground
+  would be wrong almost everywhere in them.
+  ``<stem>_mask.tif`` marks cells: 0 nodata, 1 measured, 2 filled.
+
+Outputs beside ``out_tif``: ``<stem>_uncertainty.tif``, ``<stem>_mask.tif`` (COGs, same grid),
+``<stem>_hillshade.png`` and ``<stem>_relief.png`` (colour relief, transparent nodata).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import logger
+from .atomic import atomic_path
+from .errors import SdlmvsError
+from .fusion import FusedPoints, FusionOptions, fuse_points, read_ply, remove_outliers
+from .workspace import DenseWorkspace, open_workspace
+
+NODATA = -9999.0
+MEASURED, FILLED = 1, 2
+
+
+@dataclass
+class DsmOptions:
+    gsd: float | None = None  # cell size in metres; None = the depth maps' GSD
+    percentile: float = 75.0  # per-cell height statistic
+    fill: bool = True  # interpolate gaps inside the data's convex hull
+    fill_low_radius_m: float = 2.0  # fill from the lowest border height within this radius (0 = plain linear)
+    min_confidence_weight: float = 0.05  # c_min of the uncertainty model
+    points: Path | None = None  # a fused PLY; None = fuse the workspace now
+    fusion: FusionOptions = field(default_factory=FusionOptions)
+    images: bool = True  # also write the hillshade and colour-relief PNGs
+    blocksize: int = 256  # COG tile size; overviews are built down to one tile
+
+
+@dataclass
+class DsmResult:
+    dsm: Path
+    uncertainty: Path
+    mask: Path
+    hillshade: Path | None
+    relief: Path | None
+    crs: str
+    gsd: float
+    bounds: tuple[float, float, float, float]  # left, bottom, right, top in the CRS
+    shape: tuple[int, int]  # rows, cols
+    n_points: int
+    completeness: float  # measured cells / cells with a height (measured + filled)
+    filled_fraction: float  # filled cells / cells with a height
+
+
+@dataclass
+class Raster:
+    """A north-up grid: ``height``, ``uncertainty`` (rows, cols) float32 with NaN = no data,
+    ``mask`` (rows, cols) uint8 (0/1/2), upper-left corner (``x0``, ``y1``) and cell size."""
+
+    height: np.ndarray
+    uncertainty: np.ndarray
+    mask: np.ndarray
+    x0: float
+    y1: float
+    gsd: float
+
+    @property
+    def transform(self):
+        from rasterio.transform import from_origin
+
+        return from_origin(self.x0, self.y1, self.gsd, self.gsd)
+
+    @property
+    def bounds(self) -> tuple[float, float, float, float]:
+        rows, cols = self.height.shape
+        return (self.x0, self.y1 - rows * self.gsd, self.x0 + cols * self.gsd, self.y1)
+
+
+def estimate_gsd(ws: DenseWorkspace) -> float:
+    """Median over views of (median map depth / focal length in map pixels), metres."""
+    values = []
+    for view in ws.views:
+        depth = ws.read_depth(view)
+        valid = depth[depth > 0]
+        if valid.size:
+            K = view.K_at(depth.shape[1], depth.shape[0])
+            values.append(float(np.median(valid)) / float(np.sqrt(K[0, 0] * K[1, 1])))
+    if not values:
+        raise SdlmvsError(f"{ws.dense}: all depth maps are empty; cannot estimate the GSD")
+    return float(np.median(values))
+
+
+def _cell_quantile(zs: np.ndarray, start: np.ndarray, counts: np.ndarray, q: float) -> np.ndarray:
+    """q-quantile (0..1) per cell of values ``zs`` sorted within cells (linear interpolation)."""
+    pos = start + q * (counts - 1)
+    lo = np.floor(pos).astype(np.int64)
+    hi = np.minimum(lo + 1, start + counts - 1)
+    frac = pos - lo
+    return zs[lo] * (1 - frac) + zs[hi] * frac
+
+
+def rasterize(xyz: np.ndarray, sigma: np.ndarray, confidence: np.ndarray, gsd: float,
+              percentile: float = 75.0, min_confidence_weight: float = 0.05) -> Raster:
+    """Grid points (N, 3) in CRS coordinates into per-cell height and uncertainty (no filling).
+
+    ``sigma`` (N,) vertical std in metres (NaN = unknown), ``confidence`` (N,) in [0, 1].
+    """
+    if gsd <= 0:
+        raise SdlmvsError(f"DSM cell size must be positive, got {gsd}")
+    if len(xyz) == 0:
+        raise SdlmvsError("no points to rasterise")
+    x0 = np.floor(xyz[:, 0].min() / gsd) * gsd
+    y1 = np.ceil(xyz[:, 1].max() / gsd) * gsd
+    cols = int(np.floor((xyz[:, 0].max() - x0) / gsd)) + 1
+    rows = int(np.floor((y1 - xyz[:, 1].min()) / gsd)) + 1
+    if rows * cols > 400_000_000:
+        raise SdlmvsError(f"DSM of {rows}x{cols} cells at {gsd} m is too large; pass a larger --gsd")
+    col = np.clip(((xyz[:, 0] - x0) / gsd).astype(np.int64), 0, cols - 1)
+    row = np.clip(((y1 - xyz[:, 1]) / gsd).astype(np.int64), 0, rows - 1)
+    cell = row * cols + col
+    z = xyz[:, 2]
+    order = np.lexsort((z, cell))
+    cs, zs = cell[order], z[order]
+    uniq, start, counts = np.unique(cs, return_index=True, return_counts=True)
+    h = _cell_quantile(zs, start, counts, percentile / 100.0)
+    med = _cell_quantile(zs, start, counts, 0.5)
+    group = np.repeat(np.arange(len(uniq)), counts)
+    dev = np.abs(zs - med[group])
+    dev_sorted = dev[np.lexsort((dev, group))]
+    spread = 1.4826 * _cell_quantile(dev_sorted, start, counts, 0.5)
+
+    s, c = sigma[order], confidence[order]
+    known = np.isfinite(s)
+    var = np.where(known, s.astype(np.float64) ** 2 / np.maximum(c, min_confidence_weight), 0)
+    n_known = np.bincount(group, weights=known, minlength=len(uniq))
+    var_net = np.bincount(group, weights=var, minlength=len(uniq)) / np.maximum(n_known, 1)
+    unc = np.sqrt(var_net + spread ** 2)
+
+    height = np.full(rows * cols, np.nan, np.float32)
+    uncertainty = np.full(rows * cols, np.nan, np.float32)
+    mask = np.zeros(rows * cols, np.uint8)
+    height[uniq], uncertainty[uniq], mask[uniq] = h, unc, MEASURED
+    shape = (rows, cols)
+    return Raster(height.reshape(shape), uncertainty.reshape(shape), mask.reshape(shape), float(x0), float(y1),
+                  float(gsd))
+
+
+def delaunay_2d(points: np.ndarray):
+    """``scipy.spatial.Delaunay`` of (N, 2) points with its barycentric transforms precomputed.
+
+    scipy computes them lazily with one small LAPACK call per triangle, which OpenBLAS
+    threading slows down about 100x on a busy 2-core machine (0.3 s -> 40 s for 66k
+    triangles); the 2-D closed form gives the same array (tests/test_dsm.py checks it). If a
+    scipy release renames the cache, scipy just computes its own.
+    """
+    from scipy.spatial import Delaunay
+
+    tri = Delaunay(points)
+    v = points[tri.simplices]  # (S, 3, 2)
+    a, b = v[:, 0] - v[:, 2], v[:, 1] - v[:, 2]
+    det = a[:, 0] * b[:, 1] - b[:, 0] * a[:, 1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        T = np.empty((len(v), 3, 2))
+        T[:, 0, 0], T[:, 0, 1] = b[:, 1] / det, -b[:, 0] / det
+        T[:, 1, 0], T[:, 1, 1] = -a[:, 1] / det, a[:, 0] / det
+    T[:, 2] = v[:, 2]
+    T[np.abs(det) <= 1e-12 * np.abs(a).max() * np.abs(b).max()] = np.nan  # degenerate, as scipy
+    if hasattr(tri, "_transform"):
+        tri._transform = T
+    return tri
+
+
+def fill_gaps(r: Raster, low_radius_m: float = 0.0) -> Raster:
+    """Linearly interpolate empty cells inside the convex hull of the measured cells.
+
+    With ``low_radius_m`` > 0 the gap-border heights are first replaced by the lowest
+    measured height within that radius (a square window), so a gap between a roof edge and
+    the ground -- the ground a building occludes -- is filled at the ground, not on a ramp.
+    """
+    from scipy import ndimage
+    from scipy.interpolate import LinearNDInterpolator
+    from scipy.spatial import QhullError
+
+    measured = r.mask == MEASURED
+    empty = ~measured
+    if not empty.any() or measured.sum() < 3:
+        return r
+    # Only measured cells touching a gap shape the interpolant inside it.
+    border = measured & ndimage.binary_dilation(empty, structure=np.ones((3, 3), bool))
+    br, bc = np.nonzero(border)
+    er, ec = np.nonzero(empty)
+    try:
+        tri = delaunay_2d(np.column_stack([bc, br]).astype(np.float64))
+    except QhullError:  # all border cells on a line
+        return r
+    query = np.column_stack([ec, er]).astype(np.float64)
+    h_b = r.height[br, bc].astype(np.float64)
+    if low_radius_m > 0:
+        k = int(round(low_radius_m / r.gsd))
+        low = ndimage.minimum_filter(np.where(measured, r.height, np.inf), size=2 * k + 1)
+        h_fill = low[br, bc].astype(np.float64)
+    else:
+        h_fill = h_b
+    ref = float(np.median(h_b))  # keeps the squares well conditioned
+    values = np.column_stack([h_b - ref, (h_b - ref) ** 2, r.uncertainty[br, bc], h_fill - ref])
+    lin = LinearNDInterpolator(tri, values)(query)  # one point location for all four
+    inside = np.isfinite(lin[:, 0])
+    h, h2, u, hf = lin[inside].T
+    spread2 = np.maximum(h2 - h ** 2, 0)  # barycentric variance of the triangle's corner heights
+    height, unc, mask = r.height.copy(), r.uncertainty.copy(), r.mask.copy()
+    er, ec = er[inside], ec[inside]
+    height[er, ec] = hf + ref
+    unc[er, ec] = np.sqrt(u ** 2 + spread2)
+    mask[er, ec] = FILLED
+    return Raster(height, unc, mask, r.x0, r.y1, r.gsd)
+
+
+def hillshade(height: np.ndarray, gsd: float, azimuth: float = 315.0, altitude: float = 45.0) -> np.ndarray:
+    """Lambertian shade (rows, cols) in [0, 1] of a north-up grid; NaN where height is NaN.
+
+    Light from ``azimuth`` degrees clockwise from north, ``altitude`` degrees above the horizon.
+    """
+    filled = np.where(np.isfinite(height), height, np.nanmedian(height) if np.isfinite(height).any() else 0)
+    d_row, d_col = np.gradient(filled.astype(np.float64), gsd)
+    # Rows run south, so dz/dnorth = -dz/drow.
+    n = np.stack([-d_col, d_row, np.ones_like(d_col)], -1)
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    az, alt = np.radians(azimuth), np.radians(altitude)
+    light = np.array([np.sin(az) * np.cos(alt), np.cos(az) * np.cos(alt), np.sin(alt)])
+    shade = np.clip(n @ light, 0, 1)
+    return np.where(np.isfinite(height), shade, np.nan)
+
+
+# Colour ramp of the relief image: low -> high (green lowlands to white peaks).
+_RAMP = np.array([[0.0, 40, 90, 160], [0.2, 60, 150, 80], [0.45, 220, 210, 120],
+                  [0.7, 170, 110, 60], [0.9, 120, 100, 90], [1.0, 250, 250, 250]])
+
+
+def colour_relief(height: np.ndarray, shade: np.ndarray) -> np.ndarray:
+    """RGBA uint8 (rows, cols, 4): height ramp over the 2-98 % range, modulated by the shade."""
+    valid = np.isfinite(height)
+    rgba = np.zeros((*height.shape, 4), np.uint8)
+    if not valid.any():
+        return rgba
+    lo, hi = np.percentile(height[valid], [2, 98])
+    t = np.clip((height[valid] - lo) / max(hi - lo, 1e-6), 0, 1)
+    rgb = np.stack([np.interp(t, _RAMP[:, 0], _RAMP[:, k]) for k in (1, 2, 3)], -1)
+    rgb *= (0.35 + 0.65 * shade[valid])[:, None]
+    rgba[valid, :3] = np.clip(rgb, 0, 255).astype(np.uint8)
+    rgba[valid, 3] = 255
+    return rgba
+
+
+def write_png(path: Path, image: np.ndarray) -> Path:
+    from PIL import Image
+
+    with atomic_path(path) as tmp:
+        Image.fromarray(image).save(tmp, format="PNG")
+    return path
+
+
+def write_cog(path: Path, array: np.ndarray, r: Raster, crs: str, nodata: float | int,
+              blocksize: int = 256, resampling: str = "average") -> Path:
+    """One-band Cloud-Optimized GeoTIFF (deflate, internal overviews) of ``array`` on r's grid."""
+    import rasterio
+    import rasterio.shutil
+    from rasterio.io import MemoryFile
+
+    profile = dict(driver="GTiff", width=array.shape[1], height=array.shape[0], count=1,
+                   dtype=array.dtype.name, crs=crs, transform=r.transform, nodata=nodata)
+    with MemoryFile() as mem:
+        with mem.open(**profile) as ds:
+            ds.write(array, 1)
+        with mem.open() as src, atomic_path(path) as tmp:
+            rasterio.shutil.copy(src, tmp, driver="COG", compress="DEFLATE", blocksize=blocksize,
+                                 overview_resampling=resampling, overviews="AUTO")
+    with rasterio.open(path) as check:  # the COG driver silently drops bad options: verify
+        if check.crs is None:
+            raise SdlmvsError(f"{path}: GDAL wrote no CRS for {crs}")
+    return path
+
+
+def write_dsm_products(r: Raster, out_tif: Path, crs: str, blocksize: int = 256,
+                       images: bool = True) -> dict[str, Path | None]:
+    """Write the DSM, uncertainty and mask COGs (and PNGs) of a filled raster."""
+    stem = out_tif.with_suffix("")
+    paths: dict[str, Path | None] = {
+        "dsm": write_cog(out_tif, np.where(np.isfinite(r.height), r.height, NODATA).astype(np.float32),
+                         r, crs, NODATA, blocksize),
+        "uncertainty": write_cog(Path(f"{stem}_uncertainty.tif"),
+                                 np.where(np.isfinite(r.uncertainty), r.uncertainty, NODATA).astype(np.float32),
+                                 r, crs, NODATA, blocksize),
+        "mask": write_cog(Path(f"{stem}_mask.tif"), r.mask, r, crs, 0, blocksize, resampling="nearest"),
+        "hillshade": None, "relief": None}
+    if images:
+        shade = hillshade(r.height, r.gsd)
+        grey = np.where(np.isfinite(shade), 30 + 225 * np.nan_to_num(shade), 0).astype(np.uint8)
+        paths["hillshade"] = write_png(Path(f"{stem}_hillshade.png"), grey)
+        paths["relief"] = write_png(Path(f"{stem}_relief.png"), colour_relief(r.height, np.nan_to_num(shade)))
+    return paths
+
+
+def make_dsm(ws: str | Path, out_tif: str | Path, opts: DsmOptions | None = None) -> DsmResult:
+    """Rasterise the fused cloud of a georeferenced workspace into ``out_tif`` and its siblings.
+
+    Heights are in the CRS's vertical datum of the georef (local z + offset z).
+    """
+    opts = opts or DsmOptions()
+    out_tif = Path(out_tif)
+    if out_tif.suffix.lower() not in (".tif", ".tiff"):
+        raise SdlmvsError(f"{out_tif}: the DSM is written as a GeoTIFF (.tif)")
+    if not 0 <= opts.percentile <= 100:
+        raise SdlmvsError(f"percentile must be in [0, 100], got {opts.percentile}")
+    workspace = open_workspace(ws, opts.fusion.depth_type)
+    georef = workspace.georef
+    if georef.crs is None:
+        raise SdlmvsError(f"{workspace.dense.parent}: the model is not georeferenced (georef.json has no crs); "
+                          "a DSM needs a CRS -- run georef first")
+    if opts.points is not None:
+        points: FusedPoints = read_ply(opts.points)
+    else:
+        points = fuse_points(workspace, opts.fusion)
+        points = remove_outliers(points, opts.fusion.outlier_neighbors, opts.fusion.outlier_std)
+    gsd = opts.gsd if opts.gsd is not None else estimate_gsd(workspace)
+    raster = rasterize(points.xyz + georef.offset, points.sigma, points.confidence, gsd,
+                       opts.percentile, opts.min_confidence_weight)
+    if opts.fill:
+        raster = fill_gaps(raster, opts.fill_low_radius_m)
+    paths = write_dsm_products(raster, out_tif, georef.crs, opts.blocksize, opts.images)
+    n_meas = int((raster.mask == MEASURED).sum())
+    n_fill = int((raster.mask == FILLED).sum())
+    total = max(n_meas + n_fill, 1)
+    logger.info("DSM %dx%d cells at %.3f m (%.1f %% measured) -> %s",
+                *raster.height.shape, gsd, 100 * n_meas / total, out_tif)
+    return DsmResult(dsm=paths["dsm"], uncertainty=paths["uncertainty"], mask=paths["mask"],
+                     hillshade=paths["hillshade"], relief=paths["relief"], crs=georef.crs, gsd=gsd,
+                     bounds=raster.bounds, shape=raster.height.shape, n_points=len(points),
+                     completeness=n_meas / total, filled_fraction=n_fill / total)

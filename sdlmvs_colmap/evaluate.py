@@ -1,0 +1,126 @@
+"""Depth-map evaluation with the paper's four metrics (Section IV-B), as the reference
+evaluation code computes them:
+
+* valid pixels: ground truth > 0 and inside [depth_min, depth_max] of the reference camera;
+* MAE: mean |pred - gt| over valid pixels whose error is below 100 depth intervals
+  (outliers are excluded, not clipped);
+* <0.6 m and <3-interval: fraction of valid pixels with |err| below 0.6 m / 3 intervals;
+* completeness: fraction of valid pixels with an estimate (finite, > 0);
+
+each per image, then averaged over images.
+"""
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from . import logger
+from .errors import SdlmvsError
+
+METRICS = ("mae", "acc_0.6m", "acc_3interval", "completeness")
+
+
+def depth_metrics(pred: np.ndarray, gt: np.ndarray, depth_min: float, depth_max: float,
+                  interval: float) -> dict:
+    """The four metrics of one depth map. pred, gt: (H, W) metres; pred <= 0 / NaN = no estimate.
+
+    An image without valid ground truth gives NaN metrics (skipped by :func:`average`).
+    """
+    pred = np.asarray(pred, np.float64)
+    gt = np.asarray(gt, np.float64)
+    if pred.shape != gt.shape:
+        raise SdlmvsError(f"prediction {pred.shape} and ground truth {gt.shape} differ in size")
+    valid = (gt > 0) & (gt >= depth_min) & (gt <= depth_max)
+    n = int(valid.sum())
+    if n == 0:
+        return {k: float("nan") for k in METRICS}
+    estimated = np.isfinite(pred) & (pred > 0)
+    err = np.where(estimated, np.abs(pred - gt), np.inf)[valid]
+    inlier = err < 100 * interval
+    return {
+        "mae": float(err[inlier].mean()) if inlier.any() else float("nan"),
+        "acc_0.6m": float((err < 0.6).mean()),
+        "acc_3interval": float((err < 3 * interval).mean()),
+        "completeness": float(estimated[valid].mean()),
+    }
+
+
+def average(rows: list[dict]) -> dict:
+    """Per-image metrics averaged over images (NaN entries ignored)."""
+    out = {}
+    for k in METRICS:
+        vals = [r[k] for r in rows if np.isfinite(r[k])]
+        out[k] = float(np.mean(vals)) if vals else float("nan")
+    return out
+
+
+@dataclass
+class EvalOptions:
+    """views: 3 or 5 (reference + sources); limit: evaluate only the first N samples
+    (spread evenly over the set) when > 0; device: "cpu" or "cuda" (AMP on CUDA)."""
+
+    views: int = 3
+    weights: str | None = "default"
+    limit: int = 0
+    device: str = "cpu"
+    threads: int | None = None
+
+
+def evaluate(data: str | os.PathLike, options: EvalOptions | None = None, model=None,
+             data_format: str = "whu") -> dict:
+    """Evaluate a network on every sample of a WHU/LuoJia root at full resolution.
+
+    Returns {"mae", "acc_0.6m", "acc_3interval", "completeness", "n_images",
+    "seconds_per_image"}; ``model`` overrides ``options.weights``.
+    """
+    from tqdm import tqdm
+
+    from .model import load_model
+    from .model.data import DataOptions, WhuDataset
+
+    o = options or EvalOptions()
+    if data_format not in ("whu", "luojia"):
+        raise SdlmvsError(f"unknown data format {data_format!r} (use whu or luojia)")
+    if o.threads:
+        torch.set_num_threads(o.threads)
+    device = torch.device(o.device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise SdlmvsError("--device cuda requested but CUDA is not available")
+    model = (model or load_model(o.weights, device=device)).to(device).eval()
+    dataset = WhuDataset(data, DataOptions(views=o.views))
+    indices = np.arange(len(dataset))
+    if 0 < o.limit < len(dataset):
+        indices = np.linspace(0, len(dataset) - 1, o.limit).round().astype(int)
+    rows, seconds = [], 0.0
+    for i in tqdm(indices, desc="evaluate", unit="image", dynamic_ncols=True):
+        item = dataset[int(i)]
+        H, W = item["depth"].shape
+        if H % model.stride or W % model.stride:
+            raise SdlmvsError(f"{item['name']}: image size {W}x{H} is not a multiple of {model.stride}")
+        b = {k: v[None].to(device) for k, v in item.items() if torch.is_tensor(v)}
+        t0 = time.perf_counter()
+        with torch.inference_mode(), torch.autocast(device.type, enabled=device.type == "cuda"):
+            out = model(b["images"], b["intrinsics"], b["cam_from_world"], b["depth_min"], b["depth_max"])
+        depth = out["depth"][0].float().cpu().numpy()
+        seconds += time.perf_counter() - t0
+        rows.append(depth_metrics(depth, item["depth"].numpy(), float(item["depth_min"]),
+                                  float(item["depth_max"]), float(item["depth_interval"])))
+    result = {**average(rows), "n_images": len(rows), "seconds_per_image": seconds / max(len(rows), 1)}
+    logger.info("evaluated %d images: MAE %.3f m", len(rows), result["mae"])
+    return result
+
+
+def format_table(results: dict[str, dict]) -> str:
+    """A plain-text table, one row per named result."""
+    head = f"{'':<12}{'MAE (m)':>9}{'<0.6 m':>9}{'<3-int':>9}{'compl.':>9}{'images':>8}{'s/img':>8}"
+    lines = [head]
+    for name, r in results.items():
+        lines.append(f"{name:<12}{r['mae']:>9.3f}{100 * r['acc_0.6m']:>8.1f}%{100 * r['acc_3interval']:>8.1f}%"
+                     f"{100 * r['completeness']:>8.1f}%{r['n_images']:>8d}{r['seconds_per_image']:>8.2f}")
+    return "\n".join(lines)
+

@@ -1,0 +1,375 @@
+"""Depth-map fusion: per-pixel multi-view geometric consistency -> coloured point cloud.
+
+For every reference view, each depth pixel p (confidence >= ``min_confidence``) is lifted to
+the world point X, projected into each source view j and compared with j's own depth there
+(the forward-backward check of MVSNet-style fusion):
+
+* j's depth d_j at the nearest pixel to the projection is lifted back to X_j and projected
+  into the reference; the reprojection error |p' - p| must be <= ``max_reproj_px`` and the
+  relative depth difference |z' - d| / d <= ``max_rel_depth``.
+
+A pixel is kept when ``min_views`` views (the reference included) agree; the fused point is
+the mean of X and the agreeing X_j. Source pixels that agreed with a kept point are marked
+used, so a later reference does not emit the same surface point again. All of it is
+vectorised numpy in float32 over the local (offset) frame, so coordinates stay small.
+
+Per-point attributes carried to the DSM (stored as extra PLY/LAZ attributes):
+
+* ``sigma``: vertical standard deviation (m) of the point from the network's DHD sigma of
+  the reference pixel: X = C + d r with r the world ray at camera-z 1, so
+  sigma_z = sigma_d |r_z|. It is not divided by sqrt(n_views): errors of one network across
+  neighbouring views are correlated, so averaging is not treated as independent. NaN when
+  the workspace has no sigma maps.
+* ``confidence``: the reference pixel's network confidence (1 without confidence maps).
+* ``n_views``: number of agreeing views, the reference included.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from . import logger
+from .atomic import atomic_path
+from .errors import SdlmvsError
+from .workspace import DenseView, DenseWorkspace, Georef, open_workspace
+
+
+@dataclass
+class FusionOptions:
+    """Consistency thresholds and output switches; defaults follow COLMAP/MVSNet fusion."""
+
+    min_views: int = 3  # views that agree on a point, the reference included
+    max_reproj_px: float = 1.0
+    max_rel_depth: float = 0.01
+    min_confidence: float = 0.5  # ignored when the workspace has no confidence maps
+    max_sources: int = 8  # most-overlapping source views checked per reference
+    min_overlap: float = 0.05  # fraction of the reference that must land in a source
+    outlier_neighbors: int = 16  # Open3D statistical outlier removal; 0 turns it off
+    outlier_std: float = 2.0
+    write_laz: bool = True  # also write <out>.laz in real CRS coordinates when georeferenced
+    depth_type: str = "auto"  # "geometric", "photometric" or "auto"
+
+
+@dataclass
+class FusedPoints:
+    """Fused cloud in the workspace's local frame (crs coordinates = xyz + georef.offset).
+
+    xyz (N, 3) float64; rgb (N, 3) uint8; normal (N, 3) float32 unit, towards the cameras;
+    sigma (N,) float32 vertical std in metres (NaN = unknown); confidence (N,) float32;
+    n_views (N,) uint8.
+    """
+
+    xyz: np.ndarray
+    rgb: np.ndarray
+    normal: np.ndarray
+    sigma: np.ndarray
+    confidence: np.ndarray
+    n_views: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.xyz)
+
+    def subset(self, mask: np.ndarray) -> "FusedPoints":
+        return FusedPoints(self.xyz[mask], self.rgb[mask], self.normal[mask], self.sigma[mask],
+                           self.confidence[mask], self.n_views[mask])
+
+
+@dataclass
+class FusionResult:
+    ply: Path
+    laz: Path | None
+    n_points: int
+    n_views_used: int
+    n_outliers_removed: int
+    georef: Georef
+
+
+class _Cam:
+    """float32 camera of one map, applied to coordinate arrays (N,) one component at a time
+    (much faster than (N, 3) @ (3, 3) products in numpy).
+
+    ``P`` = K [R | t] (3, 4) projects world points; ``M`` = R^T K^-1 (3, 3) maps a pixel to its
+    world ray scaled to camera-z 1; ``C`` (3,) is the centre; ``h``, ``w`` the map size.
+    """
+
+    def __init__(self, view: DenseView, h: int, w: int):
+        K = view.K_at(w, h)
+        R, t = view.cam_from_world[:3, :3], view.cam_from_world[:3, 3]
+        self.P = (K @ np.column_stack([R, t])).astype(np.float32)
+        self.M = (R.T @ np.linalg.inv(K)).astype(np.float32)
+        self.C = (-R.T @ t).astype(np.float32)
+        self.view_dir = R[2].astype(np.float32)  # optical axis in the world
+        self.h, self.w = h, w
+
+    def to_world(self, u: np.ndarray, v: np.ndarray, d: np.ndarray):
+        """Pixel-centre (u, v) with depth d (all (N,)) -> world (x, y, z) arrays."""
+        M, C = self.M, self.C
+        return tuple((M[k, 0] * u + M[k, 1] * v + M[k, 2]) * d + C[k] for k in range(3))
+
+    def project(self, x: np.ndarray, y: np.ndarray, z: np.ndarray):
+        """World (x, y, z) arrays -> (u, v, depth); depth <= 0 means behind the camera."""
+        P = self.P
+        u, v, w = (P[k, 0] * x + P[k, 1] * y + P[k, 2] * z + P[k, 3] for k in range(3))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return u / w, v / w, w
+
+    def lookup(self, depth: np.ndarray, u: np.ndarray, v: np.ndarray, z: np.ndarray):
+        """Nearest-pixel depth (N,) of ``depth`` at (u, v) (0 outside) and the flat pixel index."""
+        ui = np.rint(u)
+        vi = np.rint(v)
+        inside = (z > 0) & (ui >= 0) & (ui < self.w) & (vi >= 0) & (vi < self.h)
+        flat = np.where(inside, vi * self.w + ui, 0).astype(np.int64)
+        return np.where(inside, depth.ravel()[flat], 0), flat
+
+
+def _select_sources(i: int, cams: list[_Cam], depths: list[np.ndarray], opts: FusionOptions) -> list[int]:
+    """Source views of reference i ranked by the fraction of its (subsampled) pixels they see."""
+    d = depths[i][::8, ::8]
+    vv, uu = np.nonzero(d > 0)
+    if len(vv) == 0:
+        return []
+    X = cams[i].to_world(uu.astype(np.float32) * 8, vv.astype(np.float32) * 8, d[vv, uu])
+    scores = []
+    for j, cam in enumerate(cams):
+        if j == i:
+            continue
+        u, v, z = cam.project(*X)
+        inside = (z > 0) & (u > -0.5) & (u < cam.w - 0.5) & (v > -0.5) & (v < cam.h - 0.5)
+        scores.append((-inside.mean(), j))
+    scores.sort()
+    return [j for s, j in scores[: opts.max_sources] if -s >= opts.min_overlap]
+
+
+def _diff(X: np.ndarray, axis: int) -> np.ndarray:
+    """Central difference of a point map along ``axis``, one-sided where a neighbour is NaN."""
+    fwd = np.full_like(X, np.nan)
+    n = X.shape[axis]
+    a = [slice(None)] * 3
+    b = [slice(None)] * 3
+    a[axis], b[axis] = slice(0, n - 1), slice(1, n)
+    fwd[tuple(a)] = X[tuple(b)] - X[tuple(a)]  # X[i+1] - X[i] stored at i
+    bwd = np.full_like(X, np.nan)
+    bwd[tuple(b)] = fwd[tuple(a)]  # X[i] - X[i-1] stored at i
+    central = (fwd + bwd) / 2
+    out = np.where(np.isfinite(central), central, fwd)
+    return np.where(np.isfinite(out), out, bwd)
+
+
+def _normals_from_depth(cam: _Cam, depth: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """World normals (len(idx), 3) at flat pixels ``idx`` from depth differences (central,
+    one-sided at borders and depth holes), facing the camera; 0 for isolated pixels."""
+    h, w = depth.shape
+    vv, uu = np.mgrid[0:h, 0:w].astype(np.float32)
+    X = np.stack(cam.to_world(uu, vv, depth), -1)
+    X[depth <= 0] = np.nan
+    n = np.cross(_diff(X, 1).reshape(-1, 3)[idx], _diff(X, 0).reshape(-1, 3)[idx])
+    norm = np.linalg.norm(n, axis=-1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        n = np.nan_to_num(n / norm)
+    n[(n @ cam.view_dir) > 0] *= -1  # the optical axis points away from the visible side
+    return n.astype(np.float32)
+
+
+def fuse_points(ws: DenseWorkspace | str | Path, opts: FusionOptions | None = None) -> FusedPoints:
+    """Fuse the depth maps of a workspace into a point cloud (in memory, local frame)."""
+    opts = opts or FusionOptions()
+    if opts.min_views < 1:
+        raise SdlmvsError("min_views must be at least 1")
+    if not isinstance(ws, DenseWorkspace):
+        ws = open_workspace(ws, opts.depth_type)
+    views = ws.views
+    # All depth maps stay in memory (4 bytes a pixel: 154 MB for 20 maps of 1600x1200);
+    # everything else is read per reference view.
+    depths, cams = [], []
+    for view in views:
+        d = ws.read_depth(view)
+        conf = ws.read_confidence(view, d.shape)
+        if conf is not None:
+            d[conf < opts.min_confidence] = 0
+        depths.append(d)
+        cams.append(_Cam(view, *d.shape))
+    used = [np.zeros(d.shape, bool) for d in depths]
+    chunks: list[FusedPoints] = []
+    for i, view in enumerate(views):
+        cam, depth = cams[i], depths[i]
+        sources = _select_sources(i, cams, depths, opts)
+        idx = np.flatnonzero((depth > 0) & ~used[i])
+        if len(idx) == 0 or len(sources) + 1 < opts.min_views:
+            logger.debug("%s: %d candidate pixels, %d sources; nothing fused", view.name, len(idx), len(sources))
+            continue
+        v0 = (idx // cam.w).astype(np.float32)
+        u0 = (idx % cam.w).astype(np.float32)
+        d0 = depth.ravel()[idx]
+        X = cam.to_world(u0, v0, d0)
+        count = np.ones(len(idx), np.int32)
+        acc = [c.copy() for c in X]
+        agreed: list[tuple[int, np.ndarray, np.ndarray]] = []
+        for j in sources:
+            src = cams[j]
+            u, v, z = src.project(*X)
+            dj, flat = src.lookup(depths[j], u, v, z)
+            Xj = src.to_world(u, v, dj)
+            u2, v2, z2 = cam.project(*Xj)
+            with np.errstate(invalid="ignore"):
+                ok = (dj > 0) & (np.abs(z2 - d0) <= opts.max_rel_depth * d0)
+                ok &= (u2 - u0) ** 2 + (v2 - v0) ** 2 <= opts.max_reproj_px ** 2
+            count += ok
+            for a, c in zip(acc, Xj):
+                a[ok] += c[ok]
+            sel = np.flatnonzero(ok)
+            agreed.append((j, sel, flat[sel]))
+        keep = count >= opts.min_views
+        for j, sel, flat in agreed:
+            used[j].ravel()[flat[keep[sel]]] = True
+        n_keep = int(keep.sum())
+        logger.debug("%s: %d of %d pixels kept with %d sources", view.name, n_keep, len(idx), len(sources))
+        if n_keep == 0:
+            continue
+        k_idx = idx[keep]
+        xyz = np.stack([a[keep] for a in acc], -1) / count[keep, None]
+        rgb = ws.read_image(view, depth.shape).reshape(-1, 3)[k_idx]
+        normal_map = ws.read_normal(view, depth.shape)
+        if normal_map is not None:
+            R = view.cam_from_world[:3, :3].astype(np.float32)
+            normal = normal_map.reshape(-1, 3)[k_idx].astype(np.float32) @ R  # camera -> world
+        else:
+            normal = _normals_from_depth(cam, depth, k_idx)
+        sigma_map = ws.read_sigma(view, depth.shape)
+        if sigma_map is not None:
+            M = cam.M[2]  # z of the world ray at camera-z 1
+            rays_z = M[0] * u0[keep] + M[1] * v0[keep] + M[2]
+            sigma = (sigma_map.ravel()[k_idx] * np.abs(rays_z)).astype(np.float32)
+        else:
+            sigma = np.full(n_keep, np.nan, np.float32)
+        conf = ws.read_confidence(view, depth.shape)
+        confidence = conf.ravel()[k_idx].astype(np.float32) if conf is not None else np.ones(n_keep, np.float32)
+        chunks.append(FusedPoints(xyz.astype(np.float64), rgb, normal, sigma, confidence,
+                                  np.minimum(count[keep], 255).astype(np.uint8)))
+    if not chunks:
+        raise SdlmvsError(f"{ws.dense}: no point passed the consistency checks "
+                          f"(min_views={opts.min_views}); check the depth maps or relax the thresholds")
+    return FusedPoints(*(np.concatenate([getattr(c, f) for c in chunks]) for f in
+                         ("xyz", "rgb", "normal", "sigma", "confidence", "n_views")))
+
+
+def remove_outliers(points: FusedPoints, neighbors: int, std_ratio: float) -> FusedPoints:
+    """Open3D statistical outlier removal on the positions; returns the inliers."""
+    import open3d as o3d
+
+    if neighbors <= 0 or len(points) <= neighbors:
+        return points
+    pcd = o3d.t.geometry.PointCloud(o3d.core.Tensor(points.xyz.astype(np.float32)))
+    _, mask = pcd.remove_statistical_outliers(nb_neighbors=neighbors, std_ratio=std_ratio)
+    return points.subset(mask.numpy().astype(bool))
+
+
+def to_open3d(points: FusedPoints):
+    """``o3d.t.geometry.PointCloud`` with colors (uint8), normals and the extra attributes."""
+    import open3d as o3d
+
+    T = o3d.core.Tensor
+    pcd = o3d.t.geometry.PointCloud(T(points.xyz.astype(np.float32)))
+    pcd.point.colors = T(np.ascontiguousarray(points.rgb))
+    pcd.point.normals = T(np.ascontiguousarray(points.normal, np.float32))
+    pcd.point.sigma = T(points.sigma.reshape(-1, 1).astype(np.float32))
+    pcd.point.confidence = T(points.confidence.reshape(-1, 1).astype(np.float32))
+    pcd.point.n_views = T(points.n_views.reshape(-1, 1).astype(np.uint8))
+    return pcd
+
+
+def write_ply(points: FusedPoints, path: str | Path) -> Path:
+    """Binary PLY via Open3D with x y z, nx ny nz, red green blue (uchar), sigma, confidence, n_views."""
+    import open3d as o3d
+
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        if not o3d.t.io.write_point_cloud(str(tmp), to_open3d(points)):
+            raise SdlmvsError(f"{path}: Open3D could not write the point cloud")
+    return path
+
+
+def read_ply(path: str | Path) -> FusedPoints:
+    """Read a fused PLY written by :func:`write_ply` (or any PLY with positions)."""
+    import open3d as o3d
+
+    path = Path(path)
+    if not path.exists():
+        raise SdlmvsError(f"{path}: no such point cloud")
+    pcd = o3d.t.io.read_point_cloud(str(path))
+    if "positions" not in pcd.point or len(pcd.point.positions) == 0:
+        raise SdlmvsError(f"{path}: empty or unreadable point cloud")
+    n = len(pcd.point.positions)
+
+    def attr(name, default):
+        return pcd.point[name].numpy() if name in pcd.point else default
+
+    rgb = attr("colors", np.full((n, 3), 128, np.uint8))
+    if rgb.dtype != np.uint8:  # float colours in [0, 1]
+        rgb = np.clip(np.rint(rgb * 255), 0, 255).astype(np.uint8)
+    return FusedPoints(
+        xyz=pcd.point.positions.numpy().astype(np.float64), rgb=rgb,
+        normal=attr("normals", np.zeros((n, 3), np.float32)).astype(np.float32),
+        sigma=attr("sigma", np.full((n, 1), np.nan, np.float32)).reshape(-1).astype(np.float32),
+        confidence=attr("confidence", np.ones((n, 1), np.float32)).reshape(-1).astype(np.float32),
+        n_views=attr("n_views", np.ones((n, 1), np.uint8)).reshape(-1).astype(np.uint8))
+
+
+def write_laz(points: FusedPoints, path: str | Path, georef: Georef) -> Path:
+    """LAS 1.4 point format 7 (compressed when ``path`` ends in .laz) in real CRS coordinates.
+
+    Header offsets = georef offset and scales = 1 mm, so the stored integers are the local
+    coordinates in millimetres and X = local + offset exactly; the CRS goes in a WKT VLR.
+    sigma, confidence, n_views and the normals are extra-byte dimensions.
+    """
+    import laspy
+    import pyproj
+
+    if georef.crs is None:
+        raise SdlmvsError("LAZ output needs a georeferenced workspace (georef.json with a crs)")
+    path = Path(path)
+    header = laspy.LasHeader(point_format=7, version="1.4")
+    header.offsets = np.asarray(georef.offset, np.float64)
+    header.scales = np.array([0.001, 0.001, 0.001])
+    header.add_crs(pyproj.CRS.from_user_input(georef.crs))
+    header.add_extra_dims([
+        laspy.ExtraBytesParams("sigma", np.float32, "vertical std from DHD sigma (m)"),
+        laspy.ExtraBytesParams("confidence", np.float32, "network confidence"),
+        laspy.ExtraBytesParams("n_views", np.uint8, "views agreeing on the point"),
+        laspy.ExtraBytesParams("normal_x", np.float32), laspy.ExtraBytesParams("normal_y", np.float32),
+        laspy.ExtraBytesParams("normal_z", np.float32)])
+    las = laspy.LasData(header)
+    world = points.xyz + georef.offset
+    las.x, las.y, las.z = world[:, 0], world[:, 1], world[:, 2]
+    rgb16 = points.rgb.astype(np.uint16) * 257  # LAS colour is 16 bit
+    las.red, las.green, las.blue = rgb16[:, 0], rgb16[:, 1], rgb16[:, 2]
+    las.sigma, las.confidence, las.n_views = points.sigma, points.confidence, points.n_views
+    las.normal_x, las.normal_y, las.normal_z = points.normal.T
+    with atomic_path(path) as tmp:
+        las.write(str(tmp))
+    return path
+
+
+def fuse(ws: str | Path, out_ply: str | Path, opts: FusionOptions | None = None) -> FusionResult:
+    """Fuse a dense workspace (``WS`` or ``WS/dense``) into ``out_ply`` (and ``.laz`` beside it).
+
+    The PLY is in the workspace's local frame (the COLMAP model's frame); the LAZ, written
+    when the workspace has a crs and ``opts.write_laz``, is in real CRS coordinates.
+    """
+    opts = opts or FusionOptions()
+    out_ply = Path(out_ply)
+    if out_ply.suffix.lower() != ".ply":
+        raise SdlmvsError(f"{out_ply}: the fused cloud is written as .ply")
+    workspace = open_workspace(ws, opts.depth_type)
+    points = fuse_points(workspace, opts)
+    n_raw = len(points)
+    points = remove_outliers(points, opts.outlier_neighbors, opts.outlier_std)
+    write_ply(points, out_ply)
+    laz = None
+    if opts.write_laz and workspace.georef.crs is not None:
+        laz = write_laz(points, out_ply.with_suffix(".laz"), workspace.georef)
+    logger.info("fused %d points from %d views (%d outliers removed) -> %s",
+                len(points), len(workspace.views), n_raw - len(points), out_ply)
+    return FusionResult(ply=out_ply, laz=laz, n_points=len(points), n_views_used=len(workspace.views),
+                        n_outliers_removed=n_raw - len(points), georef=workspace.georef)

@@ -1,0 +1,67 @@
+"""Configuration of the SDL-MVS network; stored inside every checkpoint."""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+from ..errors import SdlmvsError
+
+PSS_MODES = ("off", "3d", "2d", "both")
+INTERVALS = ("clid", "sid", "uniform")
+
+
+@dataclass
+class SDLMVSConfig:
+    """Hyper-parameters of the three-stage cascade (stage 1 = 1/4 resolution, stage 3 = full).
+
+    Defaults follow the paper (48/32/8 planes, loss weights 0.5/1/2, PSS in 3D and 2D, DHD with
+    a deformable range and CLID intervals) with channel widths slimmed for CPU inference.
+    """
+
+    planes: tuple[int, int, int] = (48, 32, 8)
+    feature_channels: tuple[int, int, int] = (16, 8, 8)
+    reg_channels: tuple[int, int, int] = (8, 4, 4)
+    # PSS: which offsets are learned ("off" = plain homography warping, Cas-MVSNet).
+    pss: str = "both"
+    pss_points: int = 4
+    pss_max_shift_px: float = 2.0       # bound of the 3D (u, v) offset, pixels of the stage
+    pss_max_shift_planes: float = 1.0   # bound of the 3D depth offset, in local plane spacings
+    pss_max_offset_px: float = 2.0      # bound of the 2D per-point offsets, pixels of the source
+    pss_point_init_px: float = 1.0      # 2D points start at fixed random spots within this radius
+    # DHD: range of stages 2 and 3 ("deformable" = D +- eta * sigma, else a fixed width).
+    dhd_range: bool = True
+    interval: str = "clid"
+    eta: float = 2.0
+    range_floor: tuple[float, float] = (1.0 / 96, 1.0 / 384)   # min half-width / (dmax - dmin)
+    fixed_range: tuple[float, float] = (1.0 / 6, 1.0 / 48)     # fixed half-width / (dmax - dmin)
+    loss_weights: tuple[float, float, float] = (0.5, 1.0, 2.0)
+    seed: int = 0
+
+    def __post_init__(self):
+        for name in ("planes", "feature_channels", "reg_channels", "loss_weights"):
+            value = tuple(getattr(self, name))
+            if len(value) != 3:
+                raise SdlmvsError(f"SDLMVSConfig.{name} needs 3 values (one per stage), got {value}")
+            setattr(self, name, value)
+        self.range_floor = tuple(self.range_floor)
+        self.fixed_range = tuple(self.fixed_range)
+        if self.pss not in PSS_MODES:
+            raise SdlmvsError(f"pss must be one of {PSS_MODES}, got {self.pss!r}")
+        if self.interval not in INTERVALS:
+            raise SdlmvsError(f"interval must be one of {INTERVALS}, got {self.interval!r}")
+        if any(p < 4 or p % 4 for p in self.planes):
+            # the 3D U-Net halves the depth axis twice
+            raise SdlmvsError(f"planes per stage must be multiples of 4, got {self.planes}")
+        if self.pss_points < 1:
+            raise SdlmvsError("pss_points must be >= 1")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "SDLMVSConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise SdlmvsError(f"checkpoint config has unknown keys {sorted(unknown)} (newer version?)")
+        return cls(**d)

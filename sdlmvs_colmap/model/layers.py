@@ -1,0 +1,118 @@
+"""Feature pyramid and 3D cost regularisation networks."""
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+
+def _conv2d(cin: int, cout: int, k: int = 3, stride: int = 1) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, k, stride, k // 2, bias=False),
+                         nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
+
+
+def _mkldnn(x: torch.Tensor, w: torch.Tensor, padding: int) -> torch.Tensor:
+    return torch.ops.aten.mkldnn_convolution(x, w, None, [padding] * 3, [1] * 3, [1] * 3, 1)
+
+
+class _OneDnnConv3d(torch.autograd.Function):
+    """Stride-1 3D convolution whose forward *and* backward run as oneDNN forward convolutions.
+
+    PyTorch's CPU dispatcher sends batch-1 volumes with ``C * D * H`` <= 20480 (and all their
+    backward passes) to the naive ``slow_conv3d`` kernel, 10x slower here. The gradients are
+    convolutions too: grad_input = conv(grad_out, flipped transposed weight), and
+    grad_weight = conv(input with batch and channels swapped, grad_out likewise).
+    """
+
+    @staticmethod
+    def forward(ctx, x, weight, bias, padding: int):
+        ctx.save_for_backward(x, weight)
+        ctx.padding = padding
+        ctx.has_bias = bias is not None
+        y = _mkldnn(x, weight, padding)
+        return y if bias is None else y + bias.view(1, -1, 1, 1, 1)
+
+    @staticmethod
+    def backward(ctx, grad):
+        x, weight = ctx.saved_tensors
+        p = ctx.padding
+        grad = grad.contiguous()
+        gx = gw = gb = None
+        if ctx.needs_input_grad[0]:
+            k = weight.shape[-1]
+            gx = _mkldnn(grad, weight.flip(2, 3, 4).transpose(0, 1).contiguous(), k - 1 - p)
+        if ctx.needs_input_grad[1]:
+            gw = _mkldnn(x.transpose(0, 1).contiguous(), grad.transpose(0, 1).contiguous(), p).transpose(0, 1)
+        if ctx.has_bias and ctx.needs_input_grad[2]:
+            gb = grad.sum((0, 2, 3, 4))
+        return gx, gw, gb, None
+
+
+class Conv3d(nn.Conv3d):
+    """Cubic stride-1 ``nn.Conv3d`` that runs on oneDNN for float32 CPU tensors (forward and
+    backward, see :class:`_OneDnnConv3d`); other devices and dtypes use PyTorch's kernels."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.device.type == "cpu" and x.dtype == torch.float32 and torch.backends.mkldnn.is_available():
+            return _OneDnnConv3d.apply(x.contiguous(), self.weight, self.bias, self.padding[0])
+        return super().forward(x)
+
+
+def _conv3d(cin: int, cout: int) -> nn.Sequential:
+    return nn.Sequential(Conv3d(cin, cout, 3, 1, 1, bias=False), nn.BatchNorm3d(cout), nn.ReLU(inplace=True))
+
+
+class FeaturePyramid(nn.Module):
+    """FPN over three scales: 1/4, 1/2 and 1 of the input side (stages 1, 2, 3).
+
+    (B, 3, H, W) in [0, 1] -> [(B, c1, H/4, W/4), (B, c2, H/2, W/2), (B, c3, H, W)].
+    """
+
+    def __init__(self, out_channels: tuple[int, int, int], base: int = 8):
+        super().__init__()
+        b = base
+        self.level0 = nn.Sequential(_conv2d(3, b), _conv2d(b, b))
+        self.level1 = nn.Sequential(_conv2d(b, 2 * b, 5, 2), _conv2d(2 * b, 2 * b))
+        self.level2 = nn.Sequential(_conv2d(2 * b, 4 * b, 5, 2), _conv2d(4 * b, 4 * b))
+        self.top1 = nn.Conv2d(4 * b, 2 * b, 1)
+        self.top0 = nn.Conv2d(2 * b, b, 1)
+        self.out2 = nn.Conv2d(4 * b, out_channels[0], 1, bias=False)
+        self.out1 = nn.Conv2d(2 * b, out_channels[1], 3, padding=1, bias=False)
+        self.out0 = nn.Conv2d(b, out_channels[2], 3, padding=1, bias=False)
+
+    def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
+        # ImageNet-free normalisation: centre the [0, 1] colours
+        f0 = self.level0(x - 0.5)
+        f1 = self.level1(f0)
+        f2 = self.level2(f1)
+        i1 = F.interpolate(self.top1(f2), scale_factor=2.0, mode="nearest") + f1
+        i0 = F.interpolate(self.top0(i1), scale_factor=2.0, mode="nearest") + f0
+        return [self.out2(f2), self.out1(i1), self.out0(i0)]
+
+
+class CostRegularization(nn.Module):
+    """Two-level 3D U-Net: cost volume (B, C, D, h, w) -> logits (B, D, h, w).
+
+    Downsampling is average pooling followed by a stride-1 conv and upsampling is a 1x1x1
+    conv plus trilinear interpolation: on the CPU, strided and transposed 3D convolutions
+    take PyTorch's slow (non-oneDNN) path and cost several times more. D, h and w must be
+    multiples of 4.
+    """
+
+    def __init__(self, in_channels: int, base: int):
+        super().__init__()
+        b = base
+        self.c0 = _conv3d(in_channels, b)
+        self.c1 = _conv3d(b, 2 * b)
+        self.c2 = nn.Sequential(_conv3d(2 * b, 4 * b), _conv3d(4 * b, 4 * b))
+        self.u1 = Conv3d(4 * b, 2 * b, 1)
+        self.u0 = Conv3d(2 * b, b, 1)
+        self.prob = Conv3d(b, 1, 3, padding=1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x0 = self.c0(x)
+        x1 = self.c1(F.avg_pool3d(x0, 2))
+        x2 = self.c2(F.avg_pool3d(x1, 2))
+        x1 = x1 + F.interpolate(self.u1(x2), size=x1.shape[2:], mode="trilinear", align_corners=False)
+        x0 = x0 + F.interpolate(self.u0(x1), size=x0.shape[2:], mode="trilinear", align_corners=False)
+        return self.prob(x0)[:, 0]

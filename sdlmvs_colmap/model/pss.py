@@ -1,0 +1,129 @@
+"""Progressive Space deformable Sampling (PSS), paper Section III-B.
+
+Reading of the paper used here (its equations leave the tensor shapes open):
+
+1. The source feature ``F_i`` is warped to the reference at the stage's *centre* depth (the
+   previous stage's estimate; mid-range in stage 1) and concatenated with ``F_1``. A small 2D
+   conv head on that pair predicts, per reference pixel: the 3D frustum offset
+   ``(du, dv, dd)`` (pixels, pixels, local plane spacings), ``N`` 2D offsets with softmax
+   weights, and a view-weight logit. Predicting from the centre-aligned pair (instead of the
+   unaligned ``cat(F_1, F_i)``) keeps the two features in correspondence, and one prediction
+   per pixel (instead of per plane) keeps the cost linear in the planes.
+2. Every frustum point ``(u + du, v + dv, R_j + dd)`` is mapped by ``H_i = K_i T_i T_1^-1 K_1^-1``
+   into source ``i``; the ``N`` 2D offsets are added there, each point is sampled bilinearly
+   and the samples are summed with their weights: ``Y_i`` (B, C, D, h, w).
+3. The new reference feature is ``F^_1 = sum_i w_i Y_i`` with ``Y_1 = F_1`` and per-pixel view
+   weights ``w`` (softmax over the views). The cost volume is the variance of
+   ``{F^_1, Y_2, ..., Y_N}``.
+
+Offsets are bounded by ``tanh`` and their last layer starts at zero, so training starts from
+plain homography warping (2D points start at fixed random spots within ``point_init_px``,
+the paper's "random point" initialisation; with ``pss="off"`` the module is exactly the
+Cas-MVSNet variance volume). With zero offsets and uniform weights, ``Y_i`` equals
+:func:`~sdlmvs_colmap.model.warping.homography_warp` (tested).
+"""
+from __future__ import annotations
+
+
+import torch
+import torch.nn as nn
+
+from .warping import homography_warp, pixel_grid, project, sample
+
+
+class PSS(nn.Module):
+    """Deformable source sampling and view aggregation for one stage; returns the cost volume."""
+
+    def __init__(self, channels: int, mode: str = "both", points: int = 4, max_shift_px: float = 2.0,
+                 max_shift_planes: float = 1.0, max_offset_px: float = 2.0, point_init_px: float = 1.0,
+                 seed: int = 0):
+        super().__init__()
+        self.mode = mode
+        self.use_3d = mode in ("3d", "both")
+        self.use_2d = mode in ("2d", "both")
+        self.points = points if self.use_2d else 1
+        self.max_shift_px = max_shift_px
+        self.max_shift_planes = max_shift_planes
+        self.max_offset_px = max_offset_px
+        if mode == "off":
+            return
+        n_out = (3 if self.use_3d else 0) + (3 * self.points if self.use_2d else 0) + 1
+        self.head = nn.Sequential(
+            nn.Conv2d(2 * channels, channels, 3, padding=1), nn.ReLU(inplace=True),
+            nn.Conv2d(channels, n_out, 3, padding=1))
+        self.ref_logit = nn.Conv2d(channels, 1, 1)
+        last = self.head[-1]
+        nn.init.zeros_(last.weight)
+        nn.init.zeros_(last.bias)
+        if self.use_2d:
+            g = torch.Generator().manual_seed(seed)
+            start = (torch.rand(2 * self.points, generator=g) * 2 - 1) * point_init_px
+            lo = 3 if self.use_3d else 0
+            with torch.no_grad():
+                last.bias[lo:lo + 2 * self.points] = torch.atanh((start / max_offset_px).clamp(-0.99, 0.99))
+
+    def forward(self, ref: torch.Tensor, srcs: list[torch.Tensor], Hs: list[torch.Tensor],
+                hyps: torch.Tensor, centre: torch.Tensor) -> torch.Tensor:
+        """Variance cost volume (B, C, D, h, w).
+
+        ref: (B, C, h, w) reference feature; srcs: N-1 source features (B, C, h, w);
+        Hs: N-1 reference-to-source transforms (B, 4, 4) at this stage's resolution;
+        hyps: (B, D, h, w) depth hypotheses; centre: (B, h, w) depth the offsets are
+        predicted at.
+        """
+        n_views = len(srcs) + 1
+        if self.mode == "off":
+            total = ref[:, :, None].expand(-1, -1, hyps.shape[1], -1, -1)
+            sq_total = total ** 2
+            for src, H in zip(srcs, Hs):
+                y = homography_warp(src, H, hyps)
+                total = total + y
+                sq_total = sq_total + y ** 2
+            mean = total / n_views
+            return sq_total / n_views - mean ** 2
+        logits = [self.ref_logit(ref)[:, 0]]
+        ys = []
+        for src, H in zip(srcs, Hs):
+            y, logit = self.sample_source(ref, src, H, hyps, centre)
+            ys.append(y)
+            logits.append(logit)
+        w = torch.softmax(torch.stack(logits, 1), 1)  # (B, N, h, w)
+        fused = w[:, 0, None, None] * ref[:, :, None]
+        for i, y in enumerate(ys, start=1):
+            fused = fused + w[:, i, None, None] * y
+        total, sq_total = fused, fused ** 2
+        for y in ys:
+            total = total + y
+            sq_total = sq_total + y ** 2
+        mean = total / n_views
+        return sq_total / n_views - mean ** 2
+
+    def sample_source(self, ref: torch.Tensor, src: torch.Tensor, H: torch.Tensor, hyps: torch.Tensor,
+                      centre: torch.Tensor):
+        """Deformably sampled source volume ``Y_i`` (B, C, D, h, w) and its view logit (B, h, w)."""
+        B, D, h, w = hyps.shape
+        aligned = homography_warp(src, H, centre[:, None])[:, :, 0]
+        raw = self.head(torch.cat([ref, aligned], 1)).float()
+        u, v = pixel_grid(h, w, hyps.device)
+        depth = hyps.float()
+        k = 0
+        if self.use_3d:
+            shift = torch.tanh(raw[:, 0:3])
+            spacing = (depth[:, -1] - depth[:, 0]) / max(D - 1, 1)
+            u = u + self.max_shift_px * shift[:, 0]
+            v = v + self.max_shift_px * shift[:, 1]
+            depth = (depth + (self.max_shift_planes * shift[:, 2] * spacing)[:, None]).clamp(min=1e-3)
+            k = 3
+        x, y = project(H, u[:, None], v[:, None], depth)  # (B, D, h, w)
+        if self.use_2d:
+            P = self.points
+            off = self.max_offset_px * torch.tanh(raw[:, k:k + 2 * P]).view(B, P, 2, h, w)
+            weights = torch.softmax(raw[:, k + 2 * P:k + 3 * P], 1)  # (B, P, h, w)
+            k += 3 * P
+            xs = x[..., None] + off[:, :, 0].permute(0, 2, 3, 1)[:, None]  # (B, D, h, w, P)
+            ys = y[..., None] + off[:, :, 1].permute(0, 2, 3, 1)[:, None]
+            vol = sample(src, xs, ys)  # (B, C, D, h, w, P)
+            vol = (vol * weights.permute(0, 2, 3, 1)[:, None, None].to(vol.dtype)).sum(-1)
+        else:
+            vol = sample(src, x, y)
+        return vol, raw[:, k]

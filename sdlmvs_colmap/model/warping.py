@@ -1,0 +1,81 @@
+"""Plane-sweep geometry: the reference-to-source transform and bilinear feature sampling.
+
+Conventions: pixel-centre intrinsics (integer index = pixel centre), OpenCV camera axes,
+``cam_from_world`` 4x4 world->camera, depth = camera z in metres.
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+
+def intrinsics_4x4(K: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 3) -> (..., 4, 4) with K in the top-left block."""
+    out = torch.zeros(*K.shape[:-2], 4, 4, dtype=K.dtype, device=K.device)
+    out[..., :3, :3] = K
+    out[..., 3, 3] = 1
+    return out
+
+
+def ref_to_src(K_ref: torch.Tensor, T_ref: torch.Tensor, K_src: torch.Tensor,
+               T_src: torch.Tensor) -> torch.Tensor:
+    """The paper's ``H_i = K_i T_i T_1^-1 K_1^-1`` (4x4), mapping ``(u d, v d, d, 1)`` of the
+    reference to ``(x z, y z, z, 1)`` of the source. Inputs (B, 3, 3) / (B, 4, 4) -> (B, 4, 4)."""
+    K1 = intrinsics_4x4(K_ref.double())
+    Ki = intrinsics_4x4(K_src.double())
+    H = Ki @ T_src.double() @ torch.linalg.inv(T_ref.double()) @ torch.linalg.inv(K1)
+    return H.float()
+
+
+def project(H: torch.Tensor, u: torch.Tensor, v: torch.Tensor, depth: torch.Tensor):
+    """Source pixel coordinates of reference points ``(u, v, depth)``.
+
+    H: (B, 4, 4). u, v, depth: tensors broadcastable to (B, ...). Returns (x, y) of that
+    shape; points behind or on the source camera get coordinates far outside the image.
+    """
+    shape = torch.broadcast_shapes(u.shape, v.shape, depth.shape)
+    B = H.shape[0]
+    ud, vd = (u * depth).expand(shape).reshape(B, -1), (v * depth).expand(shape).reshape(B, -1)
+    d = depth.expand(shape).reshape(B, -1)
+    Hr = H[:, :3, :, None]  # (B, 3, 4, 1)
+    p = Hr[:, :, 0] * ud[:, None] + Hr[:, :, 1] * vd[:, None] + Hr[:, :, 2] * d[:, None] + Hr[:, :, 3]
+    z = p[:, 2]
+    valid = z > 1e-6
+    z = torch.where(valid, z, torch.ones_like(z))
+    far = torch.full_like(z, -1e4)
+    x = torch.where(valid, p[:, 0] / z, far)
+    y = torch.where(valid, p[:, 1] / z, far)
+    return x.reshape(shape), y.reshape(shape)
+
+
+def sample(feat: torch.Tensor, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """Bilinear samples of ``feat`` (B, C, h, w) at pixel-centre coordinates x, y (B, *S).
+
+    Returns (B, C, *S); samples outside the image are zero.
+    """
+    B, C, h, w = feat.shape
+    S = x.shape[1:]
+    gx = x.reshape(B, 1, -1) * (2.0 / max(w - 1, 1)) - 1
+    gy = y.reshape(B, 1, -1) * (2.0 / max(h - 1, 1)) - 1
+    grid = torch.stack([gx, gy], -1).to(feat.dtype)  # (B, 1, n, 2)
+    out = F.grid_sample(feat, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+    return out.reshape(B, C, *S)
+
+
+def pixel_grid(h: int, w: int, device, dtype=torch.float32):
+    """Pixel-centre coordinates u (1, 1, w) and v (1, h, 1) of an h x w map."""
+    u = torch.arange(w, device=device, dtype=dtype).view(1, 1, w)
+    v = torch.arange(h, device=device, dtype=dtype).view(1, h, 1)
+    return u, v
+
+
+def homography_warp(src_feat: torch.Tensor, H: torch.Tensor, hyps: torch.Tensor) -> torch.Tensor:
+    """Plain plane-sweep warping: source features at every reference pixel and depth plane.
+
+    src_feat: (B, C, h, w); H: (B, 4, 4) from :func:`ref_to_src`; hyps: (B, D, h, w).
+    Returns (B, C, D, h, w).
+    """
+    h, w = hyps.shape[-2:]
+    u, v = pixel_grid(h, w, hyps.device)
+    x, y = project(H, u[:, None], v[:, None], hyps.float())
+    return sample(src_feat, x, y)

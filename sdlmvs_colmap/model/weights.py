@@ -1,0 +1,105 @@
+"""Loading and exporting SDL-MVS weights.
+
+A weights file is a ``torch.save`` dict ``{"config": SDLMVSConfig.to_dict(), "model":
+state_dict, ...}``; training checkpoints add the optimiser state and step and load the same
+way. Shipped weights live in ``sdlmvs_colmap/weights/<name>.pt`` and are listed with their
+sha256 in ``weights/weights.json``; loading them never touches the network.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+
+import torch
+
+from ..atomic import atomic_path, write_json
+from ..errors import SdlmvsError
+from .config import SDLMVSConfig
+from .network import SDLMVS
+
+WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
+SHIPPED = ("default", "baseline")
+
+
+def sha256(path: str | os.PathLike) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _registry(weights_dir: Path) -> dict:
+    path = weights_dir / "weights.json"
+    if not path.exists():
+        return {}
+    return json.loads(path.read_text())
+
+
+def resolve_weights(name: str | os.PathLike, weights_dir: Path = WEIGHTS_DIR) -> Path:
+    """Path of shipped weights ``name`` (checksum verified) or of a user file."""
+    if str(name) in SHIPPED:
+        entry = _registry(weights_dir).get(str(name))
+        path = weights_dir / f"{name}.pt"
+        if entry is None or not path.exists():
+            raise SdlmvsError(f"shipped weights {name!r} are not installed in {weights_dir} "
+                              f"(export a training run with `python training/export.py`)")
+        if sha256(path) != entry["sha256"]:
+            raise SdlmvsError(f"{path}: sha256 mismatch with weights.json (corrupt or replaced file)")
+        return path
+    path = Path(name)
+    if not path.is_file():
+        raise SdlmvsError(f"weights file not found: {path}")
+    return path
+
+
+def read_checkpoint(path: str | os.PathLike) -> dict:
+    """The dict saved in a weights file or training checkpoint (on the CPU)."""
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:
+        raise SdlmvsError(f"{path}: not a readable SDL-MVS weights file ({type(e).__name__})") from None
+    if not isinstance(ckpt, dict) or "config" not in ckpt or "model" not in ckpt:
+        raise SdlmvsError(f"{path}: not an SDL-MVS weights file (no config/model entries)")
+    return ckpt
+
+
+def load_model(weights: str | os.PathLike | None = "default", device: str | torch.device = "cpu",
+               config: SDLMVSConfig | None = None) -> SDLMVS:
+    """An SDL-MVS network in eval mode on ``device``.
+
+    weights: "default" (full SDL-MVS), "baseline" (PSS off, DHD off, uniform intervals), a
+    path to a weights file or training checkpoint, or None for a fixed-seed random init
+    (tests) of ``config`` (default config when None).
+    """
+    if weights is None:
+        cfg = config or SDLMVSConfig()
+        torch.manual_seed(cfg.seed)
+        model = SDLMVS(cfg)
+    else:
+        path = resolve_weights(weights)
+        ckpt = read_checkpoint(path)
+        model = SDLMVS(SDLMVSConfig.from_dict(ckpt["config"]))
+        try:
+            model.load_state_dict(ckpt["model"])
+        except RuntimeError as e:
+            raise SdlmvsError(f"{path}: weights do not match their config ({str(e).splitlines()[0]})") from None
+    return model.to(device).eval()
+
+
+def export_weights(checkpoint: str | os.PathLike, name: str, weights_dir: Path = WEIGHTS_DIR) -> Path:
+    """Write the model part of a training checkpoint to ``weights_dir/<name>.pt`` (fp32) and
+    record its sha256 and training provenance in ``weights.json``."""
+    ckpt = read_checkpoint(checkpoint)
+    out = weights_dir / f"{name}.pt"
+    payload = {"config": ckpt["config"], "model": ckpt["model"], "step": ckpt.get("step"),
+               "train": ckpt.get("train")}
+    with atomic_path(out) as tmp:
+        torch.save(payload, tmp)
+    registry = _registry(weights_dir)
+    registry[name] = {"file": out.name, "sha256": sha256(out), "step": ckpt.get("step"),
+                      "config": ckpt["config"]}
+    write_json(weights_dir / "weights.json", registry)
+    return out

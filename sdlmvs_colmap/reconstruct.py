@@ -1,0 +1,307 @@
+"""Photos -> georeferenced DSM, mesh and point cloud in one call: the ``reconstruct`` flow.
+
+Composes the stages sfm -> undistort -> densify -> fuse -> mesh -> dsm into a fixed layout::
+
+    OUT/sparse/  OUT/georef.json          georegistered COLMAP model (OUT is the sfm workspace)
+    OUT/dense/                            COLMAP dense workspace with our depth/normal/confidence maps
+    OUT/fused.ply OUT/fused.laz OUT/mesh.ply OUT/mesh.glb
+    OUT/dsm.tif OUT/dsm_uncertainty.tif OUT/dsm_hillshade.png
+    OUT/report.json OUT/report.html OUT/log.txt
+
+Resume: a finished stage leaves ``OUT/.sdlmvs/<stage>.json``; a rerun skips it (densify also
+skips finished images), ``force`` redoes everything. ``OUT/.sdlmvs/project.json`` ties OUT to
+its input folder, so a different project is never overwritten by accident.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+import time
+from dataclasses import asdict, dataclass, field, is_dataclass
+from pathlib import Path
+
+from . import __version__, logger
+from .atomic import write_json
+from .densify import DensifyOptions, densify, resolve_device
+from .dsm import DsmOptions, make_dsm
+from .errors import SdlmvsError
+from .fusion import FusionOptions, fuse
+from .images import discover_images
+from .mesh import MeshOptions, mesh
+from .model.weights import resolve_weights
+from .sfm import SfmOptions, run_sfm
+from .undistort import UndistortOptions, undistort
+
+STATE_DIR = ".sdlmvs"
+MIN_REGISTERED = 3
+# Share of the total run time each stage takes on a typical flight: drives the overall %.
+STAGE_WEIGHTS = {"sfm": 25, "undistort": 5, "densify": 45, "fuse": 10, "mesh": 8, "dsm": 7}
+# Bytes per dense-map pixel that densify writes: depth x2, normals (3 ch) x2, confidence, sigma.
+DENSE_BYTES_PER_PIXEL = 4 * (2 + 6 + 2)
+
+
+@dataclass
+class ReconstructOptions:
+    views: int = 5
+    max_size: int = 1600
+    device: str = "auto"
+    dsm_gsd: float | None = None  # None: from the images' GSD
+    weights: str | None = "default"  # None: fixed-seed random init (plumbing tests only)
+    force: bool = False
+    mesh_method: str = "tsdf"
+    sfm: SfmOptions = field(default_factory=SfmOptions)
+    fusion: FusionOptions = field(default_factory=FusionOptions)
+
+
+@dataclass
+class ReconstructResult:
+    out: Path
+    report: dict
+
+
+def _jsonable(obj):
+    if is_dataclass(obj):
+        return _jsonable(asdict(obj))
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, Path):
+        return str(obj)
+    if hasattr(obj, "item"):  # numpy scalars
+        return obj.item()
+    return obj
+
+
+def check_output_folder(images: Path, out: Path, force: bool) -> None:
+    """Refuse an OUT that lies inside the input or holds another project (unless ``force``)."""
+    images, out = images.resolve(), out.resolve()
+    if out == images or images in out.parents:
+        raise SdlmvsError(f"output folder {out} is inside the input folder {images}; "
+                          "choose an output folder outside it (inputs are never written to)")
+    if not out.exists():
+        return
+    if not out.is_dir():
+        raise SdlmvsError(f"output path {out} exists and is not a folder")
+    project = out / STATE_DIR / "project.json"
+    if project.exists():
+        recorded = json.loads(project.read_text()).get("images")
+        if recorded != str(images) and not force:
+            raise SdlmvsError(f"{out} holds the reconstruction of a different folder ({recorded}); "
+                              "use another output folder or --force to overwrite it")
+    elif any(out.iterdir()) and not force:
+        raise SdlmvsError(f"{out} exists and is not an sdlmvs output folder; "
+                          "use an empty or new folder, or --force to write into it")
+
+
+def check_disk_space(out: Path, n_images: int, max_size: int, largest_wh: tuple[int, int]) -> int:
+    """Raise when the free space under ``out`` is below the run's estimated need; return it."""
+    w, h = largest_wh
+    scale = min(1.0, max_size / max(w, h))
+    dense_px = int(w * scale) * int(h * scale)
+    # Undistorted copies (~JPEG-sized), dense maps, products (~ a few dense maps' worth), database.
+    need = n_images * dense_px * (3 + DENSE_BYTES_PER_PIXEL) + 4 * dense_px * 16 + 200 * 2**20
+    probe = out if out.exists() else out.parent
+    while not probe.exists():
+        probe = probe.parent
+    free = shutil.disk_usage(probe).free
+    if free < need:
+        raise SdlmvsError(f"not enough disk space under {probe}: about {need / 2**30:.1f} GiB needed, "
+                          f"{free / 2**30:.1f} GiB free")
+    return need
+
+
+def _largest_size(files: list[Path]) -> tuple[int, int]:
+    """Largest (width, height) among the images, from their headers (corrupt files ignored)."""
+    from PIL import Image
+
+    best = (1, 1)
+    for f in files:
+        try:
+            with Image.open(f) as im:
+                if im.size[0] * im.size[1] > best[0] * best[1]:
+                    best = im.size
+        except OSError:
+            continue
+    return best
+
+
+class _Progress:
+    """Logs a stage line with the overall percentage, weighted by typical stage durations."""
+
+    def __init__(self):
+        self.total = sum(STAGE_WEIGHTS.values())
+        self.done = 0
+
+    def start(self, name: str, index: int) -> None:
+        logger.info("[%d/%d %s] %3.0f %% overall", index, len(STAGE_WEIGHTS), name,
+                    100 * self.done / self.total)
+
+    def finish(self, name: str) -> None:
+        self.done += STAGE_WEIGHTS[name]
+
+
+def _file_summary(path: Path) -> str:
+    size = path.stat().st_size
+    return f"{path.name} ({size / 2**20:.1f} MiB)" if size >= 2**20 else f"{path.name} ({size / 1024:.0f} KiB)"
+
+
+def reconstruct(images: Path, out: Path, opts: ReconstructOptions | None = None) -> ReconstructResult:
+    """Run the whole flow; returns the report (also written to ``out/report.json``)."""
+    opts = opts or ReconstructOptions()
+    images, out = Path(images), Path(out)
+    if opts.views < 2:
+        raise SdlmvsError(f"--views must be at least 2, got {opts.views}")
+    # Everything that can be checked up front is, before any work or any write.
+    files = discover_images(images)  # missing path, empty folder, no images: one clear line
+    if len(files) < 2:
+        raise SdlmvsError(f"only {len(files)} image in {images}: a reconstruction needs overlapping photos "
+                          f"(at least {MIN_REGISTERED})")
+    check_output_folder(images, out, opts.force)
+    device = resolve_device(opts.device)
+    if opts.weights is not None:
+        resolve_weights(opts.weights)
+    check_disk_space(out, len(files), opts.max_size, _largest_size(files))
+    out.mkdir(parents=True, exist_ok=True)
+
+    state = out / STATE_DIR
+    if opts.force and state.exists():
+        shutil.rmtree(state)
+    state.mkdir(exist_ok=True)
+    write_json(state / "project.json", {"images": str(images.resolve()), "version": __version__})
+
+    log_handler = logging.FileHandler(out / "log.txt", encoding="utf-8")
+    log_handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
+    logger.addHandler(log_handler)
+    if logger.level == logging.NOTSET or logger.level > logging.INFO:
+        log_handler.setLevel(logging.INFO)
+    logger.info("sdlmvs-colmap %s: %s -> %s on %s", __version__, images, out, device)
+    try:
+        report = _run_stages(images, out, opts, device, state)
+    finally:
+        logger.removeHandler(log_handler)
+        log_handler.close()
+    return ReconstructResult(out=out, report=report)
+
+
+def _run_stages(images: Path, out: Path, opts: ReconstructOptions, device: str, state: Path) -> dict:
+    progress = _Progress()
+    stages: dict[str, dict] = {}
+    results: dict[str, dict] = {}
+
+    def stage(index: int, name: str, fn):
+        marker = state / f"{name}.json"
+        progress.start(name, index)
+        if marker.exists():
+            results[name] = json.loads(marker.read_text())
+            stages[name] = {"seconds": results[name].get("_seconds", 0.0), "skipped": True}
+            logger.info("[%d/%d %s] already done, skipped", index, len(STAGE_WEIGHTS), name)
+        else:
+            t0 = time.perf_counter()
+            res = _jsonable(fn())
+            res["_seconds"] = time.perf_counter() - t0
+            write_json(marker, res)
+            results[name] = res
+            stages[name] = {"seconds": res["_seconds"], "skipped": False}
+        progress.finish(name)
+        return results[name]
+
+    def run_sfm_checked():
+        res = run_sfm(images, out, opts.sfm)
+        if res.n_registered < MIN_REGISTERED:
+            raise SdlmvsError(f"only {res.n_registered} of {res.n_images} images registered "
+                              f"(at least {MIN_REGISTERED} needed): the photos share too little overlap")
+        return res
+
+    sfm_res = stage(1, "sfm", run_sfm_checked)
+    stage(2, "undistort", lambda: undistort(out, UndistortOptions(max_size=opts.max_size, force=opts.force)))
+    dens = stage(3, "densify", lambda: densify(out, DensifyOptions(
+        views=opts.views, max_size=opts.max_size, weights=opts.weights, device=device, force=opts.force)))
+    fus = stage(4, "fuse", lambda: fuse(out, out / "fused.ply", opts.fusion))
+    mes = stage(5, "mesh", lambda: mesh(out, out / "mesh.ply", MeshOptions(method=opts.mesh_method,
+                                                                         fusion=opts.fusion)))
+    georef = json.loads((out / "georef.json").read_text())
+    if georef.get("crs"):
+        dsm = stage(6, "dsm", lambda: make_dsm(out, out / "dsm.tif", DsmOptions(
+            gsd=opts.dsm_gsd, points=out / "fused.ply", fusion=opts.fusion)))
+    else:
+        logger.warning("the model is not georeferenced (no GPS in the photos): no DSM is written")
+        dsm = None
+    progress.done = progress.total
+    logger.info("[done] 100 %% overall")
+    return _finish(images, out, opts, device, sfm_res, dens, fus, mes, dsm, stages, georef)
+
+
+def _weights_checksum(weights: str | None) -> str | None:
+    """sha256 of the weights used; None for the random-init network (``weights=None``, tests)."""
+    from .model.weights import sha256
+
+    return None if weights is None else sha256(resolve_weights(weights))
+
+
+def _finish(images, out, opts, device, sfm_res, dens, fus, mes, dsm, stages, georef) -> dict:
+    from .report import write_report
+    from .workspace import open_workspace
+
+    warnings = [f"skipped unreadable input {name}: {why}" for name, why in sfm_res.get("skipped", [])]
+    warnings += [f"not registered by SfM: {n}" for n in sfm_res.get("unregistered", [])]
+    warnings += [f"no source view with parallax, no depth map: {n}" for n in dens.get("no_sources", [])]
+    warnings += [f"depth range borrowed from neighbours: {n}" for n in dens.get("fallback_ranges", [])]
+    report = {
+        "input": str(images.resolve()),
+        "output": str(out.resolve()),
+        "device": device,
+        "weights": opts.weights,
+        "weights_sha256": _weights_checksum(opts.weights),
+        "options": _jsonable(opts),
+        "stages": stages,
+        "images": {"total": sfm_res["n_images"], "registered": sfm_res["n_registered"],
+                   "unregistered": sfm_res["unregistered"], "skipped": sfm_res["skipped"]},
+        "sfm": {"points": sfm_res["n_points"], "mean_reprojection_error_px": sfm_res["mean_reprojection_error_px"],
+                "matcher": sfm_res["matcher"]},
+        "georef": georef,
+        "densify": {k: dens.get(k) for k in ("n_images", "mean_valid_photometric", "mean_valid_geometric",
+                                             "seconds_per_image", "device")},
+        "points": fus["n_points"],
+        "mesh": {"vertices": mes["n_vertices"], "triangles": mes["n_triangles"], "method": mes["method"]},
+        "dsm": None if dsm is None else {"crs": dsm["crs"], "gsd_m": dsm["gsd"], "extent": dsm["bounds"],
+                                         "shape": dsm["shape"], "completeness": dsm["completeness"],
+                                         "filled_fraction": dsm["filled_fraction"]},
+        "warnings": warnings,
+    }
+    report["summary"] = {
+        "registered images": f"{sfm_res['n_registered']} / {sfm_res['n_images']}",
+        "reprojection error": f"{sfm_res['mean_reprojection_error_px']:.2f} px",
+        "fused points": fus["n_points"],
+        "mesh triangles": mes["n_triangles"],
+        "DSM GSD": "n/a" if dsm is None else f"{dsm['gsd']:.3f} m",
+        "DSM completeness": "n/a" if dsm is None else f"{100 * dsm['completeness']:.1f} %",
+        "CRS": georef.get("crs") or "none (COLMAP frame)",
+        "total time": f"{sum(s['seconds'] for s in stages.values()):.0f} s",
+    }
+    ws = open_workspace(out, "geometric")
+    depth_maps = sorted((ws.dense / "stereo" / "depth_maps").glob("*.geometric.bin"))
+    centres, registered = _camera_layout(out, georef)
+    write_report(out, report, depth_maps=depth_maps,
+                 hillshade=out / "dsm_hillshade.png" if dsm else None,
+                 camera_centres=centres, camera_registered=registered)
+    logger.info("made in %s:", out)
+    for name in ("fused.ply", "fused.laz", "mesh.ply", "mesh.glb", "dsm.tif", "dsm_uncertainty.tif",
+                 "dsm_hillshade.png", "report.html"):
+        if (out / name).exists():
+            logger.info("  %s", _file_summary(out / name))
+    logger.info("  %d points, %d triangles, %s", fus["n_points"], mes["n_triangles"],
+                report["summary"]["total time"])
+    return report
+
+
+def _camera_layout(out: Path, georef: dict):
+    """Camera centres in the DSM's CRS (local + offset) for the report's layout plot."""
+    import numpy as np
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(out / "sparse"))
+    offset = np.asarray(georef.get("offset") or [0, 0, 0], dtype=float)
+    centres = [np.asarray(rec.image(i).projection_center()) + offset for i in sorted(rec.reg_image_ids())]
+    return np.array(centres), [True] * len(centres)

@@ -1,0 +1,201 @@
+"""Training of SDL-MVS on WHU-MVS / LuoJia-MVS format data (paper Section IV-B).
+
+Recipe (paper defaults): batch 1, Adam(0.9, 0.999), lr 1e-3, loss = sum_k lambda_k * mean L1
+over valid pixels with lambda = 0.5 / 1 / 2. Training is resumable: ``RUN_DIR/last.pt``
+holds the model, optimiser, step and the network config, written atomically every
+``checkpoint_every_s`` seconds and at the end; ``RUN_DIR/history.json`` holds the
+validation metrics and ``RUN_DIR/snapshots/step_XXXXXX.pt`` the model every
+``snapshot_every`` steps (so two runs can be exported at the same step). The last scenes
+of the dataset (``val_scenes``) are held out for validation.
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from . import logger
+from .atomic import atomic_path, write_json
+from .errors import SdlmvsError
+from .io import whu
+from .model import SDLMVS, SDLMVSConfig
+from .model.data import DataOptions, WhuDataset
+from .model.weights import read_checkpoint
+
+
+@dataclass
+class TrainOptions:
+    """Training budget and data handling; defaults are the CPU recipe of docs/MODEL_CARD.md."""
+
+    views: int = 3
+    steps: int = 20000
+    lr: float = 1e-3
+    crop: tuple[int, int] = (256, 128)
+    val_every: int = 500
+    val_scenes: int = 2
+    val_samples: int = 8
+    val_crop: tuple[int, int] = (384, 192)
+    checkpoint_every_s: float = 300.0
+    snapshot_every: int = 250        # model-only RUN_DIR/snapshots/step_XXXXXX.pt, for equal-step exports
+    seed: int = 0
+    threads: int | None = None
+    device: str = "cpu"
+    init: str | None = None          # checkpoint to start from when RUN_DIR has none
+
+
+def cascade_loss(outputs: dict, depth_gt: torch.Tensor, depth_min: torch.Tensor, depth_max: torch.Tensor,
+                 weights: tuple[float, float, float]) -> tuple[torch.Tensor, list[float]]:
+    """sum_k lambda_k * mean |D_k - D_gt| over valid pixels of each stage.
+
+    depth_gt: (B, H, W) metres, valid where inside [depth_min, depth_max] (B,). The ground
+    truth of a stage is its nearest-neighbour downsampling. Returns the loss and the
+    per-stage L1 values.
+    """
+    total = depth_gt.new_zeros(())
+    per_stage = []
+    for w, stage in zip(weights, outputs["stages"]):
+        pred = stage["depth"]
+        gt = F.interpolate(depth_gt[:, None], size=pred.shape[-2:], mode="nearest")[:, 0]
+        valid = (gt > 0) & (gt >= depth_min[:, None, None]) & (gt <= depth_max[:, None, None])
+        if valid.any():
+            l1 = (pred - gt).abs()[valid].mean()
+        else:
+            l1 = pred.sum() * 0
+        total = total + w * l1
+        per_stage.append(float(l1.detach()))
+    return total, per_stage
+
+
+def split_samples(root: Path, views: int, val_scenes: int):
+    """(train, validation) samples: the last ``val_scenes`` scenes of index.txt validate."""
+    samples = whu.list_samples(root, views)
+    scenes = list(dict.fromkeys(s.scene for s in samples))
+    if len(scenes) <= val_scenes:
+        raise SdlmvsError(f"{root}: {len(scenes)} scenes, need more than the {val_scenes} held out")
+    held = set(scenes[len(scenes) - val_scenes:]) if val_scenes else set()
+    return [s for s in samples if s.scene not in held], [s for s in samples if s.scene in held]
+
+
+def _to(batch: dict, device) -> dict:
+    return {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
+
+
+def _batch(item: dict) -> dict:
+    return {k: v[None] if torch.is_tensor(v) else [v] for k, v in item.items()}
+
+
+@torch.no_grad()
+def validate(model: SDLMVS, dataset: WhuDataset, count: int, device) -> dict:
+    """Mean MAE (metres, errors < 100 intervals) and <0.6 m accuracy of the final depth."""
+    from .evaluate import depth_metrics
+
+    model.eval()
+    rows = []
+    for i in np.linspace(0, len(dataset) - 1, min(count, len(dataset))).round().astype(int):
+        b = _to(_batch(dataset[int(i)]), device)
+        out = model(b["images"], b["intrinsics"], b["cam_from_world"], b["depth_min"], b["depth_max"])
+        rows.append(depth_metrics(out["depth"][0].float().cpu().numpy(), b["depth"][0].cpu().numpy(),
+                                  float(b["depth_min"][0]), float(b["depth_max"][0]),
+                                  float(b["depth_interval"][0])))
+    model.train()
+    return {k: float(np.mean([r[k] for r in rows])) for k in ("mae", "acc_0.6m")}
+
+
+def train(data: str | os.PathLike, out_dir: str | os.PathLike, options: TrainOptions | None = None,
+          config: SDLMVSConfig | None = None, data_format: str = "whu") -> Path:
+    """Train (or resume) a network; returns the path of the last checkpoint.
+
+    If ``out_dir/last.pt`` exists the run continues from it with the checkpoint's config
+    (a different ``config`` is an error); ``options.steps`` is the total step budget.
+    """
+    from tqdm import tqdm
+
+    o = options or TrainOptions()
+    if data_format not in ("whu", "luojia"):
+        raise SdlmvsError(f"unknown data format {data_format!r} (use whu or luojia)")
+    if o.threads:
+        torch.set_num_threads(o.threads)
+    out_dir = Path(out_dir)
+    data = Path(data)
+    device = torch.device(o.device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise SdlmvsError("--device cuda requested but CUDA is not available")
+    last = out_dir / "last.pt"
+    start = last if last.exists() else (Path(o.init) if o.init else None)
+    ckpt = read_checkpoint(start) if start else None
+    if ckpt is not None:
+        ckpt_config = SDLMVSConfig.from_dict(ckpt["config"])
+        if config is not None and config != ckpt_config:
+            raise SdlmvsError(f"{start}: checkpoint config differs from the requested one; "
+                              f"use a new --out folder or the same options")
+        config = ckpt_config
+    config = config or SDLMVSConfig()
+
+    torch.manual_seed(config.seed)
+    model = SDLMVS(config).to(device)
+    optimizer = torch.optim.Adam(model.parameters(), lr=o.lr, betas=(0.9, 0.999))
+    scaler = torch.amp.GradScaler("cuda", enabled=device.type == "cuda")
+    step, history = 0, []
+    if ckpt is not None:
+        model.load_state_dict(ckpt["model"])
+        if "optimizer" in ckpt:
+            optimizer.load_state_dict(ckpt["optimizer"])
+            step = int(ckpt["step"])
+            history = list(ckpt.get("history", []))
+        logger.info("resuming from %s at step %d", start, step)
+
+    train_samples, val_samples = split_samples(data, o.views, o.val_scenes)
+    train_set = WhuDataset(data, DataOptions(o.views, tuple(o.crop), True, True, o.seed), train_samples)
+    val_set = WhuDataset(data, DataOptions(o.views, tuple(o.val_crop), False, False, o.seed), val_samples) \
+        if val_samples else None
+    logger.info("training on %d samples (%d held out), %d views, crop %s, device %s",
+                len(train_set), len(val_samples), o.views, o.crop, device)
+
+    def save():
+        payload = {"config": config.to_dict(), "model": model.state_dict(),
+                   "optimizer": optimizer.state_dict(), "step": step, "history": history,
+                   "train": {**dataclasses.asdict(o), "data": str(data), "format": data_format}}
+        with atomic_path(last) as tmp:
+            torch.save(payload, tmp)
+        write_json(out_dir / "history.json", history)
+
+    model.train()
+    n = len(train_set)
+    last_save = time.monotonic()
+    bar = tqdm(total=o.steps, initial=step, desc=out_dir.name, unit="step", dynamic_ncols=True)
+    while step < o.steps:
+        epoch, pos = divmod(step, n)
+        order = np.random.default_rng([o.seed, epoch]).permutation(n)
+        train_set.set_epoch(epoch)
+        b = _to(_batch(train_set[int(order[pos])]), device)
+        with torch.autocast(device.type, enabled=device.type == "cuda"):
+            out = model(b["images"], b["intrinsics"], b["cam_from_world"], b["depth_min"], b["depth_max"])
+        loss, per_stage = cascade_loss(out, b["depth"], b["depth_min"], b["depth_max"], config.loss_weights)
+        optimizer.zero_grad(set_to_none=True)
+        scaler.scale(loss).backward()
+        scaler.step(optimizer)
+        scaler.update()
+        step += 1
+        bar.update(1)
+        bar.set_postfix(loss=f"{loss.item():.3f}", l1=f"{per_stage[-1]:.3f}")
+        if val_set is not None and (step % o.val_every == 0 or step == o.steps):
+            metrics = validate(model, val_set, o.val_samples, device)
+            history.append({"step": step, **metrics, "loss": loss.item()})
+            logger.info("step %d: val MAE %.3f m, <0.6 m %.3f", step, metrics["mae"], metrics["acc_0.6m"])
+        if o.snapshot_every and step % o.snapshot_every == 0:
+            with atomic_path(out_dir / "snapshots" / f"step_{step:06d}.pt") as tmp:
+                torch.save({"config": config.to_dict(), "model": model.state_dict(), "step": step}, tmp)
+        if time.monotonic() - last_save > o.checkpoint_every_s or step == o.steps:
+            save()
+            last_save = time.monotonic()
+    bar.close()
+    if not last.exists():
+        save()
+    return last
+

@@ -1,0 +1,120 @@
+"""Source-view selection and depth ranges per reference image, from the sparse model.
+
+Sources follow COLMAP's PatchMatch heuristic (``mvs/model.cc``): rank the other images by
+the number of 3D points they share with the reference, after dropping pairs whose 75th
+percentile triangulation angle is below 1 degree (too little parallax to measure depth).
+The depth range is the 1st-99th percentile of the reference's sparse point depths, widened
+by 0.75 / 1.25. An image that sees too few points takes its range from its sources
+(union of their ranges) and is flagged ``fallback``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.sparse import csr_matrix
+
+from . import logger
+from .errors import SdlmvsError
+
+
+@dataclass
+class ViewOptions:
+    """``num_views`` counts the reference: 5 means the reference plus 4 sources."""
+
+    num_views: int = 5
+    min_triangulation_angle_deg: float = 1.0
+    angle_percentile: float = 75.0
+    depth_percentiles: tuple[float, float] = (1.0, 99.0)
+    depth_widen: tuple[float, float] = (0.75, 1.25)
+    min_points: int = 20
+
+
+@dataclass
+class ViewSelection:
+    sources: list[str]  # best first
+    depth_min: float  # metres, camera z of the reference
+    depth_max: float
+    fallback: bool  # depth range borrowed from neighbours (too few own points)
+    n_points: int  # sparse points seen by the reference
+    scores: list[int]  # shared 3D points per source
+
+
+def _pose_data(rec):
+    """Per registered image: name, centre (3,), cam_from_world (3, 4), observed point ids."""
+    out = {}
+    for img_id in rec.reg_image_ids():
+        im = rec.image(img_id)
+        pids = np.array([p.point3D_id for p in im.points2D if p.has_point3D()], dtype=np.int64)
+        out[img_id] = (im.name, np.asarray(im.projection_center()), im.cam_from_world().matrix(), np.unique(pids))
+    return out
+
+
+def select_views(rec, opts: ViewOptions = ViewOptions()) -> dict[str, ViewSelection]:
+    """Sources and depth range for every registered image of a ``pycolmap.Reconstruction``.
+
+    Images with no valid partner get an empty source list (densify skips them); images with
+    fewer than ``opts.min_points`` own points use their sources' depth ranges.
+    """
+    if opts.num_views < 2:
+        raise SdlmvsError(f"--views must be at least 2 (reference + 1 source), got {opts.num_views}")
+    data = _pose_data(rec)
+    if len(data) < 2:
+        raise SdlmvsError(f"the model has {len(data)} registered image(s); multi-view stereo needs 2")
+    ids = sorted(data)
+    all_pids = np.array(sorted(rec.point3D_ids()), dtype=np.int64)
+    xyz = np.array([rec.point3D(int(p)).xyz for p in all_pids]) if len(all_pids) else np.zeros((0, 3))
+    min_angle = np.radians(opts.min_triangulation_angle_deg)
+
+    # Co-visibility counts from the sparse image x point incidence matrix, so only pairs that
+    # share points are examined (the number of pairs grows with the square of the images).
+    rows = np.concatenate([np.full(len(data[i][3]), k) for k, i in enumerate(ids)])
+    cols = np.searchsorted(all_pids, np.concatenate([data[i][3] for i in ids]))
+    A = csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(len(ids), len(all_pids)))
+    covis = (A @ A.T).tocoo()
+    score = {i: {} for i in ids}
+    for a, b in zip(covis.row, covis.col):
+        if a < b:
+            i, j = ids[a], ids[b]
+            shared = np.intersect1d(data[i][3], data[j][3], assume_unique=True)
+            pts = xyz[np.searchsorted(all_pids, shared)]
+            ri, rj = pts - data[i][1], pts - data[j][1]
+            cos = np.sum(ri * rj, 1) / (np.linalg.norm(ri, axis=1) * np.linalg.norm(rj, axis=1) + 1e-12)
+            if np.percentile(np.arccos(np.clip(cos, -1, 1)), opts.angle_percentile) >= min_angle:
+                score[i][j] = score[j][i] = len(shared)
+
+    own: dict[int, tuple[float, float] | None] = {}
+    for i in ids:
+        pids = data[i][3]
+        T = data[i][2]
+        z = (xyz[np.searchsorted(all_pids, pids)] @ T[:, :3].T + T[:, 3])[:, 2] if len(pids) else np.zeros(0)
+        z = z[z > 0]
+        if len(z) >= opts.min_points:
+            lo, hi = np.percentile(z, opts.depth_percentiles)
+            own[i] = (float(lo * opts.depth_widen[0]), float(hi * opts.depth_widen[1]))
+        else:
+            own[i] = None
+    valid_ranges = [r for r in own.values() if r is not None]
+    if not valid_ranges:
+        raise SdlmvsError(f"no image sees {opts.min_points} sparse points; cannot set depth ranges")
+
+    out: dict[str, ViewSelection] = {}
+    fallbacks = []
+    for i in ids:
+        ranked = sorted(score[i].items(), key=lambda kv: (-kv[1], kv[0]))[: opts.num_views - 1]
+        rng = own[i]
+        fallback = rng is None
+        if fallback:
+            borrowed = [own[j] for j, _ in ranked if own[j] is not None] or valid_ranges
+            rng = (min(r[0] for r in borrowed), max(r[1] for r in borrowed))
+            fallbacks.append(data[i][0])
+        out[data[i][0]] = ViewSelection(
+            sources=[data[j][0] for j, _ in ranked], depth_min=rng[0], depth_max=rng[1],
+            fallback=fallback, n_points=len(data[i][3]), scores=[s for _, s in ranked])
+    if fallbacks:
+        logger.warning("%d images see fewer than %d sparse points; depth range taken from neighbours: %s",
+                       len(fallbacks), opts.min_points, ", ".join(fallbacks))
+    lonely = [n for n, v in out.items() if not v.sources]
+    if lonely:
+        logger.warning("%d images have no source view with enough parallax: %s", len(lonely), ", ".join(lonely))
+    return out

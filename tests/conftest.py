@@ -1,0 +1,28 @@
+"""Shared fixtures: tiny synthetic datasets, written once per test session.
+
+* ``tiny_whu``: a WHU-MVS root (2 scenes x 2 samples, 5 views, 256 x 128, GSD 0.1 m).
+* ``tiny_flight``: a 12-image 640 x 480 drone flight (images/*.JPG with EXIF GPS,
+  dsm_gt.tif, truth.json), seed 0.
+"""
+from __future__ import annotations
+
+import pytest
+
+
+@pytest.fixture(scope="session")
+def tiny_whu(tmp_path_factory):
+    from sdlmvs_colmap.synth import TownOptions, WhuOptions, write_whu_dataset
+
+    root = tmp_path_factory.mktemp("tiny_whu")
+    opts = WhuOptions(width=256, height=128, samples_per_scene=2, town=TownOptions(size=140.0))
+    write_whu_dataset(root, scenes=2, views=5, seed=0, options=opts)
+    return root
+
+
+@pytest.fixture(scope="session")
+def tiny_flight(tmp_path_factory):
+    from sdlmvs_colmap.synth import FlightOptions, write_flight
+
+    root = tmp_path_factory.mktemp("tiny_flight")
+    write_flight(root, FlightOptions(n_images=12, width=640, height=480, seed=0))
+    return root

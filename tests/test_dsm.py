@@ -1,0 +1,184 @@
+"""DSM: grid, per-cell statistics, uncertainty model, gap filling, COG outputs, images."""
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import rasterio
+from PIL import Image
+
+from sdlmvs_colmap.dsm import (FILLED, MEASURED, NODATA, DsmOptions, Raster, fill_gaps, hillshade,
+                               make_dsm, rasterize, write_cog)
+from sdlmvs_colmap.errors import SdlmvsError
+from sdlmvs_colmap.fusion import fuse
+
+from _dense_fixture import EPSG, OFFSET, gt_height, write_dense_workspace
+
+
+@pytest.fixture(scope="module")
+def ws(tmp_path_factory):
+    return write_dense_workspace(tmp_path_factory.mktemp("ws"))
+
+
+@pytest.fixture(scope="module")
+def dsm(ws, tmp_path_factory):
+    out = tmp_path_factory.mktemp("dsm") / "dsm.tif"
+    return make_dsm(ws, out)
+
+
+def _gt_on(ds):
+    rows, cols = np.mgrid[0:ds.height, 0:ds.width]
+    xs, ys = rasterio.transform.xy(ds.transform, rows.ravel(), cols.ravel())
+    gt = gt_height(np.asarray(xs) - OFFSET[0], np.asarray(ys) - OFFSET[1]) + OFFSET[2]
+    return gt.reshape(ds.height, ds.width)
+
+
+def test_dsm_georeferencing_and_accuracy(dsm):
+    # Auto GSD: depth 50-60 m over focal 120 px; median view depth 60 m -> 0.5 m.
+    assert dsm.gsd == pytest.approx(0.5)
+    with rasterio.open(dsm.dsm) as ds:
+        assert ds.crs.to_epsg() == EPSG and ds.nodata == NODATA and ds.dtypes[0] == "float32"
+        assert ds.res == (0.5, 0.5)
+        assert ds.transform.c % 0.5 == 0 and ds.transform.f % 0.5 == 0  # edges on multiples of the GSD
+        assert ds.tags(ns="IMAGE_STRUCTURE").get("LAYOUT") == "COG"
+        h = ds.read(1)
+        gt = _gt_on(ds)
+    valid = h != NODATA
+    err = np.abs(h[valid] - gt[valid])
+    assert np.median(err) < 0.01
+    assert np.mean(err > 1.0) < 0.03  # only roof-edge cells, half roof half ground
+    assert dsm.completeness > 0.9
+
+
+def test_uncertainty_propagates_sigma_and_confidence(dsm):
+    with rasterio.open(dsm.uncertainty) as u, rasterio.open(dsm.mask) as m, rasterio.open(dsm.dsm) as d:
+        assert u.transform == d.transform and u.crs == d.crs and m.transform == d.transform
+        unc, mask = u.read(1), m.read(1)
+        gt = _gt_on(d)
+    assert set(np.unique(mask)) <= {0, MEASURED, FILLED}
+    assert np.all((unc == NODATA) == (mask == 0))
+    # Flat measured cells: sigma_z 0.05 m at confidence 0.9 -> sqrt(0.05^2 / 0.9), no spread.
+    flat = (mask == MEASURED) & (gt == OFFSET[2])
+    assert np.median(unc[flat]) == pytest.approx(0.05 / np.sqrt(0.9), rel=1e-3)
+    # Filled cells are never more certain than the measured cells around them.
+    assert unc[mask == FILLED].min() >= unc[flat].min() - 1e-6
+
+
+def test_cell_statistics():
+    xyz = np.array([[0.1, 0.1, z] for z in (4.0, 0.0, 2.0, 1.0, 3.0)] + [[1.2, 0.1, 7.0]])
+    sigma = np.array([0.0] * 5 + [0.3])
+    conf = np.array([1.0] * 5 + [0.25])
+    r = rasterize(xyz, sigma, conf, gsd=1.0, percentile=75)
+    assert r.height.shape == (1, 2) and r.x0 == 0.0 and r.y1 == 1.0
+    assert r.height[0, 0] == pytest.approx(3.0)  # 75th percentile of 0..4
+    # MAD of 0..4 is 1, so the spread is 1.4826; no sigma term.
+    assert r.uncertainty[0, 0] == pytest.approx(1.4826)
+    # One point: no spread; sigma 0.3 at confidence 0.25 -> 0.3 / sqrt(0.25).
+    assert r.uncertainty[0, 1] == pytest.approx(0.6)
+    unknown = rasterize(xyz[:1], np.array([np.nan]), np.array([1.0]), gsd=1.0)
+    assert unknown.uncertainty[0, 0] == 0.0
+
+
+def test_fill_gaps_is_linear_inside_the_hull_only():
+    yy, xx = np.mgrid[0:20, 0:20].astype(np.float32)
+    plane = 0.5 * xx + 0.25 * yy
+    mask = np.full((20, 20), MEASURED, np.uint8)
+    height = plane.copy()
+    mask[8:12, 8:12] = 0
+    height[8:12, 8:12] = np.nan
+    unc = np.where(mask == MEASURED, 0.1, np.nan).astype(np.float32)
+    r = fill_gaps(Raster(height, unc, mask, 0.0, 20.0, 1.0))
+    assert np.all(r.mask[8:12, 8:12] == FILLED)
+    np.testing.assert_allclose(r.height[8:12, 8:12], plane[8:12, 8:12], atol=1e-4)
+    # Filled uncertainty adds the corner-height spread of the triangle to the interpolated 0.1;
+    # the gap's border spans at most 0.75 * 5 = 3.75 m, so the spread is below half of it.
+    assert np.all(r.uncertainty[8:12, 8:12] > 0.1)
+    assert np.all(r.uncertainty[8:12, 8:12] < np.hypot(0.1, 3.75 / 2))
+    # A cell outside the convex hull of the data stays empty.
+    h2 = plane.copy()
+    m2 = np.full((20, 20), MEASURED, np.uint8)
+    m2[:, :5] = 0
+    m2[0, 5:] = 0
+    h2[m2 == 0] = np.nan
+    r2 = fill_gaps(Raster(h2, np.where(m2 == MEASURED, 0.1, np.nan), m2, 0.0, 20.0, 1.0))
+    assert r2.mask[0, 0] == 0 and np.isnan(r2.height[0, 0])
+
+
+def test_hillshade_lights_slopes_facing_north_west():
+    yy, xx = np.mgrid[0:10, 0:10].astype(np.float64)
+    faces_nw = xx + yy  # rises to the east and to the south (rows go south): faces north-west
+    faces_se = -xx - yy
+    assert hillshade(faces_nw, 1.0).mean() > hillshade(faces_se, 1.0).mean() + 0.3
+    assert hillshade(np.zeros((5, 5)), 1.0)[2, 2] == pytest.approx(np.sin(np.radians(45)))
+
+
+def test_cog_has_internal_overviews(tmp_path):
+    r = Raster(np.zeros((600, 600), np.float32), np.zeros((600, 600), np.float32),
+               np.ones((600, 600), np.uint8), 500000.0, 5000000.0, 0.5)
+    path = write_cog(tmp_path / "big.tif", r.height, r, "EPSG:32633", NODATA, blocksize=256)
+    with rasterio.open(path) as ds:
+        assert ds.overviews(1) and ds.block_shapes[0] == (256, 256)
+        assert ds.tags(ns="IMAGE_STRUCTURE").get("LAYOUT") == "COG"
+
+
+def test_images_and_points_input(ws, tmp_path):
+    fused = fuse(ws, tmp_path / "fused.ply")
+    res = make_dsm(ws, tmp_path / "out" / "d.tif", DsmOptions(points=fused.ply, gsd=1.0))
+    assert res.gsd == 1.0 and res.n_points == fused.n_points
+    shade = np.asarray(Image.open(res.hillshade))
+    relief = np.asarray(Image.open(res.relief))
+    assert shade.shape == res.shape and relief.shape == (*res.shape, 4)
+    with rasterio.open(res.dsm) as ds:
+        nodata = ds.read(1) == NODATA
+    assert np.all(relief[nodata, 3] == 0) and np.all(relief[~nodata, 3] == 255)
+
+
+def test_unreferenced_and_bad_inputs(tmp_path, ws):
+    root = write_dense_workspace(tmp_path / "ws", crs=None)
+    with pytest.raises(SdlmvsError, match="not georeferenced"):
+        make_dsm(root, tmp_path / "d.tif")
+    with pytest.raises(SdlmvsError, match="GeoTIFF"):
+        make_dsm(ws, tmp_path / "d.png")
+    with pytest.raises(SdlmvsError, match="positive"):
+        make_dsm(ws, tmp_path / "d.tif", DsmOptions(gsd=-1.0))
+
+
+def test_cli(ws, tmp_path):
+    out = tmp_path / "cli.tif"
+    p = subprocess.run([sys.executable, "-m", "sdlmvs_colmap", "dsm", str(ws), "-o", str(out), "--gsd", "1"],
+                       capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    for name in ("cli.tif", "cli_uncertainty.tif", "cli_mask.tif", "cli_hillshade.png", "cli_relief.png"):
+        assert (tmp_path / name).exists()
+    bad = subprocess.run([sys.executable, "-m", "sdlmvs_colmap", "dsm", str(ws), "-o", str(out), "--gsd", "x"],
+                         capture_output=True, text=True)
+    assert bad.returncode == 2
+
+
+def test_low_fill_puts_occluded_ground_at_the_ground():
+    # Roof (10 m) on the west, ground (0 m) on the east, a 4-cell gap between them.
+    height = np.zeros((10, 20), np.float32)
+    height[:, :8] = 10.0
+    mask = np.full((10, 20), MEASURED, np.uint8)
+    mask[:, 8:12] = 0
+    height[:, 8:12] = np.nan
+    unc = np.where(mask == MEASURED, 0.1, np.nan).astype(np.float32)
+    ramp = fill_gaps(Raster(height, unc, mask, 0.0, 10.0, 1.0))
+    low = fill_gaps(Raster(height, unc, mask, 0.0, 10.0, 1.0), low_radius_m=5.0)
+    assert 0.5 < np.nanmean(ramp.height[:, 8:12]) < 9.5  # linear: a ramp
+    np.testing.assert_allclose(low.height[:, 8:12], 0.0)  # low fill: the ground
+    np.testing.assert_allclose(low.uncertainty, ramp.uncertainty)  # same ambiguity either way
+    assert low.uncertainty[5, 9] > 2.0
+
+
+def test_precomputed_barycentric_transforms_match_scipy():
+    from scipy.spatial import Delaunay
+
+    from sdlmvs_colmap.dsm import delaunay_2d
+
+    pts = np.random.default_rng(0).uniform(0, 50, (25, 2))  # few: scipy's own path is the slow one
+    ours = delaunay_2d(pts)
+    theirs = Delaunay(pts)
+    np.testing.assert_array_equal(ours.simplices, theirs.simplices)
+    np.testing.assert_allclose(ours.transform, theirs.transform, rtol=1e-9, atol=1e-9)
+    assert ours.transform is ours._transform  # scipy uses the precomputed array

@@ -1,0 +1,105 @@
+"""eval-dsm: metrics on the GT grid, completeness, masks, alignment search, CLI."""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import rasterio
+from rasterio.transform import from_origin
+
+from sdlmvs_colmap.errors import SdlmvsError
+from sdlmvs_colmap.eval_dsm import EvalOptions, eval_dsm
+
+X0, Y1 = 500000.0, 5000100.0
+
+
+def _write(path, h, cell=1.0, x0=X0, y1=Y1, crs="EPSG:32633", nodata=-9999.0):
+    with rasterio.open(path, "w", driver="GTiff", width=h.shape[1], height=h.shape[0], count=1,
+                       dtype="float32", crs=crs, transform=from_origin(x0, y1, cell, cell), nodata=nodata) as ds:
+        ds.write(np.where(np.isfinite(h), h, nodata).astype(np.float32), 1)
+    return path
+
+
+def _scene(cell=1.0, n=60, shift_x=0.0):
+    """Ground at 100 m with a 12 m box; sampled at cell centres; shift_x moves the scene east."""
+    x = X0 + (np.arange(int(n / cell)) + 0.5) * cell - shift_x
+    y = Y1 - (np.arange(int(n / cell)) + 0.5) * cell
+    xx, yy = np.meshgrid(x, y)
+    inside = (np.abs(xx - X0 - 30) < 10) & (np.abs(yy - Y1 + 30) < 8)
+    return np.where(inside, 112.0, 100.0)
+
+
+def test_identical_and_offset(tmp_path):
+    gt = _write(tmp_path / "gt.tif", _scene())
+    r = eval_dsm(gt, gt)
+    assert r["median_abs_dz"] == 0 and r["rmse"] == 0 and r["completeness_1m"] == 1.0
+    pred = _write(tmp_path / "p.tif", _scene() + 0.3)
+    r = eval_dsm(pred, gt, EvalOptions(align=True))
+    assert r["median_abs_dz"] == pytest.approx(0.3, abs=1e-4) and r["rmse"] == pytest.approx(0.3, abs=1e-4)
+    assert r["z68"] == pytest.approx(0.3, abs=1e-4) and r["mean_dz"] == pytest.approx(0.3, abs=1e-4)
+    a = r["aligned"]
+    assert a["bias_m"] == pytest.approx(0.3, abs=1e-4) and a["shift_m"] == [0.0, 0.0]
+    assert a["median_abs_dz"] == pytest.approx(0.0, abs=1e-4)
+
+
+def test_completeness_counts_missing_and_wrong_cells(tmp_path):
+    gt = _write(tmp_path / "gt.tif", _scene())
+    h = _scene()
+    h[:, :30] = np.nan  # west half missing
+    h[:5, 30:] += 3.0  # a strip more than 1 m off
+    r = eval_dsm(_write(tmp_path / "p.tif", h), gt)
+    assert r["n_region"] == 3600 and r["n_compared"] == 1800
+    assert r["completeness_1m"] == pytest.approx((1800 - 150) / 3600)
+    assert r["z90"] == pytest.approx(0.0) and r["rmse"] == pytest.approx(np.sqrt(150 * 9 / 1800))
+
+
+def test_horizontal_shift_search(tmp_path):
+    gt = _write(tmp_path / "gt.tif", _scene())
+    pred = _write(tmp_path / "p.tif", _scene(shift_x=1.0) - 0.2)  # 1 m east, 0.2 m low
+    r = eval_dsm(pred, gt, EvalOptions(align=True))
+    assert r["rmse"] > 1.0  # misregistered walls
+    a = r["aligned"]
+    assert a["shift_m"] == [-1.0, 0.0]
+    assert a["bias_m"] == pytest.approx(-0.2, abs=1e-4) and a["rmse"] < 0.3
+
+
+def test_pred_on_another_grid_is_resampled(tmp_path):
+    gt = _write(tmp_path / "gt.tif", _scene(cell=1.0))
+    pred = _write(tmp_path / "p.tif", _scene(cell=0.5), cell=0.5)
+    r = eval_dsm(pred, gt)
+    assert r["median_abs_dz"] == pytest.approx(0.0, abs=1e-4) and r["completeness_1m"] > 0.95
+
+
+def test_mask_and_buffer(tmp_path):
+    gt = _write(tmp_path / "gt.tif", _scene())
+    m = np.zeros((60, 60))
+    m[10:50, 10:50] = 1
+    mask = _write(tmp_path / "m.tif", m, nodata=None)
+    r = eval_dsm(gt, gt, EvalOptions(mask=mask))
+    assert r["n_region"] == 1600
+    r = eval_dsm(gt, gt, EvalOptions(mask=mask, buffer_m=5.0))
+    assert r["n_region"] == 30 * 30
+
+
+def test_errors(tmp_path):
+    gt = _write(tmp_path / "gt.tif", _scene())
+    far = _write(tmp_path / "far.tif", _scene(), x0=X0 + 10000)
+    with pytest.raises(SdlmvsError, match="do not overlap"):
+        eval_dsm(far, gt)
+    with pytest.raises(SdlmvsError, match="no such predicted"):
+        eval_dsm(tmp_path / "none.tif", gt)
+    (tmp_path / "junk.tif").write_text("junk")
+    with pytest.raises(SdlmvsError, match="not a readable raster"):
+        eval_dsm(tmp_path / "junk.tif", gt)
+
+
+def test_cli_writes_json(tmp_path):
+    gt = _write(tmp_path / "gt.tif", _scene())
+    pred = _write(tmp_path / "p.tif", _scene() + 0.5)
+    out = tmp_path / "r.json"
+    p = subprocess.run([sys.executable, "-m", "sdlmvs_colmap", "eval-dsm", str(pred), str(gt), "--json", str(out),
+                        "--align", "--max-shift", "1"], capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    r = json.loads(out.read_text())
+    assert r["median_abs_dz"] == pytest.approx(0.5, abs=1e-4) and r["aligned"]["bias_m"] == pytest.approx(0.5, abs=1e-4)

@@ -1,0 +1,136 @@
+"""Fusion: geometric consistency on exact depth maps, attributes, PLY and LAZ outputs."""
+import shutil
+import subprocess
+import sys
+
+import laspy
+import numpy as np
+import open3d as o3d
+import pytest
+
+from sdlmvs_colmap.errors import SdlmvsError
+from sdlmvs_colmap.fusion import FusionOptions, fuse, fuse_points, read_ply
+from sdlmvs_colmap.io.colmap_bin import read_array, write_array
+
+from _dense_fixture import BOX, EPSG, OFFSET, gt_height, write_dense_workspace
+
+
+@pytest.fixture(scope="module")
+def ws(tmp_path_factory):
+    return write_dense_workspace(tmp_path_factory.mktemp("ws"))
+
+
+def _on_surface(points, tol=1e-3):
+    """Fraction of points on the roof or ground (walls: x or y on a box side and 0 < z < h)."""
+    x, y, z = points.xyz.T
+    top = np.abs(z - gt_height(x, y)) < tol
+    x0, y0, x1, y1, h = BOX
+    side = (np.minimum.reduce([abs(x - x0), abs(x - x1), abs(y - y0), abs(y - y1)]) < tol) & (z > -tol) & (z < h + tol)
+    return np.mean(top | side)
+
+
+def test_exact_depth_maps_fuse_onto_the_surface(ws):
+    pts = fuse_points(ws, FusionOptions(min_views=3))
+    assert len(pts) > 20000
+    assert _on_surface(pts) > 0.999
+    assert pts.n_views.min() >= 3
+    roof = np.abs(pts.xyz[:, 2] - BOX[4]) < 1e-3
+    np.testing.assert_array_equal(pts.rgb[roof][:, 0], 200)  # the roof's red, from the images
+    assert np.all(pts.normal[roof] @ [0, 0, 1] > 0.999)  # world normals of the roof point up
+    # Nadir cameras: the world ray at camera-z 1 has |r_z| = 1, so sigma_z = sigma_d = 0.05.
+    np.testing.assert_allclose(pts.sigma, 0.05, atol=1e-6)
+    np.testing.assert_allclose(pts.confidence, 0.9, atol=1e-6)
+
+
+def test_used_pixels_are_not_fused_twice(ws):
+    pts = fuse_points(ws)
+    n_pixels = 6 * 160 * 120
+    # The 6 views overlap heavily: without the used masks every pixel would come back.
+    assert len(pts) < 0.5 * n_pixels
+    # Nearly no two points within 1 cm of each other.
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts.xyz))
+    down = pcd.voxel_down_sample(0.01)
+    assert len(down.points) > 0.95 * len(pts)
+
+
+def test_an_inconsistent_view_is_rejected(ws, tmp_path):
+    root = shutil.copytree(ws, tmp_path / "ws")
+    path = root / "dense/stereo/depth_maps/img_01.png.geometric.bin"
+    d = read_array(path)
+    write_array(path, np.where(d > 0, d * 0.97, 0))  # 3 % too close: fails the 1 % test
+    pts = fuse_points(root, FusionOptions(min_views=2))
+    assert _on_surface(pts) > 0.999
+    loose = fuse_points(root, FusionOptions(min_views=2, max_rel_depth=0.05, max_reproj_px=50))
+    assert _on_surface(loose) < 0.99  # the thresholds are what kept the bad view out
+
+
+def test_confidence_threshold(ws, tmp_path):
+    root = shutil.copytree(ws, tmp_path / "ws")
+    for p in (root / "dense/stereo/confidence_maps").glob("*.bin"):
+        write_array(p, np.full((120, 160), 0.4, np.float32))
+    with pytest.raises(SdlmvsError, match="no point passed"):
+        fuse_points(root, FusionOptions(min_confidence=0.5))
+    assert len(fuse_points(root, FusionOptions(min_confidence=0.3))) > 20000
+
+
+def test_too_few_views_is_a_clear_error(ws):
+    with pytest.raises(SdlmvsError, match="min_views=7"):
+        fuse_points(ws, FusionOptions(min_views=7))
+
+
+def test_ply_carries_colours_normals_and_extra_attributes(ws, tmp_path):
+    res = fuse(ws, tmp_path / "fused.ply")
+    header = (tmp_path / "fused.ply").read_bytes()[:600].decode("latin1")
+    for prop in ("uchar red", "float nx", "float sigma", "float confidence", "uchar n_views"):
+        assert f"property {prop}" in header
+    back = read_ply(res.ply)
+    assert len(back) == res.n_points
+    np.testing.assert_allclose(back.sigma, 0.05, atol=1e-6)
+    assert back.n_views.min() >= 3
+    assert res.n_outliers_removed >= 0 and res.n_views_used == 6
+
+
+def test_laz_is_in_real_utm_with_crs(ws, tmp_path):
+    res = fuse(ws, tmp_path / "fused.ply")
+    ply = read_ply(res.ply)
+    las = laspy.read(res.laz)
+    assert las.header.parse_crs().to_epsg() == EPSG
+    np.testing.assert_array_equal(las.header.offsets, OFFSET)
+    assert np.all(las.header.scales <= 0.001)
+    xyz = np.column_stack([las.x, las.y, las.z])
+    np.testing.assert_allclose(xyz - np.asarray(OFFSET), ply.xyz, atol=1e-3)
+    np.testing.assert_allclose(np.asarray(las.sigma), 0.05, atol=1e-6)
+    assert las.red.max() == 200 * 257
+
+
+def test_unreferenced_workspace_writes_no_laz(tmp_path):
+    root = write_dense_workspace(tmp_path / "ws", crs=None)
+    res = fuse(root, tmp_path / "out.ply")
+    assert res.laz is None and not (tmp_path / "out.laz").exists()
+
+
+def test_deterministic(ws):
+    a, b = fuse_points(ws), fuse_points(ws)
+    np.testing.assert_array_equal(a.xyz, b.xyz)
+    np.testing.assert_array_equal(a.rgb, b.rgb)
+
+
+def test_cli(ws, tmp_path):
+    run = [sys.executable, "-m", "sdlmvs_colmap"]
+    ok = subprocess.run(run + ["fuse", str(ws / "dense"), "-o", str(tmp_path / "f.ply"), "--min-views", "2"],
+                        capture_output=True, text=True)
+    assert ok.returncode == 0, ok.stderr
+    assert (tmp_path / "f.ply").exists() and (tmp_path / "f.laz").exists()
+    bad = subprocess.run(run + ["fuse", str(tmp_path), "-o", str(tmp_path / "g.ply")], capture_output=True, text=True)
+    assert bad.returncode == 2 and "not a dense workspace" in bad.stderr
+
+
+def test_normals_from_depth_when_normal_maps_are_missing(ws, tmp_path):
+    root = shutil.copytree(ws, tmp_path / "ws")
+    shutil.rmtree(root / "dense/stereo/normal_maps")
+    pts = fuse_points(root)
+    x, y, z = pts.xyz.T
+    flat = (np.abs(z - gt_height(x, y)) < 1e-3) & (np.abs(x) > 9.5) & (np.abs(y) > 7.5)  # ground off the box
+    assert flat.sum() > 5000
+    up = pts.normal[flat] @ [0, 0, 1]
+    assert np.mean(up > 0.999) > 0.995  # facing the cameras (up), image borders included

@@ -1,0 +1,108 @@
+"""SDL-MVS network: interface, shapes, loading/exporting weights, the oneDNN 3D conv."""
+import json
+
+import pytest
+import torch
+
+from sdlmvs_colmap.errors import SdlmvsError
+from sdlmvs_colmap.model import SDLMVS, SDLMVSConfig, export_weights, load_model
+from sdlmvs_colmap.model import weights as weights_mod
+from sdlmvs_colmap.model.layers import Conv3d
+
+SMALL = dict(planes=(8, 8, 4))
+
+
+def _inputs(B=1, N=3, H=32, W=48):
+    torch.manual_seed(0)
+    K = torch.tensor([[40.0, 0, (W - 1) / 2], [0, 40.0, (H - 1) / 2], [0, 0, 1]]).expand(B, N, 3, 3).clone()
+    T = torch.eye(4).expand(B, N, 4, 4).clone()
+    for i in range(N):
+        T[:, i, 0, 3] = -1.0 * i
+    return torch.rand(B, N, 3, H, W), K, T, torch.full((B,), 8.0), torch.full((B,), 16.0)
+
+
+@pytest.mark.parametrize("cfg", [dict(), dict(pss="off", dhd_range=False, interval="uniform"),
+                                 dict(pss="3d", interval="sid"), dict(pss="2d")])
+@pytest.mark.parametrize("N", [2, 4])
+def test_forward_shapes_and_ranges(cfg, N):
+    model = load_model(None, config=SDLMVSConfig(**SMALL, **cfg))
+    images, K, T, dmin, dmax = _inputs(N=N)
+    with torch.no_grad():
+        out = model(images, K, T, dmin, dmax)
+    for key in ("depth", "confidence", "sigma"):
+        assert out[key].shape == (1, 32, 48)
+        assert torch.isfinite(out[key]).all()
+    assert ((out["confidence"] >= 0) & (out["confidence"] <= 1)).all()
+    assert (out["sigma"] >= 0).all()
+    assert [s["depth"].shape[-2:] for s in out["stages"]] == [(8, 12), (16, 24), (32, 48)]
+    assert out["stages"][0]["hypotheses"].shape == (1, 8, 8, 12)
+    assert ((out["stages"][0]["depth"] >= 8.0 - 1e-4) & (out["stages"][0]["depth"] <= 16.0 + 1e-4)).all()
+
+
+def test_bad_inputs_raise_one_line_errors():
+    model = load_model(None, config=SDLMVSConfig(**SMALL))
+    images, K, T, dmin, dmax = _inputs()
+    with pytest.raises(SdlmvsError, match="multiple of 16"):
+        model(images[..., :40], K, T, dmin, dmax)
+    with pytest.raises(SdlmvsError, match="at least one source"):
+        model(images[:, :1], K[:, :1], T[:, :1], dmin, dmax)
+    with pytest.raises(SdlmvsError, match="depth range"):
+        model(images, K, T, dmax, dmin)
+    with pytest.raises(SdlmvsError, match="multiples of 4"):
+        SDLMVSConfig(planes=(48, 30, 8))
+    with pytest.raises(SdlmvsError, match="pss must be"):
+        SDLMVSConfig(pss="yes")
+
+
+def test_random_init_is_deterministic():
+    a = load_model(None, config=SDLMVSConfig(**SMALL))
+    b = load_model(None, config=SDLMVSConfig(**SMALL))
+    for (ka, va), (kb, vb) in zip(a.state_dict().items(), b.state_dict().items()):
+        assert ka == kb and torch.equal(va, vb)
+    assert not a.training and a.stride == 16
+
+
+def test_export_and_load_with_checksum(tmp_path):
+    cfg = SDLMVSConfig(**SMALL, pss="off")
+    torch.manual_seed(3)
+    model = SDLMVS(cfg)
+    ckpt = tmp_path / "last.pt"
+    torch.save({"config": cfg.to_dict(), "model": model.state_dict(), "optimizer": {}, "step": 7}, ckpt)
+    wdir = tmp_path / "weights"
+    out = export_weights(ckpt, "baseline", weights_dir=wdir)
+    registry = json.loads((wdir / "weights.json").read_text())
+    assert registry["baseline"]["sha256"] == weights_mod.sha256(out) and registry["baseline"]["step"] == 7
+    assert weights_mod.resolve_weights("baseline", wdir) == out
+    loaded = load_model(out)
+    assert loaded.config == cfg
+    assert all(torch.equal(v, model.state_dict()[k]) for k, v in loaded.state_dict().items())
+    out.write_bytes(out.read_bytes()[:-10] + b"0123456789")
+    with pytest.raises(SdlmvsError, match="sha256 mismatch"):
+        weights_mod.resolve_weights("baseline", wdir)
+    with pytest.raises(SdlmvsError, match="not installed"):
+        weights_mod.resolve_weights("default", wdir)
+
+
+def test_missing_or_corrupt_file(tmp_path):
+    with pytest.raises(SdlmvsError, match="not found"):
+        load_model(tmp_path / "nope.pt")
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(SdlmvsError, match="not a readable"):
+        load_model(bad)
+
+
+@pytest.mark.parametrize("k,bias", [(3, False), (1, True)])
+def test_onednn_conv3d_matches_reference_gradients(k, bias):
+    torch.manual_seed(4)
+    conv = Conv3d(3, 2, k, 1, k // 2, bias=bias)
+    x = torch.randn(2, 3, 4, 6, 8, requires_grad=True)
+    y = conv(x)
+    g = torch.randn_like(y)
+    params = [x, conv.weight] + ([conv.bias] if bias else [])
+    ours = torch.autograd.grad(y, params, g)
+    ref_y = torch.nn.functional.conv3d(x, conv.weight, conv.bias, 1, k // 2)
+    ref = torch.autograd.grad(ref_y, params, g)
+    assert torch.allclose(y, ref_y, atol=1e-5)
+    for a, b in zip(ours, ref):
+        assert torch.allclose(a, b, atol=1e-4)

@@ -1,0 +1,80 @@
+"""PSS: zero offsets with uniform weights reduce to plain homography warping."""
+import numpy as np
+import pytest
+import torch
+
+from sdlmvs_colmap.model import PSS
+from sdlmvs_colmap.model.warping import homography_warp, ref_to_src
+
+
+def _stereo_pair(h=16, w=24, baseline=2.0, f=20.0):
+    K = torch.tensor([[f, 0.0, (w - 1) / 2], [0.0, f, (h - 1) / 2], [0.0, 0.0, 1.0]])
+    T_ref = torch.eye(4)
+    T_src = torch.eye(4)
+    T_src[0, 3] = -baseline          # source camera centre at x = +baseline
+    return K, T_ref, T_src
+
+
+def test_homography_warp_matches_known_disparity():
+    h, w, f, b, depth = 16, 24, 20.0, 2.0, 10.0
+    K, T_ref, T_src = _stereo_pair(h, w, b, f)
+    H = ref_to_src(K[None], T_ref[None], K[None], T_src[None])
+    # a feature that is its own column index: after warping at depth d it reads u - f b / d
+    feat = torch.arange(w, dtype=torch.float32).view(1, 1, 1, w).expand(1, 1, h, w).contiguous()
+    hyps = torch.full((1, 1, h, w), depth)
+    out = homography_warp(feat, H, hyps)[0, 0, 0]
+    disparity = f * b / depth
+    inside = torch.arange(w) - disparity >= 0
+    assert torch.allclose(out[:, inside], (torch.arange(w, dtype=torch.float32) - disparity)[inside].expand(h, -1),
+                          atol=1e-4)
+    assert torch.all(out[:, ~inside][:, :-1] == 0)     # fully outside the source -> zeros
+
+
+@pytest.mark.parametrize("mode", ["both", "3d", "2d"])
+def test_zero_offsets_uniform_weights_equal_plain_warp(mode):
+    torch.manual_seed(0)
+    h, w, C, D = 16, 24, 5, 4
+    K, T_ref, T_src = _stereo_pair(h, w)
+    R = torch.tensor(np.array([[np.cos(0.05), 0, np.sin(0.05)], [0, 1, 0], [-np.sin(0.05), 0, np.cos(0.05)]]),
+                     dtype=torch.float32)
+    T_src[:3, :3] = R
+    H = ref_to_src(K[None], T_ref[None], K[None], T_src[None])
+    pss = PSS(C, mode=mode, points=4)
+    with torch.no_grad():
+        pss.head[-1].weight.zero_()
+        pss.head[-1].bias.zero_()
+    ref, src = torch.randn(1, C, h, w), torch.randn(1, C, h, w)
+    hyps = torch.linspace(8.0, 14.0, D).view(1, D, 1, 1).expand(1, D, h, w).contiguous()
+    y, logit = pss.sample_source(ref, src, H, hyps, hyps.mean(1))
+    plain = homography_warp(src, H, hyps)
+    assert y.shape == (1, C, D, h, w)
+    assert torch.allclose(y, plain, atol=1e-5)
+    assert torch.all(logit == 0)
+
+
+def test_pss_off_is_variance_of_plain_warps():
+    torch.manual_seed(1)
+    h, w, C, D = 16, 16, 3, 4
+    K, T_ref, T_src = _stereo_pair(h, w)
+    T2 = T_src.clone()
+    T2[0, 3] = 1.5
+    Hs = [ref_to_src(K[None], T_ref[None], K[None], T[None]) for T in (T_src, T2)]
+    ref, s1, s2 = (torch.randn(1, C, h, w) for _ in range(3))
+    hyps = torch.linspace(8.0, 12.0, D).view(1, D, 1, 1).expand(1, D, h, w)
+    vol = PSS(C, mode="off")(ref, [s1, s2], Hs, hyps, hyps.mean(1))
+    stack = torch.stack([ref[:, :, None].expand(-1, -1, D, -1, -1),
+                         homography_warp(s1, Hs[0], hyps), homography_warp(s2, Hs[1], hyps)])
+    assert torch.allclose(vol, stack.var(0, unbiased=False), atol=1e-5)
+
+
+def test_pss_offsets_receive_gradient():
+    torch.manual_seed(2)
+    h, w, C, D = 16, 16, 4, 4
+    K, T_ref, T_src = _stereo_pair(h, w)
+    H = ref_to_src(K[None], T_ref[None], K[None], T_src[None])
+    pss = PSS(C, mode="both")
+    ref, src = torch.randn(1, C, h, w), torch.randn(1, C, h, w)
+    hyps = torch.linspace(8.0, 12.0, D).view(1, D, 1, 1).expand(1, D, h, w)
+    pss(ref, [src], [H], hyps, hyps.mean(1)).sum().backward()
+    grad = pss.head[-1].weight.grad
+    assert grad is not None and grad.abs().sum() > 0

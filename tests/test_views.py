@@ -1,0 +1,90 @@
+"""View selection on a synthetic nadir flight: sources are the geometric neighbours."""
+import numpy as np
+import pytest
+
+from sdlmvs_colmap.errors import SdlmvsError
+from sdlmvs_colmap.sfm import reconstruction_from_poses
+from sdlmvs_colmap.views import ViewOptions, select_views
+
+ALONG, ACROSS, ALT = 25.0, 50.0, 100.0  # footprint 100 m x 75 m: along-track overlap dominates
+
+
+def nadir(C):
+    T = np.eye(4)
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    T[:3, 3] = -T[:3, :3] @ np.asarray(C, float)
+    return T
+
+
+@pytest.fixture(scope="module")
+def flight():
+    rng = np.random.default_rng(0)
+    K = np.array([[800.0, 0, 399.5], [0, 800.0, 299.5], [0, 0, 1]])
+    cams, grid = [], {}
+    for line in range(3):
+        for j in range(7):
+            name = f"L{line}_{j}.jpg"
+            grid[name] = (line, j)
+            cams.append({"name": name, "K": K, "cam_from_world": nadir((j * ALONG, line * ACROSS, ALT)),
+                         "width": 800, "height": 600})
+    # a second photo from the same spot as L1_3: shares everything, but has no parallax
+    cams.append({"name": "L1_3_dup.jpg", "K": K, "cam_from_world": nadir((3 * ALONG, ACROSS, ALT)),
+                 "width": 800, "height": 600})
+    pts = np.c_[rng.uniform(-60, 6 * ALONG + 60, 12000), rng.uniform(-45, 2 * ACROSS + 45, 12000),
+                rng.normal(0, 2.0, 12000)]
+    return reconstruction_from_poses(cams, pts), grid
+
+
+def test_sources_are_the_along_track_neighbours(flight):
+    rec, grid = flight
+    sel = select_views(rec, ViewOptions(num_views=5))
+    for name, (line, j) in grid.items():
+        if not 2 <= j <= 4 or line == 1:  # line 1 holds the duplicate photo (tested below)
+            continue
+        # overlap areas: +-1 along 5625 m2, +-2 along 3750 m2, across 2500 m2
+        expected = {f"L{line}_{j + d}.jpg" for d in (-2, -1, 1, 2)}
+        assert set(sel[name].sources) == expected, name
+        assert set(sel[name].sources[:2]) == {f"L{line}_{j - 1}.jpg", f"L{line}_{j + 1}.jpg"}
+        assert sel[name].scores == sorted(sel[name].scores, reverse=True)
+    three = select_views(rec, ViewOptions(num_views=3))
+    assert set(three["L0_3.jpg"].sources) == {"L0_2.jpg", "L0_4.jpg"}
+
+
+def test_pairs_without_parallax_are_dropped(flight):
+    rec, _ = flight
+    sel = select_views(rec, ViewOptions(num_views=5))
+    assert "L1_3_dup.jpg" not in sel["L1_3.jpg"].sources
+    assert "L1_3.jpg" not in sel["L1_3_dup.jpg"].sources
+    # with the angle test off, the duplicate shares the most points and wins
+    sel0 = select_views(rec, ViewOptions(num_views=5, min_triangulation_angle_deg=0.0))
+    assert sel0["L1_3.jpg"].sources[0] == "L1_3_dup.jpg"
+
+
+def test_depth_range_brackets_the_scene(flight):
+    rec, _ = flight
+    for s in select_views(rec).values():
+        assert not s.fallback
+        # 1st/99th percentile of depths 100 +- 2 m (about 95.3 / 104.7), widened x0.75 / x1.25
+        assert s.depth_min == pytest.approx(0.75 * 95.3, abs=1.0)
+        assert s.depth_max == pytest.approx(1.25 * 104.7, abs=1.2)
+
+
+def test_image_with_few_points_borrows_its_neighbours_range(flight):
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(flight[0])  # copy
+    im = rec.find_image_with_name("L2_6.jpg")
+    observed = [i for i, p in enumerate(im.points2D) if p.has_point3D()]
+    for idx in observed[10:]:
+        rec.delete_observation(im.image_id, idx)
+    sel = select_views(rec, ViewOptions(num_views=3, min_points=20))
+    s = sel["L2_6.jpg"]
+    assert s.fallback and s.n_points == 10 and s.sources
+    lo = min(sel[n].depth_min for n in s.sources)
+    hi = max(sel[n].depth_max for n in s.sources)
+    assert (s.depth_min, s.depth_max) == (lo, hi)
+
+
+def test_bad_view_count_is_a_user_error(flight):
+    with pytest.raises(SdlmvsError, match="at least 2"):
+        select_views(flight[0], ViewOptions(num_views=1))
