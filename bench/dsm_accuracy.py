@@ -179,7 +179,42 @@ def hillshade_figure(dsm_tif: Path, gt_tif: Path, out_png: Path) -> Path:
     return out_png
 
 
+def uncertainty_calibration(dsm_tif: Path, unc_tif: Path, cells_tif: Path, gt_tif: Path, region_tif: Path) -> dict:
+    """How often the true error is within 1 and 2 predicted sigmas, measured and filled cells
+    apart (a calibrated Gaussian sigma gives 0.68 and 0.95), on the GT grid inside the region."""
+    import rasterio
+    from rasterio.warp import Resampling, reproject
+
+    with rasterio.open(gt_tif) as g, rasterio.open(region_tif) as reg:
+        gt = g.read(1).astype(np.float64)
+        region = (reg.read(1) > 0) & (gt != g.nodata)
+
+        def onto(path, resampling):
+            with rasterio.open(path) as src:
+                out = np.full(gt.shape, np.nan)
+                reproject(src.read(1).astype(np.float64), out, src_transform=src.transform, src_crs=src.crs,
+                          src_nodata=src.nodata, dst_transform=g.transform, dst_crs=g.crs, dst_nodata=np.nan,
+                          resampling=resampling)
+            return out
+
+        h = onto(dsm_tif, Resampling.nearest)
+        u = onto(unc_tif, Resampling.nearest)
+        kind = onto(cells_tif, Resampling.nearest)
+    result = {}
+    for name, code in (("measured", 1), ("filled", 2)):
+        sel = region & (kind == code) & np.isfinite(h) & np.isfinite(u)
+        err = np.abs(h[sel] - gt[sel])
+        result[name] = {"cells": int(sel.sum()),
+                        "within_1_sigma": float(np.mean(err <= u[sel])) if sel.any() else None,
+                        "within_2_sigma": float(np.mean(err <= 2 * u[sel])) if sel.any() else None,
+                        "median_abs_dz": float(np.median(err)) if sel.any() else None,
+                        "median_sigma": float(np.median(u[sel])) if sel.any() else None}
+    return result
+
+
 def run_chain(ws: Path, flight: Path, truth: dict, out: Path, args) -> dict:
+    import rasterio
+
     from sdlmvs_colmap.dsm import DsmOptions, make_dsm
     from sdlmvs_colmap.eval_dsm import EvalOptions, eval_dsm
     from sdlmvs_colmap.fusion import FusionOptions, fuse
@@ -192,7 +227,7 @@ def run_chain(ws: Path, flight: Path, truth: dict, out: Path, args) -> dict:
     t2 = time.perf_counter()
     mask = inner_footprint_mask(truth, flight / "dsm_gt.tif", out / "inner_mask.tif", args.min_cover)
     ev = eval_dsm(dsm.dsm, flight / "dsm_gt.tif", EvalOptions(mask=mask, buffer_m=args.buffer, align=True))
-    with __import__("rasterio").open(dsm.uncertainty) as u, __import__("rasterio").open(dsm.mask) as m:
+    with rasterio.open(dsm.uncertainty) as u, rasterio.open(dsm.mask) as m:
         unc, cells = u.read(1), m.read(1)
     result = {
         "fuse": {"points": fused.n_points, "outliers_removed": fused.n_outliers_removed,
@@ -202,6 +237,8 @@ def run_chain(ws: Path, flight: Path, truth: dict, out: Path, args) -> dict:
                 "median_uncertainty_filled": float(np.median(unc[cells == 2])) if (cells == 2).any() else None,
                 "seconds": round(t2 - t1, 2)},
         "eval": {k: v for k, v in ev.items() if k not in ("options", "pred", "gt")},
+        "uncertainty_calibration": uncertainty_calibration(dsm.dsm, dsm.uncertainty, dsm.mask,
+                                                           flight / "dsm_gt.tif", mask),
         "targets": TARGETS,
         "targets_met": bool(ev["median_abs_dz"] <= TARGETS["median_abs_dz"]
                             and ev["completeness_1m"] >= TARGETS["completeness_1m"]),

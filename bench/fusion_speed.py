@@ -62,8 +62,8 @@ def main(argv=None) -> int:
     p.add_argument("--out", type=Path, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
 
-    if args.stage:  # child process
-        json.dump(run_stage(args.stage, args.ws, args.out), sys.stdout)
+    if args.stage:  # child process; Open3D prints to stdout, so the result goes to a file
+        (args.out / f"{args.stage}.json").write_text(json.dumps(run_stage(args.stage, args.ws, args.out)))
         return 0
 
     from dsm_accuracy import build_gt_workspace, make_flight
@@ -80,7 +80,7 @@ def main(argv=None) -> int:
                                capture_output=True, text=True)
         if child.returncode != 0:
             raise SystemExit(f"bench: {stage} failed:\n{child.stderr}")
-        result[stage] = json.loads(child.stdout)
+        result[stage] = json.loads((out / f"{stage}.json").read_text())
     result["load_average_at_end"] = os.getloadavg()[0]
     json.dump(result, sys.stdout, indent=2)
     print()

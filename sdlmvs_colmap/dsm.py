@@ -1,9 +1,11 @@
 """Georeferenced DSM from the fused cloud: COG height raster, uncertainty, mask, hillshade.
 
 Grid: cells of ``gsd`` metres in the georef CRS, edges on multiples of ``gsd`` (so DSMs of
-one area line up), north up. Default ``gsd`` is the ground sample distance of the depth maps
-(median camera depth / focal length in map pixels), as ODM caps DEM resolution to the GSD:
-a finer grid only adds interpolated cells.
+one area line up), north up. The default cell is ``gsd_factor`` (2) x the ground sample
+distance of the depth maps (median camera depth / focal length in map pixels; the image GSD
+for full-size maps). ODM caps DEM resolution to the GSD because a finer grid only adds
+interpolated cells; at exactly the GSD a cell gets about one fused point (fusion emits one
+point per surface pixel) and moire leaves every few cells empty, so the default takes two.
 
 Per cell with points p (heights z_p, per-point vertical sigma_p, confidence c_p):
 
@@ -17,15 +19,17 @@ Per cell with points p (heights z_p, per-point vertical sigma_p, confidence c_p)
   between neighbouring pixels -- and ``s_spread = 1.4826 MAD(z_p)``, the robust spread of the
   points in the cell (surface roughness, edges, residual misfit). Points without a sigma
   (NaN) contribute only to the spread.
-* gaps inside the data's convex hull are filled by linear interpolation over a Delaunay
-  triangulation of the gap-border cells; a filled cell's uncertainty is
-  ``sqrt(u_lin^2 + s_tri^2)``: ``u_lin`` the interpolated uncertainty of the corners and
-  ``s_tri^2 = sum_k w_k (h_k - h)^2`` the variance of the triangle's corner heights h_k under
-  the barycentric weights w_k (0 at a corner, largest mid-gap, about half the height range
-  across a gap between roof and ground: the truth may be anywhere in it). The filled height
-  itself interpolates the border after a ``fill_low_radius_m`` minimum filter: gaps in nadir
-  DSMs are mostly ground occluded by buildings and trees, and a ramp from roof to ground
-  would be wrong almost everywhere in them.
+* holes (empty regions enclosed by data; regions reaching the raster edge through gaps wider
+  than 6 cells are outside the footprint and stay nodata) are filled by linear interpolation over a Delaunay
+  triangulation of the hole-border cells. Filling is "low": border cells more than
+  ``fill_low_tolerance_m`` above the hole's ground level (10th percentile of its border)
+  count as that level, because holes in nadir DSMs are mostly ground occluded by buildings
+  and trees, where a ramp from the roof edge would be wrong almost everywhere. A filled
+  cell's uncertainty is ``sqrt(u_lin^2 + s_tri^2)``: ``u_lin`` the interpolated uncertainty
+  of the corners and ``s_tri^2 = sum_k w_k (h_k - h)^2`` the variance of the triangle's
+  corner heights h_k under the barycentric weights w_k (0 at a corner, largest mid-gap,
+  about half the height range across a gap between roof and ground: the truth may be
+  anywhere in it).
   ``<stem>_mask.tif`` marks cells: 0 nodata, 1 measured, 2 filled.
 
 Outputs beside ``out_tif``: ``<stem>_uncertainty.tif``, ``<stem>_mask.tif`` (COGs, same grid),
@@ -50,10 +54,11 @@ MEASURED, FILLED = 1, 2
 
 @dataclass
 class DsmOptions:
-    gsd: float | None = None  # cell size in metres; None = the depth maps' GSD
+    gsd: float | None = None  # cell size in metres; None = gsd_factor x the depth maps' GSD
+    gsd_factor: float = 2.0  # auto cell: about 4 fused points a cell, so percentiles mean something
     percentile: float = 75.0  # per-cell height statistic
-    fill: bool = True  # interpolate gaps inside the data's convex hull
-    fill_low_radius_m: float = 2.0  # fill from the lowest border height within this radius (0 = plain linear)
+    fill: bool = True  # interpolate holes (empty regions enclosed by data)
+    fill_low_tolerance_m: float | None = 1.0  # "low" hole filling (see fill_gaps); None = plain linear
     min_confidence_weight: float = 0.05  # c_min of the uncertainty model
     points: Path | None = None  # a fused PLY; None = fuse the workspace now
     fusion: FusionOptions = field(default_factory=FusionOptions)
@@ -195,40 +200,53 @@ def delaunay_2d(points: np.ndarray):
     return tri
 
 
-def fill_gaps(r: Raster, low_radius_m: float = 0.0) -> Raster:
-    """Linearly interpolate empty cells inside the convex hull of the measured cells.
+def fill_gaps(r: Raster, low_tolerance_m: float | None = None, close_cells: int = 3) -> Raster:
+    """Linearly interpolate the holes: empty regions enclosed by measured cells.
 
-    With ``low_radius_m`` > 0 the gap-border heights are first replaced by the lowest
-    measured height within that radius (a square window), so a gap between a roof edge and
-    the ground -- the ground a building occludes -- is filled at the ground, not on a ramp.
+    Empty regions that reach the raster's edge lie outside the data footprint and stay empty;
+    gaps narrower than ``2 * close_cells`` do not count as reaching it.
+    With ``low_tolerance_m`` set, each hole is filled "low": border cells more than that
+    above the hole's ground level (10th percentile of its border heights) count as the
+    ground level, so the ground a building occludes is filled at the ground, not on a ramp
+    from the roof edge, while a hole inside a roof (all border at roof height) stays a roof.
     """
     from scipy import ndimage
     from scipy.interpolate import LinearNDInterpolator
     from scipy.spatial import QhullError
 
     measured = r.mask == MEASURED
-    empty = ~measured
-    if not empty.any() or measured.sum() < 3:
+    eight = np.ones((3, 3), bool)
+    # The footprint: the measured cells closed over ``close_cells`` (so chains of one-cell
+    # gaps, e.g. moire between pixel and cell grids, do not connect holes to the outside)
+    # with its holes filled. Empty cells inside it are the holes.
+    closed = ndimage.binary_closing(np.pad(measured, close_cells), structure=eight, iterations=close_cells)
+    footprint = ndimage.binary_fill_holes(closed[close_cells:-close_cells, close_cells:-close_cells] | measured)
+    holes = footprint & ~measured
+    if not holes.any() or measured.sum() < 3:
         return r
-    # Only measured cells touching a gap shape the interpolant inside it.
-    border = measured & ndimage.binary_dilation(empty, structure=np.ones((3, 3), bool))
+    labels, n = ndimage.label(holes, structure=eight)
+    # Only measured cells touching a hole shape the interpolant inside it.
+    border = measured & ndimage.binary_dilation(holes, structure=eight)
     br, bc = np.nonzero(border)
-    er, ec = np.nonzero(empty)
+    er, ec = np.nonzero(holes)
     try:
         tri = delaunay_2d(np.column_stack([bc, br]).astype(np.float64))
     except QhullError:  # all border cells on a line
         return r
-    query = np.column_stack([ec, er]).astype(np.float64)
     h_b = r.height[br, bc].astype(np.float64)
-    if low_radius_m > 0:
-        k = int(round(low_radius_m / r.gsd))
-        low = ndimage.minimum_filter(np.where(measured, r.height, np.inf), size=2 * k + 1)
-        h_fill = low[br, bc].astype(np.float64)
-    else:
-        h_fill = h_b
+    h_fill = h_b
+    if low_tolerance_m is not None:
+        # The hole each border cell touches (the largest label if it touches two).
+        hole_of = ndimage.maximum_filter(np.where(holes, labels, 0), footprint=eight)[br, bc]
+        order = np.lexsort((h_b, hole_of))
+        ids, start, counts = np.unique(hole_of[order], return_index=True, return_counts=True)
+        ground = np.empty(n + 1)
+        ground[ids] = _cell_quantile(h_b[order], start, counts, 0.10)
+        g = ground[hole_of]
+        h_fill = np.where(h_b > g + low_tolerance_m, g, h_b)
     ref = float(np.median(h_b))  # keeps the squares well conditioned
     values = np.column_stack([h_b - ref, (h_b - ref) ** 2, r.uncertainty[br, bc], h_fill - ref])
-    lin = LinearNDInterpolator(tri, values)(query)  # one point location for all four
+    lin = LinearNDInterpolator(tri, values)(np.column_stack([ec, er]).astype(np.float64))
     inside = np.isfinite(lin[:, 0])
     h, h2, u, hf = lin[inside].T
     spread2 = np.maximum(h2 - h ** 2, 0)  # barycentric variance of the triangle's corner heights
@@ -346,11 +364,11 @@ def make_dsm(ws: str | Path, out_tif: str | Path, opts: DsmOptions | None = None
     else:
         points = fuse_points(workspace, opts.fusion)
         points = remove_outliers(points, opts.fusion.outlier_neighbors, opts.fusion.outlier_std)
-    gsd = opts.gsd if opts.gsd is not None else estimate_gsd(workspace)
+    gsd = opts.gsd if opts.gsd is not None else opts.gsd_factor * estimate_gsd(workspace)
     raster = rasterize(points.xyz + georef.offset, points.sigma, points.confidence, gsd,
                        opts.percentile, opts.min_confidence_weight)
     if opts.fill:
-        raster = fill_gaps(raster, opts.fill_low_radius_m)
+        raster = fill_gaps(raster, opts.fill_low_tolerance_m)
     paths = write_dsm_products(raster, out_tif, georef.crs, opts.blocksize, opts.images)
     n_meas = int((raster.mask == MEASURED).sum())
     n_fill = int((raster.mask == FILLED).sum())

@@ -34,7 +34,7 @@ SUFFIXES = (".ply", ".obj", ".glb")
 class MeshOptions:
     method: str = "tsdf"  # "tsdf" or "poisson"
     voxel_size: float | None = None  # TSDF voxel in metres; None = voxel_gsd_factor x GSD
-    voxel_gsd_factor: float = 2.0
+    voxel_gsd_factor: float = 3.0  # 20 images of 1600 x 1200: ~2.5 M triangles
     sdf_trunc_voxels: float = 4.0
     min_weight: float = 1.5  # TSDF: voxels need this many integrated views (weight 1 each)
     poisson_depth: int = 10
@@ -87,6 +87,8 @@ def _tsdf(ws, opts: MeshOptions):
         blocks = grid.compute_unique_block_coordinates(d_img, K, extrinsic, 1.0, depth_max, trunc)
         grid.integrate(blocks, d_img, c_img, K, K, extrinsic, 1.0, depth_max, trunc)
     tri = grid.extract_triangle_mesh(weight_threshold=opts.min_weight).to_legacy()
+    if tri.has_vertex_colors():  # trilinear colour interpolation overshoots [0, 1] slightly
+        tri.vertex_colors = o3d.utility.Vector3dVector(np.clip(np.asarray(tri.vertex_colors), 0, 1))
     return tri, voxel
 
 

@@ -34,12 +34,12 @@ def _gt_on(ds):
 
 
 def test_dsm_georeferencing_and_accuracy(dsm):
-    # Auto GSD: depth 50-60 m over focal 120 px; median view depth 60 m -> 0.5 m.
-    assert dsm.gsd == pytest.approx(0.5)
+    # Auto cell: 2 x GSD; the median view depth 60 m over focal 120 px -> GSD 0.5 m.
+    assert dsm.gsd == pytest.approx(1.0)
     with rasterio.open(dsm.dsm) as ds:
         assert ds.crs.to_epsg() == EPSG and ds.nodata == NODATA and ds.dtypes[0] == "float32"
-        assert ds.res == (0.5, 0.5)
-        assert ds.transform.c % 0.5 == 0 and ds.transform.f % 0.5 == 0  # edges on multiples of the GSD
+        assert ds.res == (1.0, 1.0)
+        assert ds.transform.c % 1.0 == 0 and ds.transform.f % 1.0 == 0  # edges on multiples of the cell
         assert ds.tags(ns="IMAGE_STRUCTURE").get("LAYOUT") == "COG"
         h = ds.read(1)
         gt = _gt_on(ds)
@@ -79,29 +79,31 @@ def test_cell_statistics():
     assert unknown.uncertainty[0, 0] == 0.0
 
 
-def test_fill_gaps_is_linear_inside_the_hull_only():
+def test_fill_gaps_fills_holes_not_the_outside():
     yy, xx = np.mgrid[0:20, 0:20].astype(np.float32)
     plane = 0.5 * xx + 0.25 * yy
     mask = np.full((20, 20), MEASURED, np.uint8)
-    height = plane.copy()
-    mask[8:12, 8:12] = 0
-    height[8:12, 8:12] = np.nan
+    mask[8:12, 8:12] = 0  # a hole
+    mask[:, :3] = 0  # outside the footprint: reaches the raster edge
+    height = np.where(mask == MEASURED, plane, np.nan).astype(np.float32)
     unc = np.where(mask == MEASURED, 0.1, np.nan).astype(np.float32)
-    r = fill_gaps(Raster(height, unc, mask, 0.0, 20.0, 1.0))
-    assert np.all(r.mask[8:12, 8:12] == FILLED)
-    np.testing.assert_allclose(r.height[8:12, 8:12], plane[8:12, 8:12], atol=1e-4)
-    # Filled uncertainty adds the corner-height spread of the triangle to the interpolated 0.1;
-    # the gap's border spans at most 0.75 * 5 = 3.75 m, so the spread is below half of it.
-    assert np.all(r.uncertainty[8:12, 8:12] > 0.1)
-    assert np.all(r.uncertainty[8:12, 8:12] < np.hypot(0.1, 3.75 / 2))
-    # A cell outside the convex hull of the data stays empty.
-    h2 = plane.copy()
-    m2 = np.full((20, 20), MEASURED, np.uint8)
-    m2[:, :5] = 0
-    m2[0, 5:] = 0
-    h2[m2 == 0] = np.nan
-    r2 = fill_gaps(Raster(h2, np.where(m2 == MEASURED, 0.1, np.nan), m2, 0.0, 20.0, 1.0))
-    assert r2.mask[0, 0] == 0 and np.isnan(r2.height[0, 0])
+    for r in (fill_gaps(Raster(height, unc, mask, 0.0, 20.0, 1.0)),
+              fill_gaps(Raster(height, unc, mask, 0.0, 20.0, 1.0), low_tolerance_m=1.0)):
+        assert np.all(r.mask[8:12, 8:12] == FILLED) and np.all(r.mask[:, :3] == 0)
+        assert np.all(np.isnan(r.height[:, :3]))
+        # The hole's border spans 0.75 * 5 = 3.75 m, but its own 1-m tolerance band around
+        # the 10th percentile keeps part of the plane: the low fill is at or below linear.
+        assert np.all(r.height[8:12, 8:12] <= plane[8:12, 8:12] + 1e-4)
+    linear = fill_gaps(Raster(height, unc, mask, 0.0, 20.0, 1.0))
+    np.testing.assert_allclose(linear.height[8:12, 8:12], plane[8:12, 8:12], atol=1e-4)
+    # A one-cell crack from the hole to the outside (moire) does not make the hole "outside".
+    cracked = mask.copy()
+    cracked[10, 3:8] = 0
+    r = fill_gaps(Raster(np.where(cracked == MEASURED, plane, np.nan), unc, cracked, 0.0, 20.0, 1.0))
+    assert np.all(r.mask[10, 3:12] == FILLED) and np.all(r.mask[:, :3] == 0)
+    # Filled uncertainty adds the corner-height spread of the triangle to the interpolated 0.1.
+    assert np.all(linear.uncertainty[8:12, 8:12] > 0.1)
+    assert np.all(linear.uncertainty[8:12, 8:12] < np.hypot(0.1, 3.75 / 2))
 
 
 def test_hillshade_lights_slopes_facing_north_west():
@@ -156,19 +158,26 @@ def test_cli(ws, tmp_path):
 
 
 def test_low_fill_puts_occluded_ground_at_the_ground():
-    # Roof (10 m) on the west, ground (0 m) on the east, a 4-cell gap between them.
+    # Roof (10 m) on the west, ground (0 m) on the east, an enclosed 4-cell-wide gap between.
     height = np.zeros((10, 20), np.float32)
     height[:, :8] = 10.0
     mask = np.full((10, 20), MEASURED, np.uint8)
-    mask[:, 8:12] = 0
-    height[:, 8:12] = np.nan
+    mask[2:8, 8:12] = 0
+    height[mask == 0] = np.nan
     unc = np.where(mask == MEASURED, 0.1, np.nan).astype(np.float32)
     ramp = fill_gaps(Raster(height, unc, mask, 0.0, 10.0, 1.0))
-    low = fill_gaps(Raster(height, unc, mask, 0.0, 10.0, 1.0), low_radius_m=5.0)
-    assert 0.5 < np.nanmean(ramp.height[:, 8:12]) < 9.5  # linear: a ramp
-    np.testing.assert_allclose(low.height[:, 8:12], 0.0)  # low fill: the ground
-    np.testing.assert_allclose(low.uncertainty, ramp.uncertainty)  # same ambiguity either way
+    low = fill_gaps(Raster(height, unc, mask, 0.0, 10.0, 1.0), low_tolerance_m=1.0)
+    assert 0.5 < np.mean(ramp.height[2:8, 8:12]) < 9.5  # linear: a ramp
+    np.testing.assert_allclose(low.height[2:8, 8:12], 0.0)  # low fill: the ground
+    np.testing.assert_allclose(low.uncertainty, ramp.uncertainty)  # the same ambiguity either way
     assert low.uncertainty[5, 9] > 2.0
+    # A hole inside a roof stays at roof height.
+    roof = np.full((10, 10), 10.0, np.float32)
+    m = np.full((10, 10), MEASURED, np.uint8)
+    m[4:6, 4:6] = 0
+    roof[m == 0] = np.nan
+    r = fill_gaps(Raster(roof, np.where(m == MEASURED, 0.1, np.nan), m, 0.0, 10.0, 1.0), low_tolerance_m=1.0)
+    np.testing.assert_allclose(r.height[4:6, 4:6], 10.0)
 
 
 def test_precomputed_barycentric_transforms_match_scipy():

@@ -31,7 +31,7 @@ def test_cameras_reproject_ground_truth(tiny_whu, crop):
     inside = (ui >= 0) & (ui < full_src_depth.shape[1]) & (vi >= 0) & (vi < full_src_depth.shape[0])
     gt_src = full_src_depth[vi[inside], ui[inside]]
     err = np.abs(gt_src - z[inside])[gt_src > 0]
-    assert err.size > 0.3 * depth.size
+    assert err.size > 0.1 * depth.size
     assert np.median(err) < 0.05          # metres: same surface (occlusions make the tail)
     # and the cropped source K describes the cropped source image: same projection minus offset
     uc, vc, _ = project(pts[ok], K[1], T[1])

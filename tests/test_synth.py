@@ -106,7 +106,8 @@ def test_photometric_changes_between_views_but_not_geometry():
     c, _ = render_view(town, K, T, 160, 120, flat, seed=1)
     d, _ = render_view(town, K, T, 160, 120, flat, seed=2)
     assert np.array_equal(c, d)  # all per-view effects switched off: identical
-    shadowed, _ = render_view(town, K, T, 160, 120, RenderOptions(**{**flat.__dict__, "shadows": True}), seed=1)
+    with_shadows = RenderOptions(**{**flat.__dict__, "shadows": True})
+    shadowed, _ = render_view(town, K, T, 160, 120, with_shadows, seed=1)
     assert (shadowed.astype(int).sum(-1) < c.astype(int).sum(-1) - 30).mean() > 0.03  # cast shadows
 
 

@@ -116,7 +116,8 @@ def test_flight_is_deterministic(tmp_path):
     for rel in ("images/IMG_0001.JPG", "images/IMG_0003.JPG", "dsm_gt.tif", "truth.json"):
         assert (tmp_path / "a" / rel).read_bytes() == (tmp_path / "b" / rel).read_bytes()
     write_flight(tmp_path / "c", FlightOptions(n_images=3, width=160, height=120, seed=6))
-    assert (tmp_path / "a/images/IMG_0001.JPG").read_bytes() != (tmp_path / "c/images/IMG_0001.JPG").read_bytes()
+    first = "images/IMG_0001.JPG"
+    assert (tmp_path / "a" / first).read_bytes() != (tmp_path / "c" / first).read_bytes()
 
 
 def test_altitude_drift_and_oblique(tmp_path):

@@ -5,7 +5,7 @@ ORDER = 90
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("synth", help="generate synthetic aerial data (WHU-MVS dataset or drone flight)",
+    p = subparsers.add_parser("synth", help="generate synthetic aerial data (WHU-MVS set or drone flight)",
                               description="Write a synthetic WHU-MVS/LuoJia-MVS training set with "
                                           "ground-truth depth, or a synthetic drone flight.")
     sub = p.add_subparsers(dest="kind", metavar="KIND", required=True)

@@ -141,7 +141,8 @@ def write_depth(path: str | os.PathLike, depth: np.ndarray) -> None:
         raise SdlmvsError(f"{path}: depth must be (H, W), got shape {d.shape}")
     d = np.where(np.isfinite(d) & (d > 0), d, 0.0)
     if d.max(initial=0) > MAX_DEPTH:
-        raise SdlmvsError(f"{path}: depth {d.max():.1f} m exceeds the uint16 x 1/64 range ({MAX_DEPTH:.1f} m)")
+        raise SdlmvsError(f"{path}: depth {d.max():.1f} m exceeds the uint16 x 1/64 range "
+                          f"({MAX_DEPTH:.1f} m)")
     with atomic_path(path) as tmp:
         if not cv2.imwrite(str(tmp), np.rint(d * DEPTH_SCALE).astype(np.uint16)):
             raise SdlmvsError(f"{path}: cannot write depth PNG")
@@ -260,8 +261,8 @@ def list_samples(root: str | os.PathLike, n_views: int = 5) -> list[WhuSample]:
                 images = [_find_image(img_dir / str(v), name) for v in views]
                 cams = [root / "Cams" / scene / str(v) / f"{name}.txt" for v in views]
                 if any(p is None for p in images) or not all(c.is_file() for c in cams):
-                    logger.warning("%s/%s: image or camera missing in views %s, skipped", scene, name,
-                                   [v for v, p, c in zip(views, images, cams) if p is None or not c.is_file()])
+                    bad = [v for v, p, c in zip(views, images, cams) if p is None or not c.is_file()]
+                    logger.warning("%s/%s: image or camera missing in views %s, skipped", scene, name, bad)
                     continue
                 depths = [root / "Depths" / scene / str(v) / f"{name}.png" for v in views]
                 samples.append(WhuSample(scene=scene, name=name, views=views, images=images,

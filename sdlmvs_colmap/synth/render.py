@@ -73,21 +73,21 @@ def render_view(town: Town, K: np.ndarray, cam_from_world: np.ndarray, width: in
     depth = np.where(ok, t, 0).astype(np.float32).reshape(height, width)
 
     idx = np.flatnonzero(ok)
-    centre = rays[0, :3].astype(np.float64)
-    dirs = rays[idx, 3:].astype(np.float64)
-    tt = t[idx].astype(np.float64)
-    points = centre + dirs * tt[:, None]
+    dirs = rays[idx, 3:]
+    tt = t[idx]
+    # Hit points in float64: texture coordinates need millimetres at hundreds of metres.
+    points = rays[0, :3].astype(np.float64) + dirs * tt[:, None].astype(np.float64)
     prim = hit["primitive_ids"].numpy()[idx].astype(np.int64)
-    normals = hit["primitive_normals"].numpy()[idx].astype(np.float64)
-    ray_len = np.linalg.norm(dirs, axis=1)
-    cos_view = np.sum(normals * dirs, axis=1) / ray_len
+    normals = hit["primitive_normals"].numpy()[idx]
+    ray_len = np.sqrt(np.einsum("ij,ij->i", dirs, dirs))
+    cos_view = np.einsum("ij,ij->i", normals, dirs) / ray_len
     normals[cos_view > 0] *= -1  # face the camera, whatever the triangle winding
     cos_view = np.abs(cos_view)
     # Pixel footprint on the surface: (range / f) grown by the obliquity, capped at 8x.
-    footprint = tt * ray_len / K[0, 0] / np.maximum(cos_view, 0.125)
+    footprint = tt * ray_len / np.float32(K[0, 0]) / np.maximum(cos_view, 0.125)
     albedo = shade_albedo(town, points, prim, footprint)
 
-    sun = town.sun_dir
+    sun = town.sun_dir.astype(np.float32)
     n_dot_s = normals @ sun
     lit = n_dot_s > 0
     if o.shadows and lit.any():
@@ -97,8 +97,9 @@ def render_view(town: Town, K: np.ndarray, cam_from_world: np.ndarray, width: in
         shadow[:, 3:] = sun
         occluded = town.scene.test_occlusions(o3d.core.Tensor(shadow), tnear=0.01).numpy()
         lit[li[occluded]] = False
-    irradiance = o.sun * np.where(lit, n_dot_s, 0.0) + o.sky * (0.6 + 0.4 * normals[:, 2])
-    radiance = albedo * irradiance[:, None].astype(np.float32)
+    sky = np.float32(o.sky) * (0.6 + 0.4 * normals[:, 2])  # hemisphere light: less on walls
+    irradiance = np.float32(o.sun) * np.where(lit, n_dot_s, 0) + sky
+    radiance = albedo * irradiance[:, None]
     marker = town.material[prim] == MARKER
     radiance[marker] = 1.0  # unshaded, so a marker is the brightest thing in the image
 
@@ -111,9 +112,10 @@ def render_view(town: Town, K: np.ndarray, cam_from_world: np.ndarray, width: in
     gains = 1 + o.gain_sigma * rng.standard_normal(3)
     img = img.reshape(height, width, 3) * (exposure * gains).astype(np.float32)
     if o.vignetting:
-        u, v = np.meshgrid(np.arange(width) - (width - 1) / 2, np.arange(height) - (height - 1) / 2)
-        r2 = (u * u + v * v) / ((width - 1) ** 2 / 4 + (height - 1) ** 2 / 4)
-        img *= (1 - o.vignetting * r2).astype(np.float32)[..., None]
+        u = (np.arange(width, dtype=np.float32) - (width - 1) / 2) ** 2
+        v = (np.arange(height, dtype=np.float32) - (height - 1) / 2) ** 2
+        r2 = (v[:, None] + u[None, :]) / np.float32((width - 1) ** 2 / 4 + (height - 1) ** 2 / 4)
+        img *= (1 - np.float32(o.vignetting) * r2)[..., None]
     # Radiance -> 8-bit levels through a gamma curve; sunlit grass (~0.2) lands near 140 and
     # bright roofs only clip at the high end of the exposure spread.
     level = 255.0 * np.clip(1.3 * img, 0, 1) ** (1 / o.gamma)

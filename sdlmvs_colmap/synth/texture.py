@@ -67,7 +67,7 @@ class NoiseTile:
         lo = np.floor(lod).astype(np.int64)
         frac = (lod - lo).astype(np.float32)
         out = np.zeros(u.shape, np.float32)
-        for level in np.unique(lo):
+        for level in np.flatnonzero(np.bincount(lo)):
             sel = np.flatnonzero(lo == level)
             a = self._bilinear(int(level), u[sel], v[sel])
             b = self._bilinear(int(level) + 1, u[sel], v[sel])
@@ -149,7 +149,7 @@ def shade_albedo(town: Town, points: np.ndarray, prim: np.ndarray, footprint: np
     tex = textures_of(town)
     out = np.empty((len(points), 3), np.float32)
     mat = town.material[prim]
-    x, y, z = points[:, 0].astype(np.float64), points[:, 1].astype(np.float64), points[:, 2].astype(np.float64)
+    x, y, z = (points[:, k].astype(np.float64) for k in range(3))
 
     sel = np.flatnonzero(mat == GROUND)
     if len(sel):

@@ -99,7 +99,8 @@ class Town:
             import open3d as o3d
 
             scene = o3d.t.geometry.RaycastingScene()
-            scene.add_triangles(o3d.core.Tensor(self.vertices), o3d.core.Tensor(self.triangles.astype(np.uint32)))
+            scene.add_triangles(o3d.core.Tensor(self.vertices),
+                                o3d.core.Tensor(self.triangles.astype(np.uint32)))
             self._scene = scene
         return self._scene
 

@@ -1,0 +1,67 @@
+"""``sdlmvs reconstruct`` end to end on a synthetic flight: per-stage seconds, peak RSS, DSM accuracy.
+
+    nice -n 5 .venv/bin/python bench/end_to_end.py [--images 20] [--size 1600x1200] [--seed 4242] [--work DIR]
+
+Generates the flight (seed disjoint from training, kept in --work for reruns), runs
+reconstruct in a subprocess (so peak RSS is the run's own), scores ``dsm.tif`` against the
+generator's ground truth with eval-dsm over the inner footprint, and prints one JSON object.
+Target (issue #6): 20 images at 1600x1200 in <= 8 minutes on 2 CPU cores.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--images", type=int, default=20)
+    ap.add_argument("--size", default="1600x1200")
+    ap.add_argument("--max-size", type=int, default=1600)
+    ap.add_argument("--views", type=int, default=5)
+    ap.add_argument("--seed", type=int, default=4242)
+    ap.add_argument("--weights", default="default")
+    ap.add_argument("--work", type=Path, default=None)
+    ap.add_argument("--buffer", type=float, default=5.0, help="m trimmed off the footprint's edge for eval-dsm")
+    args = ap.parse_args()
+    width, height = (int(v) for v in args.size.lower().split("x"))
+    work = args.work or Path(tempfile.mkdtemp(prefix="sdlmvs_e2e_"))
+    flight, out = work / "flight", work / "out"
+
+    if not (flight / "truth.json").exists():
+        from sdlmvs_colmap.synth import FlightOptions, write_flight
+
+        write_flight(flight, FlightOptions(n_images=args.images, width=width, height=height, seed=args.seed))
+    t0 = time.perf_counter()
+    cmd = [sys.executable, "-m", "sdlmvs_colmap", "-q", "reconstruct", str(flight / "images"), "-o", str(out),
+           "--views", str(args.views), "--max-size", str(args.max_size), "--weights", args.weights, "--force"]
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise SystemExit(f"reconstruct failed: {proc.stderr.strip().splitlines()[-1]}")
+    peak_rss_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+
+    from sdlmvs_colmap.eval_dsm import EvalOptions, eval_dsm
+
+    report = json.loads((out / "report.json").read_text())
+    dsm_eval = eval_dsm(out / "dsm.tif", flight / "dsm_gt.tif", EvalOptions(buffer_m=args.buffer))
+    print(json.dumps({
+        "images": args.images, "size": [width, height], "max_size": args.max_size, "views": args.views,
+        "weights": args.weights, "weights_sha256": report["weights_sha256"],
+        "seconds_total": round(wall, 1),
+        "seconds_per_stage": {k: round(v["seconds"], 1) for k, v in report["stages"].items()},
+        "peak_rss_mb": round(peak_rss_mb),
+        "registered": report["images"]["registered"], "points": report["points"],
+        "dsm": report["dsm"], "dsm_vs_truth": dsm_eval,
+        "target_seconds": 480, "work": str(work),
+    }, indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,53 @@
+"""Training: the cascade loss, a tiny overfit, resumable checkpoints with their config."""
+import pytest
+import torch
+
+from sdlmvs_colmap.errors import SdlmvsError
+from sdlmvs_colmap.model import SDLMVS, SDLMVSConfig
+from sdlmvs_colmap.model.data import DataOptions, WhuDataset
+from sdlmvs_colmap.model.weights import read_checkpoint
+from sdlmvs_colmap.train import TrainOptions, cascade_loss, train
+
+
+def test_cascade_loss_weights_valid_pixels_only():
+    gt = torch.tensor([[[10.0, 20.0], [0.0, 30.0]]])
+    stages = [{"depth": torch.full((1, 2, 2), 12.0)}]
+    loss, per = cascade_loss({"stages": stages}, gt, torch.tensor([5.0]), torch.tensor([25.0]), (2.0,))
+    # valid: 10 and 20 (0 is invalid, 30 is beyond depth_max) -> mean(|12-10|, |12-20|) = 5
+    assert per == [5.0] and loss.item() == pytest.approx(10.0)
+
+
+def test_overfits_one_tiny_sample(tiny_whu):
+    torch.manual_seed(0)
+    item = WhuDataset(tiny_whu, DataOptions(views=3, crop=(128, 64)))[0]
+    b = {k: v[None] for k, v in item.items() if torch.is_tensor(v)}
+    cfg = SDLMVSConfig(planes=(16, 8, 4))
+    model = SDLMVS(cfg).train()
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    losses = []
+    for _ in range(40):
+        out = model(b["images"], b["intrinsics"], b["cam_from_world"], b["depth_min"], b["depth_max"])
+        loss, _ = cascade_loss(out, b["depth"], b["depth_min"], b["depth_max"], cfg.loss_weights)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert min(losses[-5:]) * 5 <= losses[0], losses
+
+
+def test_train_resumes_and_embeds_config(tiny_whu, tmp_path):
+    cfg = SDLMVSConfig(planes=(8, 8, 4), pss="off", dhd_range=False, interval="uniform")
+    opts = TrainOptions(views=3, steps=2, crop=(64, 32), val_every=2, val_scenes=1, val_samples=1,
+                        val_crop=(64, 32), snapshot_every=1)
+    last = train(tiny_whu, tmp_path / "run", opts, cfg)
+    ckpt = read_checkpoint(last)
+    assert ckpt["step"] == 2 and ckpt["config"] == cfg.to_dict() and "optimizer" in ckpt
+    assert (tmp_path / "run" / "snapshots" / "step_000002.pt").exists()
+    assert len(ckpt["history"]) == 1 and ckpt["history"][0]["step"] == 2
+    opts.steps = 3
+    ckpt2 = read_checkpoint(train(tiny_whu, tmp_path / "run", opts))   # config comes from the checkpoint
+    assert ckpt2["step"] == 3
+    changed = {k: v for k, v in ckpt2["model"].items() if not torch.equal(v, ckpt["model"][k])}
+    assert changed                                                   # it trained one more step
+    with pytest.raises(SdlmvsError, match="config differs"):
+        train(tiny_whu, tmp_path / "run", opts, SDLMVSConfig(planes=(8, 8, 4)))
