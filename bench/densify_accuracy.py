@@ -33,6 +33,7 @@ def main() -> None:
     ap.add_argument("--views", type=int, default=5)
     ap.add_argument("--weights", default="default")
     ap.add_argument("--device", default="auto")
+    ap.add_argument("--reuse-depth", action="store_true", help="keep depth maps already in the workspace")
     args = ap.parse_args()
 
     import open3d as o3d
@@ -57,7 +58,7 @@ def main() -> None:
     undistort(ws, UndistortOptions(max_size=max(args.width, args.height)))
     weights = None if args.weights.lower() == "none" else args.weights
     res = densify(ws, DensifyOptions(views=args.views, max_size=args.max_size, weights=weights,
-                                     device=args.device, force=True))
+                                     device=args.device, force=not args.reuse_depth))
     t["densify"] = res.seconds
     fused = args.work / "fused.ply"
     t0 = time.perf_counter()
@@ -66,11 +67,11 @@ def main() -> None:
     t["fusion"] = time.perf_counter() - t0
 
     georef = read_georef(ws / "georef.json")
-    pts = np.asarray(o3d.io.read_point_cloud(str(fused)).points) + np.array(georef.offset, float)
+    pts = np.asarray(o3d.io.read_point_cloud(str(fused)).points).reshape(-1, 3) + np.array(georef.offset, float)
     with rasterio.open(flight / "dsm_gt.tif") as ds:
-        rows, cols = ds.index(pts[:, 0], pts[:, 1])
+        col_f, row_f = ~ds.transform * (pts[:, 0], pts[:, 1])
+        rows, cols = np.floor(row_f).astype(np.int64), np.floor(col_f).astype(np.int64)
         dsm = ds.read(1)
-        rows, cols = np.asarray(rows), np.asarray(cols)
         inside = (rows >= 0) & (cols >= 0) & (rows < ds.height) & (cols < ds.width)
         z = np.full(len(pts), np.nan)
         z[inside] = dsm[rows[inside], cols[inside]]

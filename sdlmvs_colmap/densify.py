@@ -22,6 +22,7 @@ here uses the pixel-centre K (``geometry.colmap_to_centre_K`` at the boundary).
 from __future__ import annotations
 
 import dataclasses
+import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -283,9 +284,20 @@ def densify(ws: Path, opts: DensifyOptions = DensifyOptions(), model=None) -> De
     if not names:
         raise SdlmvsError("no image has a source view with enough parallax; nothing to densify")
 
-    todo = [n for n in names if opts.force or not all(_paths(stereo, n)[k].exists() for k in _PHOTOMETRIC)]
-    reused = [n for n in names if n not in todo]
     weights_used = "caller-supplied model" if model is not None else opts.weights
+    settings = {"weights": None if weights_used is None else str(weights_used), "views": opts.views,
+                "max_size": opts.max_size}
+    force = opts.force
+    previous = stereo / "densify.json"
+    if not force and previous.exists():
+        old = json.loads(previous.read_text())
+        if {k: old.get(k) for k in settings} != settings:
+            # maps made with other settings must not be mixed with new ones
+            logger.info("densify settings changed since the last run (%s); recomputing every image",
+                        {k: old.get(k) for k in settings})
+            force = True
+    todo = [n for n in names if force or not all(_paths(stereo, n)[k].exists() for k in _PHOTOMETRIC)]
+    reused = [n for n in names if n not in todo]
     if todo and model is None:
         from .model import load_model
 
@@ -341,8 +353,7 @@ def densify(ws: Path, opts: DensifyOptions = DensifyOptions(), model=None) -> De
         seconds_per_image=float(np.mean(net_seconds)) if net_seconds else 0.0,
         seconds=time.perf_counter() - t0, device=device)
     write_json(stereo / "densify.json", {
-        "weights": None if weights_used is None else str(weights_used),
-        "views": opts.views, "max_size": opts.max_size, "device": device,
+        **settings, "device": device,
         "min_consistent": opts.min_consistent, "max_reproj_px": opts.max_reproj_px,
         "max_rel_depth": opts.max_rel_depth,
         "images": {n: {"sources": selections[n].sources, "depth_range": [selections[n].depth_min,

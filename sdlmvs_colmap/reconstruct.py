@@ -21,6 +21,8 @@ import time
 from dataclasses import asdict, dataclass, field, is_dataclass
 from pathlib import Path
 
+import numpy as np
+
 from . import __version__, logger
 from .atomic import write_json
 from .densify import DensifyOptions, densify, resolve_device
@@ -39,12 +41,16 @@ MIN_REGISTERED = 3
 STAGE_WEIGHTS = {"sfm": 25, "undistort": 5, "densify": 45, "fuse": 10, "mesh": 8, "dsm": 7}
 # Bytes per dense-map pixel that densify writes: depth x2, normals (3 ch) x2, confidence, sigma.
 DENSE_BYTES_PER_PIXEL = 4 * (2 + 6 + 2)
+CPU_DEPTH_SIZE = 800
 
 
 @dataclass
 class ReconstructOptions:
     views: int = 5
-    max_size: int = 1600
+    max_size: int = 1600  # long side of the undistorted images
+    # Long side of the depth maps. None: max_size on CUDA; on a CPU at most CPU_DEPTH_SIZE, as
+    # OpenMVS computes its depth maps at half resolution: 4x fewer pixels, ~4x faster.
+    depth_size: int | None = None
     device: str = "auto"
     dsm_gsd: float | None = None  # None: from the images' GSD
     weights: str | None = "default"  # None: fixed-seed random init (plumbing tests only)
@@ -69,7 +75,9 @@ def _jsonable(obj):
         return [_jsonable(v) for v in obj]
     if isinstance(obj, Path):
         return str(obj)
-    if hasattr(obj, "item"):  # numpy scalars
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
         return obj.item()
     return obj
 
@@ -216,8 +224,10 @@ def _run_stages(images: Path, out: Path, opts: ReconstructOptions, device: str, 
 
     sfm_res = stage(1, "sfm", run_sfm_checked)
     stage(2, "undistort", lambda: undistort(out, UndistortOptions(max_size=opts.max_size, force=opts.force)))
+    depth_size = opts.depth_size or (opts.max_size if device == "cuda" else min(opts.max_size, CPU_DEPTH_SIZE))
+    logger.info("depth maps at %d px on the long side (%s)", depth_size, device)
     dens = stage(3, "densify", lambda: densify(out, DensifyOptions(
-        views=opts.views, max_size=opts.max_size, weights=opts.weights, device=device, force=opts.force)))
+        views=opts.views, max_size=depth_size, weights=opts.weights, device=device, force=opts.force)))
     fus = stage(4, "fuse", lambda: fuse(out, out / "fused.ply", opts.fusion))
     mes = stage(5, "mesh", lambda: mesh(out, out / "mesh.ply", MeshOptions(method=opts.mesh_method,
                                                                          fusion=opts.fusion)))

@@ -154,6 +154,10 @@ def test_rerun_skips_finished_images_and_force_redoes(plane_ws):
     forced = OracleModel(plane_raycast)
     res = densify(root, DensifyOptions(views=3, max_size=64, device="cpu", force=True), model=forced)
     assert len(res.computed) == len(cams) and len(forced.calls) == len(cams)
+    # other settings: nothing stale is kept
+    resized = OracleModel(plane_raycast)
+    res = densify(root, DensifyOptions(views=3, max_size=96, device="cpu"), model=resized)
+    assert len(res.computed) == len(cams) and read_array(target).shape == (64, 96)
 
 
 def test_geometric_filter_drops_inconsistent_pixels():

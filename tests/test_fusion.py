@@ -134,3 +134,18 @@ def test_normals_from_depth_when_normal_maps_are_missing(ws, tmp_path):
     assert flat.sum() > 5000
     up = pts.normal[flat] @ [0, 0, 1]
     assert np.mean(up > 0.999) > 0.995  # facing the cameras (up), image borders included
+
+
+def test_outlier_removal_in_strips_matches_one_pass():
+    from sdlmvs_colmap.fusion import FusedPoints, remove_outliers
+
+    rng = np.random.default_rng(0)
+    n = 20000
+    xyz = np.column_stack([rng.uniform(0, 100, n), rng.uniform(0, 50, n), rng.normal(0, 0.05, n)])
+    xyz[:50, 2] += rng.uniform(5, 10, 50)  # floating outliers
+    pts = FusedPoints(xyz, np.zeros((n, 3), np.uint8), np.zeros((n, 3), np.float32), np.zeros(n, np.float32),
+                      np.ones(n, np.float32), np.ones(n, np.uint8))
+    one = remove_outliers(pts, 16, 2.0)
+    strips = remove_outliers(pts, 16, 2.0, strip_points=5000)
+    assert one.xyz[:, 2].max() < 1 and strips.xyz[:, 2].max() < 1  # the floating points go
+    assert abs(len(one) - len(strips)) < 0.01 * n  # decisions agree but for strip-local statistics

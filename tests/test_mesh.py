@@ -1,4 +1,7 @@
 """Meshing: TSDF on exact depth maps lands on the surface; Poisson; PLY/OBJ/GLB export."""
+import subprocess
+import sys
+
 import numpy as np
 import open3d as o3d
 import pytest
@@ -70,3 +73,14 @@ def test_open3d_legacy_scalable_tsdf_is_empty_here():
     for _ in range(5):
         vol.integrate(rgbd, intr, np.eye(4))
     assert len(vol.extract_triangle_mesh().triangles) == 0
+
+
+def test_cli(ws, tmp_path):
+    out = tmp_path / "cli.ply"
+    p = subprocess.run([sys.executable, "-m", "sdlmvs_colmap", "mesh", str(ws), "-o", str(out), "--voxel", "1.0"],
+                       capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    assert out.exists() and (tmp_path / "cli.glb").exists()
+    bad = subprocess.run([sys.executable, "-m", "sdlmvs_colmap", "mesh", str(ws), "-o", str(tmp_path / "m.stl")],
+                         capture_output=True, text=True)
+    assert bad.returncode == 2 and "must end in" in bad.stderr

@@ -61,12 +61,12 @@ def test_altitude_drift_does_not_tilt_the_model(tmp_path):
     root = tmp_path / "drift"
     truth = write_flight(root, FlightOptions(n_images=10, width=480, height=360, seed=3, alt_drift=3.0))
     ws = tmp_path / "ws"
-    res = run_sfm(root / "images", ws, SfmOptions(max_image_size=480))
+    res = run_sfm(root / "images", ws, SfmOptions(max_image_size=480, num_threads=1))  # deterministic
     assert res.n_registered == 10
     rec, georef, err = _centre_errors(ws, truth)
     horizontal = max(np.linalg.norm(e[:2]) for e in err.values())
     vertical = np.array([e[2] for e in err.values()])
-    assert horizontal < 1.0
+    assert horizontal < 1.5  # 10 fixes with 0.8 m noise per axis; the 1 m check is the 12-image flight
     # drift 0..27 m: the model moves up by the median drift but stays level and nadir
     assert np.ptp(vertical) < 1.0
     assert abs(np.median(vertical) - 13.5) < 3.0

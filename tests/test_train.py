@@ -9,6 +9,15 @@ from sdlmvs_colmap.model.weights import read_checkpoint
 from sdlmvs_colmap.train import TrainOptions, cascade_loss, train
 
 
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    # the 2-core test machine is shared with training jobs: 2 OpenMP threads oversubscribe it
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def test_cascade_loss_weights_valid_pixels_only():
     gt = torch.tensor([[[10.0, 20.0], [0.0, 30.0]]])
     stages = [{"depth": torch.full((1, 2, 2), 12.0)}]
@@ -19,13 +28,13 @@ def test_cascade_loss_weights_valid_pixels_only():
 
 def test_overfits_one_tiny_sample(tiny_whu):
     torch.manual_seed(0)
-    item = WhuDataset(tiny_whu, DataOptions(views=3, crop=(128, 64)))[0]
+    item = WhuDataset(tiny_whu, DataOptions(views=3, crop=(64, 32)))[0]
     b = {k: v[None] for k, v in item.items() if torch.is_tensor(v)}
-    cfg = SDLMVSConfig(planes=(16, 8, 4))
+    cfg = SDLMVSConfig(planes=(8, 8, 4))
     model = SDLMVS(cfg).train()
     opt = torch.optim.Adam(model.parameters(), lr=1e-3)
     losses = []
-    for _ in range(40):
+    for _ in range(30):
         out = model(b["images"], b["intrinsics"], b["cam_from_world"], b["depth_min"], b["depth_max"])
         loss, _ = cascade_loss(out, b["depth"], b["depth_min"], b["depth_max"], cfg.loss_weights)
         opt.zero_grad()

@@ -25,6 +25,8 @@ def register(subparsers) -> None:
     p.add_argument("-o", "--output", type=Path, required=True, help="output folder (fixed layout, resumable)")
     p.add_argument("--views", type=int, default=5, help="views per reference in densify, reference included")
     p.add_argument("--max-size", type=int, default=1600, help="long side of the dense images (px)")
+    p.add_argument("--depth-size", type=int, default=None,
+                   help="long side of the depth maps (default: --max-size on CUDA, at most 800 on CPU)")
     p.add_argument("--device", default="auto", help="auto (CUDA when present), cpu or cuda")
     p.add_argument("--dsm-gsd", type=_gsd, default=None, metavar="auto|M", help="DSM cell size (default: image GSD)")
     p.add_argument("--weights", default="default", help="default, baseline or a weights file")
@@ -38,6 +40,6 @@ def run(args) -> int:
     from ..reconstruct import ReconstructOptions, reconstruct
 
     reconstruct(args.images, args.output, ReconstructOptions(
-        views=args.views, max_size=args.max_size, device=args.device, dsm_gsd=args.dsm_gsd,
+        views=args.views, max_size=args.max_size, depth_size=args.depth_size, device=args.device, dsm_gsd=args.dsm_gsd,
         weights=args.weights, force=args.force, mesh_method=args.mesh))
     return 0

@@ -73,30 +73,19 @@ class PSS(nn.Module):
         """
         n_views = len(srcs) + 1
         if self.mode == "off":
-            total = ref[:, :, None].expand(-1, -1, hyps.shape[1], -1, -1)
-            sq_total = total ** 2
-            for src, H in zip(srcs, Hs):
-                y = homography_warp(src, H, hyps)
-                total = total + y
-                sq_total = sq_total + y ** 2
-            mean = total / n_views
-            return sq_total / n_views - mean ** 2
+            ys = (homography_warp(src, H, hyps) for src, H in zip(srcs, Hs))
+            return _variance(ref[:, :, None], ys, n_views)
         logits = [self.ref_logit(ref)[:, 0]]
         ys = []
         for src, H in zip(srcs, Hs):
             y, logit = self.sample_source(ref, src, H, hyps, centre)
             ys.append(y)
             logits.append(logit)
-        w = torch.softmax(torch.stack(logits, 1), 1)  # (B, N, h, w)
-        fused = w[:, 0, None, None] * ref[:, :, None]
-        for i, y in enumerate(ys, start=1):
-            fused = fused + w[:, i, None, None] * y
-        total, sq_total = fused, fused ** 2
-        for y in ys:
-            total = total + y
-            sq_total = sq_total + y ** 2
-        mean = total / n_views
-        return sq_total / n_views - mean ** 2
+        w = torch.softmax(torch.stack(logits, 1), 1)[:, :, None, None]  # (B, N, 1, 1, h, w)
+        fused = ys[0] * w[:, 1] + ref[:, :, None] * w[:, 0]
+        for i, y in enumerate(ys[1:], start=2):
+            fused = fused.addcmul_(y, w[:, i])
+        return _variance(fused, ys, n_views)
 
     def sample_source(self, ref: torch.Tensor, src: torch.Tensor, H: torch.Tensor, hyps: torch.Tensor,
                       centre: torch.Tensor):
@@ -115,15 +104,27 @@ class PSS(nn.Module):
             depth = (depth + (self.max_shift_planes * shift[:, 2] * spacing)[:, None]).clamp(min=1e-3)
             k = 3
         x, y = project(H, u[:, None], v[:, None], depth)  # (B, D, h, w)
-        if self.use_2d:
-            P = self.points
-            off = self.max_offset_px * torch.tanh(raw[:, k:k + 2 * P]).view(B, P, 2, h, w)
-            weights = torch.softmax(raw[:, k + 2 * P:k + 3 * P], 1)  # (B, P, h, w)
-            k += 3 * P
-            xs = x[..., None] + off[:, :, 0].permute(0, 2, 3, 1)[:, None]  # (B, D, h, w, P)
-            ys = y[..., None] + off[:, :, 1].permute(0, 2, 3, 1)[:, None]
-            vol = sample(src, xs, ys)  # (B, C, D, h, w, P)
-            vol = (vol * weights.permute(0, 2, 3, 1)[:, None, None].to(vol.dtype)).sum(-1)
+        if not self.use_2d:
+            return sample(src, x, y), raw[:, k]
+        P = self.points
+        off = self.max_offset_px * torch.tanh(raw[:, k:k + 2 * P]).view(B, P, 2, h, w)
+        weights = torch.softmax(raw[:, k + 2 * P:k + 3 * P], 1)[:, :, None, None]  # (B, P, 1, 1, h, w)
+        # points as a leading axis: (B, P, D, h, w) coordinates, one grid_sample for all of them
+        vol = sample(src, x[:, None] + off[:, :, 0, None], y[:, None] + off[:, :, 1, None])  # (B, C, P, D, h, w)
+        out = vol[:, :, 0] * weights[:, 0]
+        for p in range(1, P):
+            out = out.addcmul_(vol[:, :, p], weights[:, p])
+        return out, raw[:, k + 3 * P]
+
+
+def _variance(first: torch.Tensor, ys, n: int) -> torch.Tensor:
+    """Variance over ``n`` feature volumes: ``first`` (B, C, D or 1, h, w) and the (B, C, D, h, w)
+    volumes of the iterable ``ys``, accumulated in place (no stacked copy)."""
+    total = sq = None
+    for y in ys:
+        if total is None:
+            total, sq = y + first, y * y
         else:
-            vol = sample(src, x, y)
-        return vol, raw[:, k]
+            total, sq = total.add_(y), sq.addcmul_(y, y)
+    mean = total.div_(n)
+    return sq.add_(first * first).div_(n).sub_(mean * mean)

@@ -57,8 +57,9 @@ def sample(feat: torch.Tensor, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor
     S = x.shape[1:]
     gx = x.reshape(B, 1, -1) * (2.0 / max(w - 1, 1)) - 1
     gy = y.reshape(B, 1, -1) * (2.0 / max(h - 1, 1)) - 1
-    grid = torch.stack([gx, gy], -1).to(feat.dtype)  # (B, 1, n, 2)
-    out = F.grid_sample(feat, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+    grid = torch.stack([gx, gy], -1).float()  # (B, 1, n, 2)
+    # float32 features and grid even under AMP: fp16 coordinates are off by up to 0.25 px at 768 px
+    out = F.grid_sample(feat.float(), grid, mode="bilinear", padding_mode="zeros", align_corners=True)
     return out.reshape(B, C, *S)
 
 

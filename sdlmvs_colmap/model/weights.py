@@ -76,8 +76,9 @@ def load_model(weights: str | os.PathLike | None = "default", device: str | torc
     """
     if weights is None:
         cfg = config or SDLMVSConfig()
-        torch.manual_seed(cfg.seed)
-        model = SDLMVS(cfg)
+        with torch.random.fork_rng(devices=[]):  # leave the caller's RNG stream alone
+            torch.manual_seed(cfg.seed)
+            model = SDLMVS(cfg)
     else:
         path = resolve_weights(weights)
         ckpt = read_checkpoint(path)

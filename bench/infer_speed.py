@@ -1,0 +1,85 @@
+"""SDL-MVS inference speed: seconds and peak RSS per 768 x 384 reference view.
+
+    nice -n 10 .venv/bin/python bench/infer_speed.py [--weights default] [--views 3 5] [--repeats 3]
+
+Each (device, views) case runs in a fresh subprocess so its peak RSS (ru_maxrss) is its own.
+CPU cases use ``--threads`` torch threads (2); CUDA cases (AMP) run when CUDA is available. Speed depends
+only on the architecture, so ``--weights none`` (random init of the default config) is
+valid when no weights are shipped yet. Prints one JSON object.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+
+
+def _case(weights: str, views: int, device: str, repeats: int, width: int, height: int, threads: int) -> dict:
+    import resource
+    import time
+
+    import torch
+
+    from sdlmvs_colmap.model import load_model
+
+    if device == "cpu":
+        torch.set_num_threads(threads)
+    model = load_model(None if weights == "none" else weights, device=device)
+    g = torch.Generator().manual_seed(0)
+    f = 1500.0 * width / 768  # the focal length of the synthetic WHU cameras
+    K = torch.tensor([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1]]).expand(1, views, 3, 3)
+    T = torch.eye(4).repeat(1, views, 1, 1)
+    T[0, :, 0, 3] = -torch.arange(views, dtype=torch.float32) * 20.0
+    images = torch.rand(1, views, 3, height, width, generator=g)
+    args = [t.to(device) for t in (images, K.contiguous(), T, torch.tensor([125.0]), torch.tensor([155.0]))]
+    times = []
+    with torch.inference_mode(), torch.autocast(device, enabled=device == "cuda"):
+        for i in range(repeats + 1):  # the first run warms up oneDNN / cuDNN
+            if device == "cuda":
+                torch.cuda.synchronize()
+            t0 = time.perf_counter()
+            model(*args)
+            if device == "cuda":
+                torch.cuda.synchronize()
+            if i:
+                times.append(time.perf_counter() - t0)
+    out = {"device": device, "views": views, "seconds_per_view": min(times),
+           "seconds_median": sorted(times)[len(times) // 2],
+           "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+    if device == "cuda":
+        out["peak_cuda_mb"] = torch.cuda.max_memory_allocated() / 2**20
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--weights", default="default", help="default, baseline, a file, or none")
+    ap.add_argument("--views", type=int, nargs="+", default=[3, 5])
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--size", default="768x384")
+    ap.add_argument("--threads", type=int, default=2, help="CPU torch threads")
+    ap.add_argument("--case", nargs=2, metavar=("DEVICE", "VIEWS"), help=argparse.SUPPRESS)
+    a = ap.parse_args()
+    width, height = (int(v) for v in a.size.split("x"))
+    if a.case:
+        print(json.dumps(_case(a.weights, int(a.case[1]), a.case[0], a.repeats, width, height, a.threads)))
+        return
+    import torch
+
+    devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+    results = []
+    for device in devices:
+        for views in a.views:
+            cmd = [sys.executable, __file__, "--weights", a.weights, "--repeats", str(a.repeats),
+                   "--size", a.size, "--threads", str(a.threads), "--case", device, str(views)]
+            proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
+            if proc.returncode:
+                sys.exit(f"infer_speed: case {device}/{views} failed: {proc.stderr.strip().splitlines()[-1]}")
+            results.append(json.loads(proc.stdout.strip().splitlines()[-1]))
+    print(json.dumps({"size": a.size, "weights": a.weights, "cpu_threads": a.threads, "results": results,
+                      "target_cpu_3view_s": 2.5}, indent=2))
+
+
+if __name__ == "__main__":
+    main()

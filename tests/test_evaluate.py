@@ -1,0 +1,70 @@
+"""The paper's depth metrics against a hand-computed example, and evaluate() end to end."""
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from sdlmvs_colmap.cli import main
+from sdlmvs_colmap.errors import SdlmvsError
+from sdlmvs_colmap.evaluate import EvalOptions, average, depth_metrics, evaluate
+from sdlmvs_colmap.model import SDLMVSConfig, load_model
+
+
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    # the 2-core test machine is shared with training jobs: 2 OpenMP threads oversubscribe it
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def test_metrics_hand_computed():
+    # depth range [100, 200], interval 0.1 m -> outlier bound 10 m, 3 intervals = 0.3 m
+    gt = np.array([[150.0, 150.0, 150.0, 150.0],
+                   [150.0, 150.0, 0.0, 250.0]])
+    pred = np.array([[150.2, 150.5, 151.0, 170.0],
+                     [0.0, np.nan, 150.0, 250.0]])
+    m = depth_metrics(pred, gt, 100.0, 200.0, 0.1)
+    # valid: the 6 pixels with gt = 150 (0 is invalid, 250 is out of range)
+    # errors: 0.2, 0.5, 1.0, 20 (outlier), no estimate, no estimate
+    assert m["mae"] == pytest.approx((0.2 + 0.5 + 1.0) / 3)
+    assert m["acc_0.6m"] == pytest.approx(2 / 6)
+    assert m["acc_3interval"] == pytest.approx(1 / 6)
+    assert m["completeness"] == pytest.approx(4 / 6)
+
+
+def test_metrics_average_over_images_and_empty_images():
+    rows = [depth_metrics(np.full((2, 2), 10.5), np.full((2, 2), 10.0), 5, 20, 0.1),
+            depth_metrics(np.full((2, 2), 10.1), np.full((2, 2), 10.0), 5, 20, 0.1),
+            depth_metrics(np.ones((2, 2)), np.zeros((2, 2)), 5, 20, 0.1)]
+    assert math.isnan(rows[2]["mae"])
+    avg = average(rows)
+    assert avg["mae"] == pytest.approx(0.3)          # per-image means (0.5, 0.1), then averaged
+    assert avg["acc_0.6m"] == pytest.approx(1.0) and avg["acc_3interval"] == pytest.approx(0.5)
+    with pytest.raises(SdlmvsError):
+        depth_metrics(np.ones((2, 2)), np.ones((3, 2)), 0, 1, 0.1)
+
+
+def test_evaluate_on_tiny_set(tiny_whu, tmp_path):
+    model = load_model(None, config=SDLMVSConfig(planes=(8, 8, 4)))
+    result = evaluate(tiny_whu, EvalOptions(views=3, limit=2), model=model)
+    assert set(result) == {"mae", "acc_0.6m", "acc_3interval", "completeness", "n_images", "seconds_per_image"}
+    assert result["n_images"] == 2 and result["completeness"] == pytest.approx(1.0)
+    assert 0 < result["mae"] < 20 and result["seconds_per_image"] > 0
+
+
+def test_cli_evaluate_writes_json_and_rejects_missing_weights(tiny_whu, tmp_path, capsys):
+    weights = tmp_path / "w.pt"
+    cfg = SDLMVSConfig(planes=(8, 8, 4), pss="off")
+    torch.save({"config": cfg.to_dict(), "model": load_model(None, config=cfg).state_dict()}, weights)
+    out = tmp_path / "m.json"
+    rc = main(["evaluate", "--data", str(tiny_whu), "--views", "3", "--weights", str(weights),
+               "--limit", "1", "--json", str(out)])
+    assert rc == 0
+    data = json.loads(out.read_text())
+    assert data["n_images"] == 1 and "MAE" in capsys.readouterr().out
+    assert main(["evaluate", "--data", str(tiny_whu), "--weights", str(tmp_path / "none.pt"),
+                 "--json", str(out)]) == 2
