@@ -22,7 +22,8 @@ from sdlmvs_colmap.georef import read_georef
 from sdlmvs_colmap.sfm import SfmOptions, run_sfm
 from sdlmvs_colmap.undistort import UndistortOptions, undistort
 
-IMAGES = Path("/work/shared/data/brighton_beach/images")
+# ../shared beside the repository, as in the development and CI checkouts.
+IMAGES = Path(__file__).resolve().parents[2] / "shared" / "data" / "brighton_beach" / "images"
 
 
 def main() -> None:

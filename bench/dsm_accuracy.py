@@ -29,23 +29,6 @@ SEED = 777
 TARGETS = {"median_abs_dz": 0.25, "completeness_1m": 0.90}
 
 
-def flight_town(truth: dict, options):
-    """The town ``write_flight`` rendered, rebuilt from the same seed and size rule.
-
-    write_flight does not return its town; this mirrors its choice and is checked against
-    dsm_gt.tif by :func:`check_town`, so a change in the generator fails loudly here.
-    """
-    from sdlmvs_colmap.synth import TownOptions, make_town
-    from sdlmvs_colmap.synth.cameras import ground_footprint
-
-    corners = np.concatenate([
-        ground_footprint(np.array(im["K"]), np.array(im["cam_from_world"]), im["width"], im["height"])
-        for im in truth["images"]])
-    town_opts = options.town or TownOptions(size=float(np.ceil((2 * float(np.abs(corners).max()) + 60) / 10) * 10))
-    seed = int(np.random.SeedSequence([int(options.seed), 0x70]).generate_state(1)[0])
-    return make_town(seed, town_opts)
-
-
 def check_town(town, truth: dict, gt_tif: Path) -> None:
     import rasterio
 
@@ -57,7 +40,7 @@ def check_town(town, truth: dict, gt_tif: Path) -> None:
     ours = town.dsm(x0, y0, x1, y1, cell).astype(np.float64) + truth["offset"][2]
     same = np.isclose(np.where(gt == nodata, np.nan, gt), ours, atol=1e-3, equal_nan=True)
     if same.mean() < 0.999:
-        raise SystemExit("bench: the rebuilt town does not match dsm_gt.tif; update flight_town()")
+        raise SystemExit("bench: the rebuilt town does not match dsm_gt.tif")
 
 
 def make_flight(work: Path, n_images: int, width: int, height: int, seed: int):
@@ -81,12 +64,12 @@ def build_gt_workspace(work: Path, flight: Path, truth: dict, opts, depth_scale:
     from sdlmvs_colmap.atomic import write_json
     from sdlmvs_colmap.geometry import centre_to_colmap_K, scale_centre_K
     from sdlmvs_colmap.io.colmap_bin import write_array
-    from sdlmvs_colmap.synth import RenderOptions, render_view
+    from sdlmvs_colmap.synth import RenderOptions, flight_town, render_view
 
     ws = work / f"{flight.name}_ws_d{depth_scale:g}_n{noise:g}"
     if (ws / "dense" / "sparse" / "images.bin").exists():
         return ws
-    town = flight_town(truth, opts)
+    town = flight_town(opts)
     check_town(town, truth, flight / "dsm_gt.tif")
     dense = ws / "dense"
     stereo = dense / "stereo"

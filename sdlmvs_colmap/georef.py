@@ -85,6 +85,8 @@ def read_georef(path: Path) -> Georef:
 
 def utm_epsg(lat: float, lon: float) -> int:
     """EPSG code of the WGS84 UTM zone containing (lat, lon): 326zz north, 327zz south."""
+    if not -80.0 <= lat <= 84.0:
+        raise SdlmvsError(f"latitude {lat} is outside the UTM range (-80..84)")
     zone = int(math.floor((lon + 180.0) / 6.0)) % 60 + 1
     if 56.0 <= lat < 64.0 and 3.0 <= lon < 12.0:  # Norway's widened zone 32V
         zone = 32

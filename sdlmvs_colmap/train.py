@@ -169,31 +169,36 @@ def train(data: str | os.PathLike, out_dir: str | os.PathLike, options: TrainOpt
     n = len(train_set)
     last_save = time.monotonic()
     bar = tqdm(total=o.steps, initial=step, desc=out_dir.name, unit="step", dynamic_ncols=True)
-    while step < o.steps:
-        epoch, pos = divmod(step, n)
-        order = np.random.default_rng([o.seed, epoch]).permutation(n)
-        train_set.set_epoch(epoch)
-        b = _to(_batch(train_set[int(order[pos])]), device)
-        with torch.autocast(device.type, enabled=device.type == "cuda"):
-            out = model(b["images"], b["intrinsics"], b["cam_from_world"], b["depth_min"], b["depth_max"])
-        loss, per_stage = cascade_loss(out, b["depth"], b["depth_min"], b["depth_max"], config.loss_weights)
-        optimizer.zero_grad(set_to_none=True)
-        scaler.scale(loss).backward()
-        scaler.step(optimizer)
-        scaler.update()
-        step += 1
-        bar.update(1)
-        bar.set_postfix(loss=f"{loss.item():.3f}", l1=f"{per_stage[-1]:.3f}")
-        if val_set is not None and (step % o.val_every == 0 or step == o.steps):
-            metrics = validate(model, val_set, o.val_samples, device)
-            history.append({"step": step, **metrics, "loss": loss.item()})
-            logger.info("step %d: val MAE %.3f m, <0.6 m %.3f", step, metrics["mae"], metrics["acc_0.6m"])
-        if o.snapshot_every and step % o.snapshot_every == 0:
-            with atomic_path(out_dir / "snapshots" / f"step_{step:06d}.pt") as tmp:
-                torch.save({"config": config.to_dict(), "model": model.state_dict(), "step": step}, tmp)
-        if time.monotonic() - last_save > o.checkpoint_every_s or step == o.steps:
-            save()
-            last_save = time.monotonic()
+    try:
+        while step < o.steps:
+            epoch, pos = divmod(step, n)
+            order = np.random.default_rng([o.seed, epoch]).permutation(n)
+            train_set.set_epoch(epoch)
+            b = _to(_batch(train_set[int(order[pos])]), device)
+            with torch.autocast(device.type, enabled=device.type == "cuda"):
+                out = model(b["images"], b["intrinsics"], b["cam_from_world"], b["depth_min"], b["depth_max"])
+            loss, per_stage = cascade_loss(out, b["depth"], b["depth_min"], b["depth_max"], config.loss_weights)
+            optimizer.zero_grad(set_to_none=True)
+            scaler.scale(loss).backward()
+            scaler.step(optimizer)
+            scaler.update()
+            step += 1
+            bar.update(1)
+            bar.set_postfix(loss=f"{loss.item():.3f}", l1=f"{per_stage[-1]:.3f}")
+            if val_set is not None and (step % o.val_every == 0 or step == o.steps):
+                metrics = validate(model, val_set, o.val_samples, device)
+                history.append({"step": step, **metrics, "loss": loss.item()})
+                logger.info("step %d: val MAE %.3f m, <0.6 m %.3f", step, metrics["mae"], metrics["acc_0.6m"])
+            if o.snapshot_every and step % o.snapshot_every == 0:
+                with atomic_path(out_dir / "snapshots" / f"step_{step:06d}.pt") as tmp:
+                    torch.save({"config": config.to_dict(), "model": model.state_dict(), "step": step}, tmp)
+            if time.monotonic() - last_save > o.checkpoint_every_s or step == o.steps:
+                save()
+                last_save = time.monotonic()
+    except KeyboardInterrupt:
+        save()  # Ctrl-C keeps every finished step: the rerun resumes here
+        logger.info("interrupted at step %d; checkpoint saved to %s", step, last)
+        raise
     bar.close()
     if not last.exists():
         save()

@@ -4,9 +4,7 @@ Sources follow COLMAP's PatchMatch heuristic (``mvs/model.cc``): rank the other 
 the number of 3D points they share with the reference, after dropping pairs whose 75th
 percentile triangulation angle is below 1 degree (too little parallax to measure depth).
 The depth range is the 1st-99th percentile of the reference's sparse point depths, widened
-by a quarter of its span on each side (at least 3 % of the depth). COLMAP widens by
-x0.75 / x1.25 instead, which for an aerial view 80 m above 25 m of relief doubles the range
-and wastes half the network's depth planes on empty air and solid ground. An image that sees too few points takes its range from its sources
+by 0.75 / 1.25. An image that sees too few points takes its range from its sources
 (union of their ranges) and is flagged ``fallback``.
 """
 from __future__ import annotations
@@ -28,8 +26,7 @@ class ViewOptions:
     min_triangulation_angle_deg: float = 1.0
     angle_percentile: float = 75.0
     depth_percentiles: tuple[float, float] = (1.0, 99.0)
-    depth_widen_span: float = 0.25  # margin on each side, as a fraction of the percentile span
-    depth_widen_min: float = 0.03  # ... and at least this fraction of the far percentile depth
+    depth_widen: tuple[float, float] = (0.75, 1.25)
     min_points: int = 20
 
 
@@ -94,8 +91,7 @@ def select_views(rec, opts: ViewOptions = ViewOptions()) -> dict[str, ViewSelect
         z = z[z > 0]
         if len(z) >= opts.min_points:
             lo, hi = np.percentile(z, opts.depth_percentiles)
-            margin = max(opts.depth_widen_span * (hi - lo), opts.depth_widen_min * hi)
-            own[i] = (float(max(lo - margin, 1e-3 * hi)), float(hi + margin))
+            own[i] = (float(lo * opts.depth_widen[0]), float(hi * opts.depth_widen[1]))
         else:
             own[i] = None
     valid_ranges = [r for r in own.values() if r is not None]

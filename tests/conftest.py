@@ -26,3 +26,16 @@ def tiny_flight(tmp_path_factory):
     root = tmp_path_factory.mktemp("tiny_flight")
     write_flight(root, FlightOptions(n_images=12, width=640, height=480, seed=0))
     return root
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _torch_threads():
+    """SDLMVS_TEST_THREADS=1 keeps torch from oversubscribing a machine that also trains."""
+    import os
+
+    import torch
+
+    n = os.environ.get("SDLMVS_TEST_THREADS")
+    if n:
+        torch.set_num_threads(int(n))
+    yield

@@ -12,15 +12,6 @@ from sdlmvs_colmap.evaluate import EvalOptions, average, depth_metrics, evaluate
 from sdlmvs_colmap.model import SDLMVSConfig, load_model
 
 
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    # the 2-core test machine is shared with training jobs: 2 OpenMP threads oversubscribe it
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def test_metrics_hand_computed():
     # depth range [100, 200], interval 0.1 m -> outlier bound 10 m, 3 intervals = 0.3 m
     gt = np.array([[150.0, 150.0, 150.0, 150.0],

@@ -10,14 +10,6 @@ from sdlmvs_colmap.model import weights as weights_mod
 from sdlmvs_colmap.model.layers import Conv3d
 
 
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    # the 2-core test machine is shared with training jobs: 2 OpenMP threads oversubscribe it
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
 SMALL = dict(planes=(8, 8, 4))
 
 

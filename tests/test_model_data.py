@@ -3,20 +3,10 @@ with the dataset's K / cam_from_world and projected into a source, lands on that
 surface (checked against the source's own GT depth), also after random crops."""
 import numpy as np
 import pytest
-import torch
 
 from sdlmvs_colmap.geometry import backproject, project
 from sdlmvs_colmap.io import whu
 from sdlmvs_colmap.model.data import DataOptions, WhuDataset
-
-
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    # the 2-core test machine is shared with training jobs: 2 OpenMP threads oversubscribe it
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 

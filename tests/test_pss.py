@@ -7,15 +7,6 @@ from sdlmvs_colmap.model import PSS
 from sdlmvs_colmap.model.warping import homography_warp, ref_to_src
 
 
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    # the 2-core test machine is shared with training jobs: 2 OpenMP threads oversubscribe it
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _stereo_pair(h=16, w=24, baseline=2.0, f=20.0):
     K = torch.tensor([[f, 0.0, (w - 1) / 2], [0.0, f, (h - 1) / 2], [0.0, 0.0, 1.0]])
     T_ref = torch.eye(4)

@@ -26,7 +26,7 @@ def _hashes(folder: Path) -> dict[str, str]:
 
 def _cmd(images: Path, out: Path) -> list[str]:
     return [sys.executable, "-m", "sdlmvs_colmap", "reconstruct", str(images), "-o", str(out),
-            "--max-size", "320", "--views", "3"]
+            "--max-size", "640", "--views", "3"]
 
 
 @pytest.fixture(scope="module")

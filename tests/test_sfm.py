@@ -11,7 +11,8 @@ from sdlmvs_colmap.cli import main
 from sdlmvs_colmap.errors import SdlmvsError
 from sdlmvs_colmap.sfm import SfmOptions, _matcher_for, run_sfm
 
-BRIGHTON = Path("/work/shared/data/brighton_beach/images")
+# shared/ lies beside the repository (development and CI checkouts alike).
+BRIGHTON = Path(__file__).resolve().parents[2] / "shared" / "data" / "brighton_beach" / "images"
 PHOTOS = ["DJI_0019.JPG", "DJI_0020.JPG", "DJI_0021.JPG", "DJI_0022.JPG"]
 
 

@@ -70,7 +70,9 @@ def test_odd_formats_are_normalised_and_corrupt_files_skipped(tmp_path):
 
 
 def test_real_dji_gps():
-    fix = read_gps(next(iter(sorted(__import__("pathlib").Path("/work/shared/data/brighton_beach/images").glob("*.JPG")))))
+    from test_sfm import BRIGHTON
+
+    fix = read_gps(sorted(BRIGHTON.glob("*.JPG"))[0])
     assert isinstance(fix, GpsFix)
     assert fix.lat == pytest.approx(46.843, abs=0.002) and fix.lon == pytest.approx(-91.995, abs=0.002)
     assert fix.alt == pytest.approx(198.3, abs=1.0)

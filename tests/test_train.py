@@ -9,15 +9,6 @@ from sdlmvs_colmap.model.weights import read_checkpoint
 from sdlmvs_colmap.train import TrainOptions, cascade_loss, train
 
 
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    # the 2-core test machine is shared with training jobs: 2 OpenMP threads oversubscribe it
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def test_cascade_loss_weights_valid_pixels_only():
     gt = torch.tensor([[[10.0, 20.0], [0.0, 30.0]]])
     stages = [{"depth": torch.full((1, 2, 2), 12.0)}]

@@ -64,10 +64,9 @@ def test_depth_range_brackets_the_scene(flight):
     rec, _ = flight
     for s in select_views(rec).values():
         assert not s.fallback
-        # 1st/99th percentile of depths 100 +- 2 m (about 95.3 / 104.7): span 9.4 m, so the
-        # margin is max(0.25 * 9.4, 0.03 * 104.7) = 3.1 m on each side
-        assert s.depth_min == pytest.approx(95.3 - 3.14, abs=0.6)
-        assert s.depth_max == pytest.approx(104.7 + 3.14, abs=0.6)
+        # 1st/99th percentile of depths 100 +- 2 m (about 95.3 / 104.7), widened x0.75 / x1.25
+        assert s.depth_min == pytest.approx(0.75 * 95.3, abs=1.0)
+        assert s.depth_max == pytest.approx(1.25 * 104.7, abs=1.2)
 
 
 def test_image_with_few_points_borrows_its_neighbours_range(flight):

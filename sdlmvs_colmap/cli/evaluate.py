@@ -7,18 +7,15 @@ ORDER = 81
 
 
 def register(subparsers) -> None:
-    from ..evaluate import EvalOptions
-
-    d = EvalOptions()
     p = subparsers.add_parser("evaluate", help="MAE, <0.6 m, <3-interval, completeness of SDL-MVS depth",
                               description=__doc__.splitlines()[0])
     p.add_argument("--data", type=Path, required=True, help="WHU-MVS or LuoJia-MVS root")
     p.add_argument("--format", choices=("whu", "luojia"), default="whu")
-    p.add_argument("--views", type=int, choices=(3, 5), default=d.views)
-    p.add_argument("--weights", default=d.weights, help="default, baseline or a weights/checkpoint file")
+    p.add_argument("--views", type=int, choices=(3, 5), default=3)
+    p.add_argument("--weights", default="default", help="default, baseline or a weights/checkpoint file")
     p.add_argument("--json", type=Path, required=True, help="output metrics JSON")
-    p.add_argument("--limit", type=int, default=d.limit, help="evaluate N samples spread over the set")
-    p.add_argument("--device", default=d.device, help="cpu or cuda (AMP on cuda)")
+    p.add_argument("--limit", type=int, default=0, help="evaluate N samples spread over the set")
+    p.add_argument("--device", default="cpu", help="cpu or cuda (AMP on cuda)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.set_defaults(func=run)
 

@@ -12,27 +12,25 @@ def _size(text: str) -> tuple[int, int]:
 
 
 def register(subparsers) -> None:
-    from ..train import TrainOptions
-
-    d = TrainOptions()
+    # Option defaults are left to TrainOptions (None here), so --help does not import torch.
     p = subparsers.add_parser("train", help="train the SDL-MVS network on WHU/LuoJia-format data",
                               description=__doc__.splitlines()[0])
     p.add_argument("--data", type=Path, required=True, help="WHU-MVS or LuoJia-MVS root")
     p.add_argument("--format", choices=("whu", "luojia"), default="whu")
     p.add_argument("--out", type=Path, required=True, help="run folder (checkpoint, history)")
-    p.add_argument("--views", type=int, default=d.views)
+    p.add_argument("--views", type=int, default=None)
     p.add_argument("--pss", choices=("both", "3d", "2d", "off"), default="both")
     p.add_argument("--dhd-range", choices=("on", "off"), default="on", help="deformable (on) or fixed range")
     p.add_argument("--interval", choices=("clid", "sid", "uniform"), default="clid")
-    p.add_argument("--steps", type=int, default=d.steps, help="total steps (batch 1)")
-    p.add_argument("--lr", type=float, default=d.lr)
-    p.add_argument("--crop", type=_size, default=d.crop, help="training crop WxH, multiples of 16")
-    p.add_argument("--val-every", type=int, default=d.val_every)
-    p.add_argument("--checkpoint-every", type=float, default=d.checkpoint_every_s, help="seconds")
+    p.add_argument("--steps", type=int, default=None, help="total steps (batch 1)")
+    p.add_argument("--lr", type=float, default=None)
+    p.add_argument("--crop", type=_size, default=None, help="training crop WxH, multiples of 16")
+    p.add_argument("--val-every", type=int, default=None)
+    p.add_argument("--checkpoint-every", type=float, default=None, help="seconds")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
-    p.add_argument("--device", default=d.device, help="cpu or cuda (AMP on cuda)")
+    p.add_argument("--device", default=None, help="cpu or cuda (AMP on cuda)")
     p.add_argument("--init", default=None, help="checkpoint to start from when RUN_DIR has none")
-    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--seed", type=int, default=None)
     p.set_defaults(func=run)
 
 
@@ -41,10 +39,11 @@ def run(args) -> int:
     from ..train import TrainOptions, train
 
     config = SDLMVSConfig(pss=args.pss, dhd_range=args.dhd_range == "on", interval=args.interval,
-                          seed=args.seed)
-    options = TrainOptions(views=args.views, steps=args.steps, lr=args.lr, crop=args.crop,
-                           val_every=args.val_every, checkpoint_every_s=args.checkpoint_every,
-                           seed=args.seed, threads=args.threads, device=args.device, init=args.init)
+                          seed=args.seed or 0)
+    given = dict(views=args.views, steps=args.steps, lr=args.lr, crop=args.crop, val_every=args.val_every,
+                 checkpoint_every_s=args.checkpoint_every, seed=args.seed, threads=args.threads,
+                 device=args.device, init=args.init)
+    options = TrainOptions(**{k: v for k, v in given.items() if v is not None})
     last = train(args.data, args.out, options, config, data_format=args.format)
     print(last)
     return 0

@@ -22,6 +22,7 @@ import numpy as np
 from .. import logger
 from ..atomic import atomic_path, write_json
 from ..errors import SdlmvsError
+from ..georef import utm_epsg
 from .cameras import aerial_camera, ground_footprint, pinhole_K
 from .render import RenderOptions, render_view
 from .town import Town, TownOptions, make_town
@@ -59,14 +60,6 @@ class FlightOptions:
     seed: int = 0
     town: TownOptions | None = None     # None: default town sized to cover the flight
     render: RenderOptions = field(default_factory=RenderOptions)
-
-
-def utm_epsg(lat: float, lon: float) -> int:
-    """EPSG code of the WGS84 / UTM zone containing (lat, lon)."""
-    if not (-80.0 <= lat <= 84.0):
-        raise SdlmvsError(f"latitude {lat} is outside the UTM range (-80..84)")
-    zone = int(np.floor((lon + 180.0) / 6.0)) % 60 + 1
-    return (32600 if lat >= 0 else 32700) + zone
 
 
 def focal_pixels(o: FlightOptions) -> float:
