@@ -239,7 +239,7 @@ def _run_stages(images: Path, out: Path, opts: ReconstructOptions, device: str, 
         logger.warning("the model is not georeferenced (no GPS in the photos): no DSM is written")
         dsm = None
     progress.done = progress.total
-    logger.info("[done] 100 %% overall")
+    logger.info("[done] 100 % overall")
     return _finish(images, out, opts, device, sfm_res, dens, fus, mes, dsm, stages, georef)
 
 
