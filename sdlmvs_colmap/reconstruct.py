@@ -179,16 +179,19 @@ def reconstruct(images: Path, out: Path, opts: ReconstructOptions | None = None)
     state.mkdir(exist_ok=True)
     write_json(state / "project.json", {"images": str(images.resolve()), "version": __version__})
 
+    # log.txt gets the full INFO log whatever the console shows; reruns append to it.
     log_handler = logging.FileHandler(out / "log.txt", encoding="utf-8")
     log_handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
+    log_handler.setLevel(logging.INFO)
     logger.addHandler(log_handler)
-    if logger.level == logging.NOTSET or logger.level > logging.INFO:
-        log_handler.setLevel(logging.INFO)
+    old_level = logger.level
+    logger.setLevel(min(old_level or logging.INFO, logging.INFO))
     logger.info("sdlmvs-colmap %s: %s -> %s on %s", __version__, images, out, device)
     try:
         report = _run_stages(images, out, opts, device, state)
     finally:
         logger.removeHandler(log_handler)
+        logger.setLevel(old_level)
         log_handler.close()
     return ReconstructResult(out=out, report=report)
 

@@ -54,6 +54,7 @@ def setup_logging(debug: bool = False, quiet: bool = False) -> None:
     level = logging.DEBUG if debug else logging.WARNING if quiet else logging.INFO
     handler = _StderrHandler()
     handler.setFormatter(logging.Formatter("%(asctime)s %(levelname).1s %(message)s", "%H:%M:%S"))
+    handler.setLevel(level)
     logger.handlers[:] = [handler]
     logger.setLevel(level)
     logger.propagate = False
