@@ -28,7 +28,9 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=4242)
     ap.add_argument("--weights", default="default")
     ap.add_argument("--work", type=Path, default=None)
-    ap.add_argument("--buffer", type=float, default=5.0, help="m trimmed off the footprint's edge for eval-dsm")
+    ap.add_argument("--buffer", type=float, default=2.0, help="m trimmed off the inner footprint for eval-dsm")
+    ap.add_argument("--min-cover", type=int, default=3, help="inner footprint: GT cells seen by this many images")
+    ap.add_argument("--reuse", action="store_true", help="score an existing run in --work instead of rerunning")
     args = ap.parse_args()
     width, height = (int(v) for v in args.size.lower().split("x"))
     work = args.work or Path(tempfile.mkdtemp(prefix="sdlmvs_e2e_"))
@@ -38,25 +40,31 @@ def main() -> None:
         from sdlmvs_colmap.synth import FlightOptions, write_flight
 
         write_flight(flight, FlightOptions(n_images=args.images, width=width, height=height, seed=args.seed))
-    t0 = time.perf_counter()
-    cmd = [sys.executable, "-m", "sdlmvs_colmap", "-q", "reconstruct", str(flight / "images"), "-o", str(out),
-           "--views", str(args.views), "--max-size", str(args.max_size), "--weights", args.weights, "--force"]
-    proc = subprocess.run(cmd, capture_output=True, text=True)
-    wall = time.perf_counter() - t0
-    if proc.returncode != 0:
-        raise SystemExit(f"reconstruct failed: {proc.stderr.strip().splitlines()[-1]}")
-    peak_rss_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    wall = peak_rss_mb = None
+    if not (args.reuse and (out / "report.json").exists()):
+        t0 = time.perf_counter()
+        cmd = [sys.executable, "-m", "sdlmvs_colmap", "-q", "reconstruct", str(flight / "images"), "-o", str(out),
+               "--views", str(args.views), "--max-size", str(args.max_size), "--weights", args.weights, "--force"]
+        proc = subprocess.run(cmd, capture_output=True, text=True)
+        wall = time.perf_counter() - t0
+        if proc.returncode != 0:
+            raise SystemExit(f"reconstruct failed: {proc.stderr.strip().splitlines()[-1]}")
+        peak_rss_mb = round(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024)
+
+    from dsm_accuracy import inner_footprint_mask  # bench/ sibling: cells seen by >= min_cover images
 
     from sdlmvs_colmap.eval_dsm import EvalOptions, eval_dsm
 
     report = json.loads((out / "report.json").read_text())
-    dsm_eval = eval_dsm(out / "dsm.tif", flight / "dsm_gt.tif", EvalOptions(buffer_m=args.buffer))
+    truth = json.loads((flight / "truth.json").read_text())
+    mask = inner_footprint_mask(truth, flight / "dsm_gt.tif", work / "inner_mask.tif", args.min_cover)
+    dsm_eval = eval_dsm(out / "dsm.tif", flight / "dsm_gt.tif", EvalOptions(mask=mask, buffer_m=args.buffer))
     print(json.dumps({
         "images": args.images, "size": [width, height], "max_size": args.max_size, "views": args.views,
         "weights": args.weights, "weights_sha256": report["weights_sha256"],
-        "seconds_total": round(wall, 1),
+        "seconds_total": None if wall is None else round(wall, 1),
         "seconds_per_stage": {k: round(v["seconds"], 1) for k, v in report["stages"].items()},
-        "peak_rss_mb": round(peak_rss_mb),
+        "peak_rss_mb": peak_rss_mb,
         "registered": report["images"]["registered"], "points": report["points"],
         "dsm": report["dsm"], "dsm_vs_truth": dsm_eval,
         "target_seconds": 480, "work": str(work),
