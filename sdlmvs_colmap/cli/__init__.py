@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import pkgutil
 import sys
 
@@ -67,6 +68,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help(sys.stderr)
         return 2
     setup_logging(args.debug, args.quiet)
+    # COLMAP's own INFO log (glog) would drown ours; it reads this before pycolmap's first import.
+    os.environ.setdefault("GLOG_minloglevel", "0" if args.debug else "1")
     try:
         return int(args.func(args) or 0)
     except SdlmvsError as e:
