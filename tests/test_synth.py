@@ -10,24 +10,9 @@ from sdlmvs_colmap.io import whu
 from sdlmvs_colmap.synth import (RenderOptions, TownOptions, WhuOptions, aerial_camera, make_town,
                                  pinhole_K, render_view, write_whu_dataset)
 from sdlmvs_colmap.synth.town import add_marker
+from sdlmvs_colmap.synth.whu_writer import reprojection_disagreement
 
 EMPTY = TownOptions(size=80.0, building_fill=0.0, tree_density=0.0)
-
-
-def _sample_disagreement(sample):
-    """Relative |z_ref->src - depth_src| / depth_src at every ref pixel visible in each source."""
-    ref_cam = whu.read_camera(sample.cams[0])
-    ref_depth = whu.read_depth(sample.depths[0])
-    pts = backproject(ref_depth.astype(np.float64), ref_cam.K, ref_cam.cam_from_world)
-    out = []
-    for cam_p, dep_p in zip(sample.cams[1:], sample.depths[1:]):
-        cam, depth = whu.read_camera(cam_p), whu.read_depth(dep_p)
-        u, v, z = project(pts, cam.K, cam.cam_from_world)
-        ui, vi = np.rint(u), np.rint(v)
-        ok = (ref_depth > 0) & (ui >= 0) & (vi >= 0) & (ui < cam.width) & (vi < cam.height)
-        d = depth[vi[ok].astype(int), ui[ok].astype(int)]
-        out.append(np.abs(z[ok] - d) / np.maximum(d, 1e-6))
-    return np.concatenate(out)
 
 
 def test_ground_truth_depths_agree_across_views(tiny_whu):
@@ -35,7 +20,7 @@ def test_ground_truth_depths_agree_across_views(tiny_whu):
     assert len(samples) == 4
     all_rel = []
     for s in samples:
-        rel = _sample_disagreement(s)
+        rel = reprojection_disagreement(s)
         assert rel.size > 5000  # the views overlap
         assert np.median(rel) < 1e-3
         all_rel.append(rel)
@@ -197,7 +182,7 @@ def test_oblique_sources_look_at_the_reference(tmp_path):
         cam = whu.read_camera(cam_p)
         axis = cam.cam_from_world[2, :3]  # optical axis in the world
         assert np.degrees(np.arccos(-axis[2])) == pytest.approx(30.0, abs=4.0)
-    assert np.median(_sample_disagreement(s)) < 1e-3
+    assert np.median(reprojection_disagreement(s)) < 1e-3
     assert ref.depth_min > 0
 
 
