@@ -7,7 +7,7 @@ from pathlib import Path
 ORDER = 44
 
 
-def _gsd(text: str) -> float | None:
+def parse_gsd(text: str) -> float | None:
     """``--gsd``: "auto" (None) or a positive number of metres."""
     if text == "auto":
         return None
@@ -30,7 +30,7 @@ def register(subparsers) -> None:
                               description=__doc__.splitlines()[0])
     p.add_argument("ws", type=Path, help="georeferenced dense workspace: WS or WS/dense")
     p.add_argument("-o", "--output", type=Path, required=True, help="output .tif")
-    p.add_argument("--gsd", type=_gsd, default=None, metavar="auto|M",
+    p.add_argument("--gsd", type=parse_gsd, default=None, metavar="auto|M",
                    help="cell size in metres (default auto: the depth maps' ground sample distance)")
     p.add_argument("--percentile", type=float, default=d.percentile, help="per-cell height percentile")
     p.add_argument("--no-fill", action="store_true", help="leave gaps as nodata")

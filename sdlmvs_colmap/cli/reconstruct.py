@@ -3,19 +3,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from .dsm import parse_gsd
+
 ORDER = 5
-
-
-def _gsd(text: str):
-    if text == "auto":
-        return None
-    try:
-        value = float(text)
-    except ValueError:
-        raise __import__("argparse").ArgumentTypeError(f"expected 'auto' or metres, got {text!r}") from None
-    if value <= 0:
-        raise __import__("argparse").ArgumentTypeError("the DSM cell size must be positive")
-    return value
 
 
 def register(subparsers) -> None:
@@ -28,7 +18,7 @@ def register(subparsers) -> None:
     p.add_argument("--depth-size", type=int, default=None,
                    help="long side of the depth maps (default: --max-size on CUDA, at most 800 on CPU)")
     p.add_argument("--device", default="auto", help="auto (CUDA when present), cpu or cuda")
-    p.add_argument("--dsm-gsd", type=_gsd, default=None, metavar="auto|M", help="DSM cell size (default: image GSD)")
+    p.add_argument("--dsm-gsd", type=parse_gsd, default=None, metavar="auto|M", help="DSM cell size (default: image GSD)")
     p.add_argument("--weights", default="default", help="default, baseline or a weights file")
     p.add_argument("--mesh", choices=("tsdf", "poisson"), default="tsdf", help="meshing method")
     p.add_argument("--force", action="store_true",
