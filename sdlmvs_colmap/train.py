@@ -47,6 +47,10 @@ class TrainOptions:
     threads: int | None = None
     device: str = "cpu"
     init: str | None = None          # checkpoint to start from when RUN_DIR has none
+    # flight-like augmentation (model/data.py): random view count, resize and COLMAP-style range
+    min_views: int | None = None
+    scale_range: tuple[float, float] | None = None
+    colmap_range_prob: float = 0.0
 
 
 def cascade_loss(outputs: dict, depth_gt: torch.Tensor, depth_min: torch.Tensor, depth_max: torch.Tensor,
@@ -119,6 +123,8 @@ def train(data: str | os.PathLike, out_dir: str | os.PathLike, options: TrainOpt
     o = options or TrainOptions()
     if data_format not in ("whu", "luojia"):
         raise SdlmvsError(f"unknown data format {data_format!r} (use whu or luojia)")
+    if o.min_views is not None and not 2 <= o.min_views <= o.views:
+        raise SdlmvsError(f"min_views must lie in [2, views={o.views}], got {o.min_views}")
     if o.threads:
         torch.set_num_threads(o.threads)
     out_dir = Path(out_dir)
@@ -151,11 +157,16 @@ def train(data: str | os.PathLike, out_dir: str | os.PathLike, options: TrainOpt
         logger.info("resuming from %s at step %d", start, step)
 
     train_samples, val_samples = split_samples(data, o.views, o.val_scenes)
-    train_set = WhuDataset(data, DataOptions(o.views, tuple(o.crop), True, True, o.seed), train_samples)
-    val_set = WhuDataset(data, DataOptions(o.views, tuple(o.val_crop), False, False, o.seed), val_samples) \
-        if val_samples else None
-    logger.info("training on %d samples (%d held out), %d views, crop %s, device %s",
-                len(train_set), len(val_samples), o.views, o.crop, device)
+    train_set = WhuDataset(data, DataOptions(
+        o.views, tuple(o.crop), True, True, o.seed, min_views=o.min_views,
+        scale_range=tuple(o.scale_range) if o.scale_range else None,
+        colmap_range_prob=o.colmap_range_prob), train_samples)
+    # validation stays at the WHU setting (fewest views, camera-file ranges) so runs compare
+    val_set = WhuDataset(data, DataOptions(o.min_views or o.views, tuple(o.val_crop), False, False, o.seed),
+                         val_samples) if val_samples else None
+    logger.info("training on %d samples (%d held out), %s views, crop %s, device %s",
+                len(train_set), len(val_samples),
+                f"{o.min_views}-{o.views}" if o.min_views else o.views, o.crop, device)
 
     def save():
         payload = {"config": config.to_dict(), "model": model.state_dict(),

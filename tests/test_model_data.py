@@ -1,18 +1,19 @@
 """The torch dataset keeps WHU cameras consistent: GT depth of the reference, back-projected
 with the dataset's K / cam_from_world and projected into a source, lands on that source's
-surface (checked against the source's own GT depth), also after random crops."""
+surface (checked against the source's own GT depth), also after random crops and resizes.
+The flight-like augmentations (view count, COLMAP-style range) stay inside their bounds."""
 import numpy as np
 import pytest
 
 from sdlmvs_colmap.geometry import backproject, project
 from sdlmvs_colmap.io import whu
-from sdlmvs_colmap.model.data import DataOptions, WhuDataset
+from sdlmvs_colmap.model.data import DataOptions, WhuDataset, colmap_like_range
 
 
-
-@pytest.mark.parametrize("crop", [None, (128, 64)])
-def test_cameras_reproject_ground_truth(tiny_whu, crop):
-    ds = WhuDataset(tiny_whu, DataOptions(views=3, crop=crop, random_crop=crop is not None, jitter=True, seed=5))
+@pytest.mark.parametrize("crop,scale", [(None, None), ((128, 64), None), ((128, 64), (0.6, 0.9))])
+def test_cameras_reproject_ground_truth(tiny_whu, crop, scale):
+    ds = WhuDataset(tiny_whu, DataOptions(views=3, crop=crop, random_crop=crop is not None, jitter=True, seed=5,
+                                          scale_range=scale))
     item = ds[1]
     sample = ds.samples[1]
     K = item["intrinsics"].double().numpy()
@@ -35,9 +36,48 @@ def test_cameras_reproject_ground_truth(tiny_whu, crop):
     assert np.median(err) < 0.05          # metres: same surface (occlusions make the tail)
     # and the cropped source K describes the cropped source image: same projection minus offset
     uc, vc, _ = project(pts[ok], K[1], T[1])
-    shift_u, shift_v = np.median(u - uc), np.median(v - vc)
-    assert shift_u == pytest.approx(round(shift_u), abs=1e-3) and shift_v == pytest.approx(round(shift_v), abs=1e-3)
+    if scale is None:
+        shift_u, shift_v = np.median(u - uc), np.median(v - vc)
+        assert shift_u == pytest.approx(round(shift_u), abs=1e-3)
+        assert shift_v == pytest.approx(round(shift_v), abs=1e-3)
+    else:  # pixel centres scale about the image corner: u' = (u + 0.5) s - 0.5 - crop offset
+        s = K[1][0, 0] / src_cam.K[0, 0]
+        assert 0.6 - 1e-3 <= s <= 0.9 + 1e-3
+        off = (u + 0.5) * s - 0.5 - uc
+        assert np.ptp(off) < 1e-3 and off[0] == pytest.approx(round(off[0]), abs=1e-3)
     assert np.allclose(T[1], src_cam.cam_from_world, atol=1e-4)
+
+
+def test_resize_keeps_the_pixel_centre_convention(tiny_whu):
+    """A 0.5x resize maps source pixel centre u to (u + 0.5) / 2 - 0.5, in K and in the image."""
+    full = WhuDataset(tiny_whu, DataOptions(views=3))[0]
+    half = WhuDataset(tiny_whu, DataOptions(views=3, scale_range=(0.5, 0.5)))[0]
+    assert half["images"].shape[-2:] == (64, 128) and half["depth"].shape == (64, 128)
+    K, Kh = full["intrinsics"][0].double(), half["intrinsics"][0].double()
+    assert float(Kh[0, 0]) == pytest.approx(float(K[0, 0]) / 2)
+    assert float(Kh[0, 2]) == pytest.approx((float(K[0, 2]) + 0.5) / 2 - 0.5)
+    # nearest-exact depth: half-res pixel (i, j) holds full-res pixel (2i + 1, 2j + 1)
+    assert (half["depth"] == full["depth"][1::2, 1::2]).all()
+
+
+def test_view_count_and_colmap_range_augmentations(tiny_whu):
+    opts = DataOptions(views=5, min_views=3, colmap_range_prob=1.0, seed=3)
+    ds = WhuDataset(tiny_whu, opts)
+    counts = set()
+    for epoch in range(6):
+        ds.set_epoch(epoch)
+        for i in range(len(ds)):
+            item = ds[i]
+            n = item["images"].shape[0]
+            counts.add(n)
+            assert item["intrinsics"].shape[0] == n == item["cam_from_world"].shape[0]
+            z = item["depth"][item["depth"] > 0].double().numpy()
+            p1, p99 = np.percentile(z, (1, 99))
+            lo, hi = float(item["depth_min"]), float(item["depth_max"])
+            assert 0.75 * p1 - 1e-3 <= lo <= p1 + 1e-3 and p99 - 1e-3 <= hi <= 1.25 * p99 + 1e-3
+    assert counts == {3, 4, 5}
+    assert colmap_like_range(np.zeros((8, 8), np.float32), np.random.default_rng(0), (0.75, 1.25),
+                             (1.0, 2.0)) == (1.0, 2.0)
 
 
 def test_jitter_and_crops_are_deterministic(tiny_whu):

@@ -51,3 +51,21 @@ def test_train_resumes_and_embeds_config(tiny_whu, tmp_path):
     assert changed                                                   # it trained one more step
     with pytest.raises(SdlmvsError, match="config differs"):
         train(tiny_whu, tmp_path / "run", opts, SDLMVSConfig(planes=(8, 8, 4)))
+
+
+def test_train_cli_with_flight_augmentations(tiny_whu, tmp_path):
+    """The CLI passes the flight-like augmentations through and records them in the checkpoint."""
+    from sdlmvs_colmap.cli import main
+
+    rc = main(["train", "--data", str(tiny_whu), "--out", str(tmp_path / "run"), "--views", "5",
+               "--min-views", "3", "--scale-range", "0.5,1", "--colmap-range-prob", "0.5", "--steps", "2",
+               "--crop", "64x32", "--pss", "off", "--dhd-range", "off", "--interval", "uniform",
+               "--val-every", "100", "--val-scenes", "1",
+               "--val-crop", "64x32"])
+    assert rc == 0
+    ckpt = read_checkpoint(tmp_path / "run" / "last.pt")
+    assert ckpt["step"] == 2
+    assert ckpt["train"]["min_views"] == 3 and tuple(ckpt["train"]["scale_range"]) == (0.5, 1.0)
+    assert ckpt["train"]["colmap_range_prob"] == 0.5
+    with pytest.raises(SdlmvsError, match="min_views"):
+        train(tiny_whu, tmp_path / "bad", TrainOptions(views=3, min_views=4, steps=1, crop=(64, 32)))

@@ -11,6 +11,11 @@ def _size(text: str) -> tuple[int, int]:
     return int(w), int(h)
 
 
+def _pair(text: str) -> tuple[float, float]:
+    lo, _, hi = text.partition(",")
+    return float(lo), float(hi)
+
+
 def register(subparsers) -> None:
     # Option defaults are left to TrainOptions (None here), so --help does not import torch.
     p = subparsers.add_parser("train", help="train the SDL-MVS network on WHU/LuoJia-format data",
@@ -26,11 +31,19 @@ def register(subparsers) -> None:
     p.add_argument("--lr", type=float, default=None)
     p.add_argument("--crop", type=_size, default=None, help="training crop WxH, multiples of 16")
     p.add_argument("--val-every", type=int, default=None)
+    p.add_argument("--val-crop", type=_size, default=None, help="validation crop WxH")
+    p.add_argument("--val-scenes", type=int, default=None, help="last scenes of index.txt held out")
     p.add_argument("--checkpoint-every", type=float, default=None, help="seconds")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--device", default=None, help="cpu or cuda (AMP on cuda)")
     p.add_argument("--init", default=None, help="checkpoint to start from when RUN_DIR has none")
     p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--min-views", type=int, default=None,
+                   help="random view count per sample in [min-views, views] (e.g. --views 5 --min-views 3)")
+    p.add_argument("--scale-range", type=_pair, default=None, metavar="LO,HI",
+                   help="random resize of each sample before cropping, e.g. 0.5,1")
+    p.add_argument("--colmap-range-prob", type=float, default=None,
+                   help="probability of a COLMAP-style (widened sparse-percentile) depth range")
     p.set_defaults(func=run)
 
 
@@ -41,8 +54,9 @@ def run(args) -> int:
     config = SDLMVSConfig(pss=args.pss, dhd_range=args.dhd_range == "on", interval=args.interval,
                           seed=args.seed or 0)
     given = dict(views=args.views, steps=args.steps, lr=args.lr, crop=args.crop, val_every=args.val_every,
-                 checkpoint_every_s=args.checkpoint_every, seed=args.seed, threads=args.threads,
-                 device=args.device, init=args.init)
+                 val_scenes=args.val_scenes, val_crop=args.val_crop, checkpoint_every_s=args.checkpoint_every, seed=args.seed, threads=args.threads,
+                 device=args.device, init=args.init, min_views=args.min_views,
+                 scale_range=args.scale_range, colmap_range_prob=args.colmap_range_prob)
     options = TrainOptions(**{k: v for k, v in given.items() if v is not None})
     last = train(args.data, args.out, options, config, data_format=args.format)
     print(last)

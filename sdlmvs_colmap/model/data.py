@@ -2,6 +2,16 @@
 
 Each item is one reference view with its sources, in the package conventions (pixel-centre
 K, OpenCV ``cam_from_world``), optionally randomly cropped and colour-jittered per view.
+
+Three augmentations close the gap between WHU-style training sets and drone flights
+(our choice; the paper trains and tests on WHU conditions only):
+
+* ``min_views``: a random number of views per sample, so one network serves 3 and 5 views;
+* ``scale_range``: a random resize of all views before cropping (other GSDs, disparities);
+* ``colmap_range_prob``: with this probability the depth range handed to the network is
+  built the way :mod:`sdlmvs_colmap.views` builds it from COLMAP's sparse points (1st-99th
+  percentile of the reference depth, widened by random factors up to x0.75 / x1.25)
+  instead of the camera file's tight WHU range.
 """
 from __future__ import annotations
 
@@ -9,6 +19,7 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 
@@ -19,13 +30,21 @@ from ..io import whu
 @dataclass
 class DataOptions:
     """How samples are read. crop: (width, height) or None for the full image; both must be
-    multiples of the network stride (16). jitter: per-view brightness/contrast/colour change."""
+    multiples of the network stride (16). jitter: per-view brightness/contrast/colour change.
+    views: views per item (the first of each sample's views); with ``min_views`` a random
+    count in [min_views, views]. scale_range: (lo, hi) random resize factor, or None.
+    colmap_range_prob / colmap_widen: see the module docstring; the widening factors are
+    drawn from [colmap_widen[0], 1] for the near end and [1, colmap_widen[1]] for the far end."""
 
     views: int = 3
     crop: tuple[int, int] | None = None
     random_crop: bool = False
     jitter: bool = False
     seed: int = 0
+    min_views: int | None = None
+    scale_range: tuple[float, float] | None = None
+    colmap_range_prob: float = 0.0
+    colmap_widen: tuple[float, float] = (0.75, 1.25)
 
 
 class WhuDataset(torch.utils.data.Dataset):
@@ -58,11 +77,23 @@ class WhuDataset(torch.utils.data.Dataset):
         o = self.options
         s = self.samples[index]
         rng = np.random.default_rng([o.seed, self.epoch, index])
-        cams = [whu.read_camera(p) for p in s.cams]
-        images = [whu.read_image(p) for p in s.images]
+        n = min(o.views, len(s.images))
+        if o.min_views is not None and o.min_views < n:
+            n = int(rng.integers(o.min_views, n + 1))
+        cams = [whu.read_camera(p) for p in s.cams[:n]]
+        images = [whu.read_image(p) for p in s.images[:n]]
         depth = whu.read_depth(s.depth)
         ref = cams[0]
         Ks = [c.K.copy() for c in cams]
+        depth_min, depth_max = ref.depth_min, ref.depth_max
+        if o.colmap_range_prob > 0 and rng.random() < o.colmap_range_prob:
+            depth_min, depth_max = colmap_like_range(depth, rng, o.colmap_widen, (depth_min, depth_max))
+        if o.scale_range is not None:
+            scale = float(rng.uniform(*o.scale_range))
+            if o.crop is not None:  # never below the crop
+                h, w = images[0].shape[:2]
+                scale = max(scale, o.crop[0] / w, o.crop[1] / h)
+            images, depth, Ks = _resize(images, depth, Ks, scale)
         if o.crop is not None:
             cw, ch = o.crop
             for img in images:
@@ -76,7 +107,7 @@ class WhuDataset(torch.utils.data.Dataset):
                 x0, y0 = (w - cw) // 2, (h - ch) // 2
             windows = [(x0, y0)]
             centre = np.array([x0 + (cw - 1) / 2, y0 + (ch - 1) / 2, 1.0])
-            mid = (ref.depth_min + ref.depth_max) / 2
+            mid = (depth_min + depth_max) / 2
             world_from_ref = np.linalg.inv(ref.cam_from_world)
             point = world_from_ref @ np.append(np.linalg.solve(ref.K, centre) * mid, 1.0)
             for c, img in zip(cams[1:], images[1:]):
@@ -92,7 +123,6 @@ class WhuDataset(torch.utils.data.Dataset):
                 K[1, 2] -= y
         stack = np.stack(images).astype(np.float32) / 255.0  # (N, H, W, 3)
         if o.jitter:
-            n = len(images)
             gain = rng.uniform(0.75, 1.25, (n, 1, 1, 1)) * rng.uniform(0.92, 1.08, (n, 1, 1, 3))
             contrast = rng.uniform(0.8, 1.2, (n, 1, 1, 1))
             mean = stack.mean(axis=(1, 2, 3), keepdims=True)
@@ -102,8 +132,42 @@ class WhuDataset(torch.utils.data.Dataset):
             "intrinsics": torch.from_numpy(np.stack(Ks).astype(np.float32)),
             "cam_from_world": torch.from_numpy(np.stack([c.cam_from_world for c in cams]).astype(np.float32)),
             "depth": torch.from_numpy(np.ascontiguousarray(depth, dtype=np.float32)),
-            "depth_min": torch.tensor(ref.depth_min, dtype=torch.float32),
-            "depth_max": torch.tensor(ref.depth_max, dtype=torch.float32),
+            "depth_min": torch.tensor(depth_min, dtype=torch.float32),
+            "depth_max": torch.tensor(depth_max, dtype=torch.float32),
             "depth_interval": torch.tensor(ref.depth_interval, dtype=torch.float32),
             "name": f"{s.scene}/{s.name}",
         }
+
+
+def colmap_like_range(depth: np.ndarray, rng: np.random.Generator, widen: tuple[float, float],
+                      fallback: tuple[float, float]) -> tuple[float, float]:
+    """A depth range drawn like COLMAP's from a reference depth map (H, W), 0 = invalid:
+    ``(p1 * a, p99 * b)`` with ``a ~ U(widen[0], 1)``, ``b ~ U(1, widen[1])``."""
+    z = depth[depth > 0]
+    if z.size < 100:
+        return fallback
+    lo, hi = np.percentile(z, (1.0, 99.0))
+    lo *= rng.uniform(widen[0], 1.0)
+    hi *= rng.uniform(1.0, widen[1])
+    return float(lo), float(max(hi, lo * 1.01))
+
+
+def _resize(images: list[np.ndarray], depth: np.ndarray, Ks: list[np.ndarray], scale: float):
+    """All views and the reference depth resized by ``scale`` (area for images, nearest for
+    depth so no invalid/valid mixing); pixel-centre K: ``c' = (c + 0.5) s - 0.5``."""
+    out_images, out_K = [], []
+    for img, K in zip(images, Ks):
+        h, w = img.shape[:2]
+        size = (max(1, round(w * scale)), max(1, round(h * scale)))
+        out_images.append(cv2.resize(img, size, interpolation=cv2.INTER_AREA))
+        sx, sy = size[0] / w, size[1] / h
+        K = K.copy()
+        K[0] *= sx
+        K[1] *= sy
+        K[0, 2] += 0.5 * sx - 0.5
+        K[1, 2] += 0.5 * sy - 0.5
+        out_K.append(K)
+    h, w = depth.shape
+    depth = cv2.resize(depth.astype(np.float32), (max(1, round(w * scale)), max(1, round(h * scale))),
+                       interpolation=cv2.INTER_NEAREST_EXACT)
+    return out_images, depth, out_K
