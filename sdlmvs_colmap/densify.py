@@ -31,9 +31,9 @@ import cv2
 import numpy as np
 
 from . import logger
-from .atomic import write_json, write_text
+from .atomic import sweep_temporaries, write_json, write_text
 from .errors import SdlmvsError
-from .geometry import backproject, colmap_to_centre_K, invert_rigid, project, scale_centre_K
+from .geometry import backproject, colmap_to_centre_K, invert_rigid, project, rotate_180, scale_centre_K
 from .io.colmap_bin import read_array, write_array
 from .views import ViewOptions, ViewSelection, select_views
 
@@ -222,19 +222,41 @@ _GEOMETRIC = ("depth_geometric", "normal_geometric")
 def _run_network(model, device: str, views: list[_View], dense: Path, max_size: int,
                  depth_range: tuple[float, float]):
     """One network call: returns depth, confidence, sigma (h, w) and the input size (w, h)."""
-    import torch
-
     ref = views[0]
-    w, h = network_size(ref.width, ref.height, max_size, model.stride)
-    imgs, Ks, Ts = [], [], []
+    size = network_size(ref.width, ref.height, max_size, model.stride)
+    rgbs = []
     for v in views:
         rgb = _read_rgb(dense / "images" / v.name)
         if rgb.shape[:2] != (v.height, v.width):
             raise SdlmvsError(f"{v.name}: image is {rgb.shape[1]}x{rgb.shape[0]}, model says {v.width}x{v.height}")
-        # every view at the reference's input size; K follows each view's own resize factors
-        imgs.append(cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA))
-        Ks.append(scale_centre_K(v.K, w / v.width, h / v.height))
-        Ts.append(v.cam_from_world)
+        rgbs.append(rgb)
+    depth, conf, sigma = infer_depth(model, device, rgbs, [v.K for v in views],
+                                     [v.cam_from_world for v in views], size, depth_range)
+    return depth, conf, sigma, size
+
+
+def infer_depth(model, device: str, rgbs: list[np.ndarray], Ks: list[np.ndarray], Ts: list[np.ndarray],
+                size: tuple[int, int], depth_range: tuple[float, float]):
+    """Depth, confidence and sigma maps (h, w) of the reference ``rgbs[0]``.
+
+    rgbs: (H_i, W_i, 3) uint8 RGB per view (reference first); Ks: pixel-centre K at each
+    image's own size; Ts: 4x4 cam_from_world; size: network input (w, h), multiples of the
+    stride; depth_range: (min, max) reference z in metres. Sources whose image x axis points
+    against the reference's are turned by 180 degrees first; every view is resized to
+    ``size`` and its K follows its own resize factors. Invalid depths are 0.
+    """
+    import torch
+
+    w, h = size
+    rgbs, Ks, Ts = list(rgbs), list(Ks), list(Ts)
+    for j in range(1, len(rgbs)):
+        # The CNN features are not rotation-equivariant and training views share a heading:
+        # a source shot from the opposite flight line is turned to face the reference's way.
+        if float(np.dot(Ts[j][0, :3], Ts[0][0, :3])) < 0:
+            Ks[j], Ts[j] = rotate_180(Ks[j], Ts[j], rgbs[j].shape[1], rgbs[j].shape[0])
+            rgbs[j] = np.ascontiguousarray(rgbs[j][::-1, ::-1])
+    imgs = [cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA) for rgb in rgbs]
+    Ks = [scale_centre_K(K, w / rgb.shape[1], h / rgb.shape[0]) for K, rgb in zip(Ks, rgbs)]
     images = torch.from_numpy(np.stack(imgs)).permute(0, 3, 1, 2).float().div(255.0)[None]
     intr = torch.from_numpy(np.stack(Ks)).float()[None]
     cfw = torch.from_numpy(np.stack(Ts)).float()[None]
@@ -246,7 +268,7 @@ def _run_network(model, device: str, views: list[_View], dense: Path, max_size: 
     conf = out["confidence"][0].float().cpu().numpy()
     sigma = out["sigma"][0].float().cpu().numpy()
     depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
-    return depth, conf.astype(np.float32), sigma.astype(np.float32), (w, h)
+    return depth, conf.astype(np.float32), sigma.astype(np.float32)
 
 
 def _map_K(view: _View, shape: tuple[int, int]) -> np.ndarray:
@@ -272,6 +294,8 @@ def densify(ws: Path, opts: DensifyOptions = DensifyOptions(), model=None) -> De
     import pycolmap
     from tqdm import tqdm
 
+    from .model.weights import resolve_weights, sha256
+
     t0 = time.perf_counter()
     dense = find_dense_workspace(ws)
     stereo = dense / "stereo"
@@ -285,8 +309,12 @@ def densify(ws: Path, opts: DensifyOptions = DensifyOptions(), model=None) -> De
         raise SdlmvsError("no image has a source view with enough parallax; nothing to densify")
 
     weights_used = "caller-supplied model" if model is not None else opts.weights
-    settings = {"weights": None if weights_used is None else str(weights_used), "views": opts.views,
-                "max_size": opts.max_size}
+    settings = {"weights": None if weights_used is None else str(weights_used),
+                # the file's checksum too: retrained "default" weights must not reuse old maps
+                "weights_sha256": sha256(resolve_weights(opts.weights)) if model is None and opts.weights else None,
+                "views": opts.views, "max_size": opts.max_size}
+    for sub in ("depth_maps", "normal_maps", "confidence_maps", "sigma_maps"):
+        sweep_temporaries(stereo / sub)  # leftovers of a killed run
     force = opts.force
     previous = stereo / "densify.json"
     if not force and previous.exists():

@@ -43,6 +43,18 @@ def scale_centre_K(K: np.ndarray, sx: float, sy: float | None = None) -> np.ndar
     return K
 
 
+def rotate_180(K: np.ndarray, cam_from_world: np.ndarray, width: int, height: int):
+    """Camera of an image turned by 180 degrees (``img[::-1, ::-1]``): pixel-centre (u, v)
+    -> (W - 1 - u, H - 1 - v). The camera turns about its optical axis: x and y flip.
+    Returns (K', cam_from_world')."""
+    K = np.array(K, dtype=np.float64)
+    K2 = K.copy()
+    K2[0, 2] = width - 1 - K[0, 2]
+    K2[1, 2] = height - 1 - K[1, 2]
+    T2 = np.diag([-1.0, -1.0, 1.0, 1.0]) @ np.asarray(cam_from_world, dtype=np.float64)
+    return K2, T2
+
+
 def invert_rigid(T: np.ndarray) -> np.ndarray:
     """Inverse of a 4x4 rigid transform."""
     R, t = T[:3, :3], T[:3, 3]

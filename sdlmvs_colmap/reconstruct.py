@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__, logger
-from .atomic import write_json
+from .atomic import sweep_temporaries, write_json
 from .densify import DensifyOptions, densify, resolve_device
 from .dsm import DsmOptions, make_dsm
 from .errors import SdlmvsError
@@ -172,6 +172,7 @@ def reconstruct(images: Path, out: Path, opts: ReconstructOptions | None = None)
         resolve_weights(opts.weights)
     check_disk_space(out, len(files), opts.max_size, _largest_size(files))
     out.mkdir(parents=True, exist_ok=True)
+    sweep_temporaries(out)  # half-written products of a killed run
 
     state = out / STATE_DIR
     if opts.force and state.exists():

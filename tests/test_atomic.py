@@ -1,5 +1,6 @@
 import os
 import stat
+from pathlib import Path
 
 import pytest
 
@@ -25,3 +26,24 @@ def test_failed_write_keeps_the_old_file(tmp_path):
             raise RuntimeError("killed")
     assert target.read_text() == "old"
     assert [p.name for p in tmp_path.iterdir()] == ["a.txt"]
+
+
+def test_sweep_removes_only_atomic_temporaries(tmp_path):
+    """A SIGKILL inside atomic_path leaves its temporary; the sweep removes exactly those."""
+    import tempfile
+
+    from sdlmvs_colmap.atomic import sweep_temporaries
+
+    keep = [tmp_path / n for n in ("a.photometric.bin", ".hidden", "x.tmp.bin", ".a.b.tmp", "IMG.JPG")]
+    for f in keep:
+        f.write_bytes(b"1")
+    # the names atomic_path gives (prefix ".<stem>.", suffix ".tmp<suffix>"), as a kill leaves them
+    left = []
+    for target in ("IMG_2.JPG.photometric.bin", "dsm.tif", "georef.json"):
+        t = tmp_path / target
+        fd, name = tempfile.mkstemp(prefix=f".{t.stem}.", suffix=f".tmp{t.suffix}", dir=tmp_path)
+        os.close(fd)
+        left.append(Path(name))
+    assert sweep_temporaries(tmp_path) == 3
+    assert all(f.exists() for f in keep) and not any(f.exists() for f in left)
+    assert sweep_temporaries(tmp_path / "missing") == 0

@@ -230,3 +230,38 @@ def test_cli_reports_user_errors_in_one_line(tmp_path, capsys):
         root, _ = build_workspace(tmp_path / "w", plane_raycast, checker, GRID[:3])
         assert main(["densify", str(root), "--device", "cuda", "--views", "3"]) == 2
         assert "CUDA is not available" in capsys.readouterr().err
+
+
+def test_sources_from_the_opposite_flight_line_are_turned_to_the_reference_heading():
+    """infer_depth turns a source whose x axis opposes the reference's by 180 degrees, with a
+    camera that still sees every world point where the turned image shows it."""
+    from sdlmvs_colmap.densify import infer_depth
+    from sdlmvs_colmap.geometry import project, rotate_180
+
+    rng = np.random.default_rng(0)
+    W, H = 64, 48
+    K = np.array([[50.0, 0, 30.2], [0, 50.0, 22.7], [0, 0, 1]])
+    nadir = np.diag([1.0, -1.0, -1.0, 1.0])
+    nadir[:3, 3] = [0, 0, 40]
+    opposite = np.diag([-1.0, 1.0, -1.0, 1.0])  # same nadir view, heading turned by 180 degrees
+    opposite[:3, 3] = [-5, 0, 40]
+    rgbs = [rng.integers(0, 255, (H, W, 3), dtype=np.uint8) for _ in range(3)]
+    seen = {}
+
+    class Spy(torch.nn.Module):
+        def forward(self, images, intrinsics, cam_from_world, dmin, dmax):
+            seen.update(images=images, K=intrinsics, T=cam_from_world)
+            z = torch.full((1, H, W), 40.0)
+            return {"depth": z, "confidence": z * 0, "sigma": z * 0}
+
+    infer_depth(Spy(), "cpu", rgbs, [K, K, K], [nadir, nadir, opposite], (W, H), (30.0, 50.0))
+    got = (seen["images"][0].permute(0, 2, 3, 1) * 255).round().byte().numpy()
+    assert (got[1] == rgbs[1]).all()                       # same heading: untouched
+    assert (got[2] == rgbs[2][::-1, ::-1]).all()           # opposite heading: turned
+    K2, T2 = seen["K"][0, 2].double().numpy(), seen["T"][0, 2].double().numpy()
+    assert float(T2[0, :3] @ nadir[0, :3]) > 0              # now faces the reference's way
+    pts = rng.uniform([-10, -10, 0], [10, 10, 5], (50, 3))
+    u, v, _ = project(pts, K, opposite)
+    u2, v2, _ = project(pts, K2, T2)
+    assert np.allclose(u2, W - 1 - u, atol=1e-4) and np.allclose(v2, H - 1 - v, atol=1e-4)
+    assert np.allclose(rotate_180(*rotate_180(K, opposite, W, H), W, H)[1], opposite)
