@@ -6,7 +6,8 @@ holds the model, optimiser, step and the network config, written atomically ever
 ``checkpoint_every_s`` seconds and at the end; ``RUN_DIR/history.json`` holds the
 validation metrics and ``RUN_DIR/snapshots/step_XXXXXX.pt`` the model every
 ``snapshot_every`` steps (so two runs can be exported at the same step). The last scenes
-of the dataset (``val_scenes``) are held out for validation.
+of the (first) dataset root (``val_scenes``) are held out for validation; further roots
+only add training scenes.
 """
 from __future__ import annotations
 
@@ -76,14 +77,20 @@ def cascade_loss(outputs: dict, depth_gt: torch.Tensor, depth_min: torch.Tensor,
     return total, per_stage
 
 
-def split_samples(root: Path, views: int, val_scenes: int):
-    """(train, validation) samples: the last ``val_scenes`` scenes of index.txt validate."""
-    samples = whu.list_samples(root, views)
+def split_samples(roots: Path | list[Path], views: int, val_scenes: int):
+    """(train, validation) samples: the last ``val_scenes`` scenes of the *first* root's
+    index.txt validate; every scene of the other roots trains (so adding a root keeps the
+    validation set)."""
+    roots = [Path(roots)] if isinstance(roots, (str, os.PathLike)) else [Path(r) for r in roots]
+    samples = whu.list_samples(roots[0], views)
     scenes = list(dict.fromkeys(s.scene for s in samples))
     if len(scenes) <= val_scenes:
-        raise SdlmvsError(f"{root}: {len(scenes)} scenes, need more than the {val_scenes} held out")
+        raise SdlmvsError(f"{roots[0]}: {len(scenes)} scenes, need more than the {val_scenes} held out")
     held = set(scenes[len(scenes) - val_scenes:]) if val_scenes else set()
-    return [s for s in samples if s.scene not in held], [s for s in samples if s.scene in held]
+    train = [s for s in samples if s.scene not in held]
+    for root in roots[1:]:
+        train += whu.list_samples(root, views)
+    return train, [s for s in samples if s.scene in held]
 
 
 def _to(batch: dict, device) -> dict:
@@ -111,7 +118,7 @@ def validate(model: SDLMVS, dataset: WhuDataset, count: int, device) -> dict:
     return {k: float(np.mean([r[k] for r in rows])) for k in ("mae", "acc_0.6m")}
 
 
-def train(data: str | os.PathLike, out_dir: str | os.PathLike, options: TrainOptions | None = None,
+def train(data: str | os.PathLike | list, out_dir: str | os.PathLike, options: TrainOptions | None = None,
           config: SDLMVSConfig | None = None, data_format: str = "whu") -> Path:
     """Train (or resume) a network; returns the path of the last checkpoint.
 
@@ -128,7 +135,7 @@ def train(data: str | os.PathLike, out_dir: str | os.PathLike, options: TrainOpt
     if o.threads:
         torch.set_num_threads(o.threads)
     out_dir = Path(out_dir)
-    data = Path(data)
+    roots = [Path(data)] if isinstance(data, (str, os.PathLike)) else [Path(r) for r in data]
     device = torch.device(o.device)
     if device.type == "cuda" and not torch.cuda.is_available():
         raise SdlmvsError("--device cuda requested but CUDA is not available")
@@ -156,13 +163,13 @@ def train(data: str | os.PathLike, out_dir: str | os.PathLike, options: TrainOpt
             history = list(ckpt.get("history", []))
         logger.info("resuming from %s at step %d", start, step)
 
-    train_samples, val_samples = split_samples(data, o.views, o.val_scenes)
-    train_set = WhuDataset(data, DataOptions(
+    train_samples, val_samples = split_samples(roots, o.views, o.val_scenes)
+    train_set = WhuDataset(roots[0], DataOptions(
         o.views, tuple(o.crop), True, True, o.seed, min_views=o.min_views,
         scale_range=tuple(o.scale_range) if o.scale_range else None,
         colmap_range_prob=o.colmap_range_prob), train_samples)
     # validation stays at the WHU setting (fewest views, camera-file ranges) so runs compare
-    val_set = WhuDataset(data, DataOptions(o.min_views or o.views, tuple(o.val_crop), False, False, o.seed),
+    val_set = WhuDataset(roots[0], DataOptions(o.min_views or o.views, tuple(o.val_crop), False, False, o.seed),
                          val_samples) if val_samples else None
     logger.info("training on %d samples (%d held out), %s views, crop %s, device %s",
                 len(train_set), len(val_samples),
@@ -171,7 +178,7 @@ def train(data: str | os.PathLike, out_dir: str | os.PathLike, options: TrainOpt
     def save():
         payload = {"config": config.to_dict(), "model": model.state_dict(),
                    "optimizer": optimizer.state_dict(), "step": step, "history": history,
-                   "train": {**dataclasses.asdict(o), "data": str(data), "format": data_format}}
+                   "train": {**dataclasses.asdict(o), "data": [str(r) for r in roots], "format": data_format}}
         with atomic_path(last) as tmp:
             torch.save(payload, tmp)
         write_json(out_dir / "history.json", history)

@@ -69,3 +69,12 @@ def test_train_cli_with_flight_augmentations(tiny_whu, tmp_path):
     assert ckpt["train"]["colmap_range_prob"] == 0.5
     with pytest.raises(SdlmvsError, match="min_views"):
         train(tiny_whu, tmp_path / "bad", TrainOptions(views=3, min_views=4, steps=1, crop=(64, 32)))
+
+
+def test_extra_roots_add_training_scenes_and_keep_validation(tiny_whu):
+    from sdlmvs_colmap.train import split_samples
+
+    train1, val1 = split_samples(tiny_whu, 3, 1)
+    train2, val2 = split_samples([tiny_whu, tiny_whu], 3, 1)
+    assert [s.name for s in val2] == [s.name for s in val1] and val1
+    assert len(train2) == len(train1) + len(train1) + len(val1)

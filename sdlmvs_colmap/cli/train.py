@@ -20,7 +20,8 @@ def register(subparsers) -> None:
     # Option defaults are left to TrainOptions (None here), so --help does not import torch.
     p = subparsers.add_parser("train", help="train the SDL-MVS network on WHU/LuoJia-format data",
                               description=__doc__.splitlines()[0])
-    p.add_argument("--data", type=Path, required=True, help="WHU-MVS or LuoJia-MVS root")
+    p.add_argument("--data", type=Path, nargs="+", required=True,
+                   help="WHU-MVS or LuoJia-MVS root(s); validation comes from the first")
     p.add_argument("--format", choices=("whu", "luojia"), default="whu")
     p.add_argument("--out", type=Path, required=True, help="run folder (checkpoint, history)")
     p.add_argument("--views", type=int, default=None)
