@@ -118,6 +118,23 @@ def validate(model: SDLMVS, dataset: WhuDataset, count: int, device) -> dict:
     return {k: float(np.mean([r[k] for r in rows])) for k in ("mae", "acc_0.6m")}
 
 
+def _term_as_interrupt():
+    """SIGTERM (``kill``, a batch scheduler) saves and stops like Ctrl-C; background jobs of a
+    non-interactive shell ignore SIGINT, so this is the way to stop them cleanly. Returns a
+    function that puts the old handler back (no-op outside the main thread)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+
+    def handler(signum, frame):
+        raise KeyboardInterrupt
+
+    old = signal.signal(signal.SIGTERM, handler)
+    return lambda: signal.signal(signal.SIGTERM, old)
+
+
 def train(data: str | os.PathLike | list, out_dir: str | os.PathLike, options: TrainOptions | None = None,
           config: SDLMVSConfig | None = None, data_format: str = "whu") -> Path:
     """Train (or resume) a network; returns the path of the last checkpoint.
@@ -187,6 +204,7 @@ def train(data: str | os.PathLike | list, out_dir: str | os.PathLike, options: T
     n = len(train_set)
     last_save = time.monotonic()
     bar = tqdm(total=o.steps, initial=step, desc=out_dir.name, unit="step", dynamic_ncols=True)
+    restore = _term_as_interrupt()
     try:
         while step < o.steps:
             epoch, pos = divmod(step, n)
@@ -217,6 +235,8 @@ def train(data: str | os.PathLike | list, out_dir: str | os.PathLike, options: T
         save()  # Ctrl-C keeps every finished step: the rerun resumes here
         logger.info("interrupted at step %d; checkpoint saved to %s", step, last)
         raise
+    finally:
+        restore()
     bar.close()
     if not last.exists():
         save()

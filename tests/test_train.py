@@ -78,3 +78,26 @@ def test_extra_roots_add_training_scenes_and_keep_validation(tiny_whu):
     train2, val2 = split_samples([tiny_whu, tiny_whu], 3, 1)
     assert [s.name for s in val2] == [s.name for s in val1] and val1
     assert len(train2) == len(train1) + len(train1) + len(val1)
+
+
+def test_sigterm_saves_the_checkpoint(tiny_whu, tmp_path):
+    """`kill` of a background training job (SIGINT is ignored there) keeps its finished steps."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    run = tmp_path / "run"
+    cmd = [sys.executable, "-m", "sdlmvs_colmap", "train", "--data", str(tiny_whu), "--out", str(run),
+           "--steps", "100000", "--crop", "64x32", "--val-every", "100000", "--val-scenes", "1",
+           "--pss", "off", "--dhd-range", "off", "--interval", "uniform", "--threads", "1"]
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
+    seen = ""
+    deadline = time.monotonic() + 120
+    while "3/100000" not in seen and time.monotonic() < deadline:  # a few steps done
+        seen += proc.stderr.read(64)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err[-500:]
+    step = read_checkpoint(run / "last.pt")["step"]
+    assert step >= 3
