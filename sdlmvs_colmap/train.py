@@ -176,6 +176,10 @@ def train(data: str | os.PathLike | list, out_dir: str | os.PathLike, options: T
         model.load_state_dict(ckpt["model"])
         if "optimizer" in ckpt:
             optimizer.load_state_dict(ckpt["optimizer"])
+            for group in optimizer.param_groups:  # this run's lr applies (a resume can lower it)
+                if group["lr"] != o.lr:
+                    logger.info("learning rate %g -> %g", group["lr"], o.lr)
+                group["lr"] = o.lr
             step = int(ckpt["step"])
             history = list(ckpt.get("history", []))
         logger.info("resuming from %s at step %d", start, step)

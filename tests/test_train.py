@@ -45,8 +45,10 @@ def test_train_resumes_and_embeds_config(tiny_whu, tmp_path):
     assert (tmp_path / "run" / "snapshots" / "step_000002.pt").exists()
     assert len(ckpt["history"]) == 1 and ckpt["history"][0]["step"] == 2
     opts.steps = 3
+    opts.lr = 1e-4                                                   # a resume may lower the lr
     ckpt2 = read_checkpoint(train(tiny_whu, tmp_path / "run", opts))   # config comes from the checkpoint
     assert ckpt2["step"] == 3
+    assert all(g["lr"] == 1e-4 for g in ckpt2["optimizer"]["param_groups"])
     changed = {k: v for k, v in ckpt2["model"].items() if not torch.equal(v, ckpt["model"][k])}
     assert changed                                                   # it trained one more step
     with pytest.raises(SdlmvsError, match="config differs"):
