@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from ..errors import SdlmvsError
+from ..geometry import scale_centre_K
 from ..io import whu
 
 
@@ -154,19 +155,13 @@ def colmap_like_range(depth: np.ndarray, rng: np.random.Generator, widen: tuple[
 
 def _resize(images: list[np.ndarray], depth: np.ndarray, Ks: list[np.ndarray], scale: float):
     """All views and the reference depth resized by ``scale`` (area for images, nearest for
-    depth so no invalid/valid mixing); pixel-centre K: ``c' = (c + 0.5) s - 0.5``."""
+    depth so no invalid/valid mixing); pixel-centre K follows ``c' = (c + 0.5) s - 0.5``."""
     out_images, out_K = [], []
     for img, K in zip(images, Ks):
         h, w = img.shape[:2]
         size = (max(1, round(w * scale)), max(1, round(h * scale)))
         out_images.append(cv2.resize(img, size, interpolation=cv2.INTER_AREA))
-        sx, sy = size[0] / w, size[1] / h
-        K = K.copy()
-        K[0] *= sx
-        K[1] *= sy
-        K[0, 2] += 0.5 * sx - 0.5
-        K[1, 2] += 0.5 * sy - 0.5
-        out_K.append(K)
+        out_K.append(scale_centre_K(K, size[0] / w, size[1] / h))
     h, w = depth.shape
     depth = cv2.resize(depth.astype(np.float32), (max(1, round(w * scale)), max(1, round(h * scale))),
                        interpolation=cv2.INTER_NEAREST_EXACT)
