@@ -317,8 +317,12 @@ def densify(ws: Path, opts: DensifyOptions = DensifyOptions(), model=None) -> De
         sweep_temporaries(stereo / sub)  # leftovers of a killed run
     force = opts.force
     previous = stereo / "densify.json"
+    filters = {"min_consistent": opts.min_consistent, "max_reproj_px": opts.max_reproj_px,
+               "max_rel_depth": opts.max_rel_depth}
+    refilter = force
     if not force and previous.exists():
         old = json.loads(previous.read_text())
+        refilter = {k: old.get(k) for k in filters} != filters  # new thresholds: redo every mask
         if {k: old.get(k) for k in settings} != settings:
             # maps made with other settings must not be mixed with new ones
             logger.info("densify settings changed since the last run (%s); recomputing every image",
@@ -355,7 +359,7 @@ def densify(ws: Path, opts: DensifyOptions = DensifyOptions(), model=None) -> De
         p = _paths(stereo, name)
         depth = read_array(p["depth_photometric"])
         valid_photo.append(float(np.mean(depth > 0)))
-        fresh = name in todo or any(s in todo for s in selections[name].sources)
+        fresh = refilter or name in todo or any(s in todo for s in selections[name].sources)
         if not fresh and all(p[k].exists() for k in _GEOMETRIC):
             valid_geo.append(float(np.mean(read_array(p["depth_geometric"]) > 0)))
             continue
@@ -381,9 +385,7 @@ def densify(ws: Path, opts: DensifyOptions = DensifyOptions(), model=None) -> De
         seconds_per_image=float(np.mean(net_seconds)) if net_seconds else 0.0,
         seconds=time.perf_counter() - t0, device=device)
     write_json(stereo / "densify.json", {
-        **settings, "device": device,
-        "min_consistent": opts.min_consistent, "max_reproj_px": opts.max_reproj_px,
-        "max_rel_depth": opts.max_rel_depth,
+        **settings, "device": device, **filters,
         "images": {n: {"sources": selections[n].sources, "depth_range": [selections[n].depth_min,
                                                                           selections[n].depth_max],
                        "fallback_range": selections[n].fallback} for n in names},

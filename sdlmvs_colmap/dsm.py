@@ -59,6 +59,8 @@ class DsmOptions:
     percentile: float = 75.0  # per-cell height statistic
     fill: bool = True  # interpolate holes (empty regions enclosed by data)
     fill_low_tolerance_m: float | None = 1.0  # "low" hole filling (see fill_gaps); None = plain linear
+    fill_survey: bool = True  # also fill open gaps inside the photos' footprint (survey_footprint)
+    survey_min_views: int = 2  # photos that must see a cell for it to count as surveyed
     min_confidence_weight: float = 0.05  # c_min of the uncertainty model
     points: Path | None = None  # a fused PLY; None = fuse the workspace now
     fusion: FusionOptions = field(default_factory=FusionOptions)
@@ -200,19 +202,21 @@ def delaunay_2d(points: np.ndarray):
     return tri
 
 
-def fill_gaps(r: Raster, low_tolerance_m: float | None = None, close_cells: int = 3) -> Raster:
+def fill_gaps(r: Raster, low_tolerance_m: float | None = None, close_cells: int = 3,
+              survey: np.ndarray | None = None) -> Raster:
     """Linearly interpolate the holes: empty regions enclosed by measured cells.
 
     Empty regions that reach the raster's edge lie outside the data footprint and stay empty;
-    gaps narrower than ``2 * close_cells`` do not count as reaching it.
+    gaps narrower than ``2 * close_cells`` do not count as reaching it. With ``survey``
+    (rows, cols) bool, the cells the photos cover (:func:`survey_footprint`), every empty
+    cell inside it is filled too: by the interpolant where the holes' border cells surround
+    it, else by the nearest value (extrapolated cells; uncertainty grows 0.1 m per metre).
     With ``low_tolerance_m`` set, each hole is filled "low": border cells more than that
     above the hole's ground level (10th percentile of its border heights) count as the
     ground level, so the ground a building occludes is filled at the ground, not on a ramp
     from the roof edge, while a hole inside a roof (all border at roof height) stays a roof.
     """
     from scipy import ndimage
-    from scipy.interpolate import LinearNDInterpolator
-    from scipy.spatial import QhullError
 
     measured = r.mask == MEASURED
     eight = np.ones((3, 3), bool)
@@ -221,9 +225,35 @@ def fill_gaps(r: Raster, low_tolerance_m: float | None = None, close_cells: int 
     # with its holes filled. Empty cells inside it are the holes.
     closed = ndimage.binary_closing(np.pad(measured, close_cells), structure=eight, iterations=close_cells)
     footprint = ndimage.binary_fill_holes(closed[close_cells:-close_cells, close_cells:-close_cells] | measured)
+    if survey is not None:
+        footprint |= survey
     holes = footprint & ~measured
     if not holes.any() or measured.sum() < 3:
         return r
+    height, unc, mask = r.height.copy(), r.uncertainty.copy(), r.mask.copy()
+    filled = _fill_linear(r, holes, low_tolerance_m)
+    if filled is not None:
+        er, ec, hf, u = filled
+        height[er, ec], unc[er, ec], mask[er, ec] = hf, u, FILLED
+    left = holes & (mask != FILLED)
+    if survey is not None and left.any():
+        # outside every border triangle (holes open to the survey's edge): nearest value
+        dist, (nr, nc) = ndimage.distance_transform_edt(np.isnan(height), return_indices=True)
+        height[left] = height[nr[left], nc[left]]
+        unc[left] = np.hypot(unc[nr[left], nc[left]], 0.1 * dist[left] * r.gsd)
+        mask[left] = FILLED
+    return Raster(height, unc, mask, r.x0, r.y1, r.gsd)
+
+
+def _fill_linear(r: Raster, holes: np.ndarray, low_tolerance_m: float | None):
+    """Barycentric interpolation of the holes' border cells: (rows, cols, heights,
+    uncertainties) of the hole cells inside a border triangle, or None (degenerate border)."""
+    from scipy import ndimage
+    from scipy.interpolate import LinearNDInterpolator
+    from scipy.spatial import QhullError
+
+    measured = r.mask == MEASURED
+    eight = np.ones((3, 3), bool)
     labels, n = ndimage.label(holes, structure=eight)
     # Only measured cells touching a hole shape the interpolant inside it.
     border = measured & ndimage.binary_dilation(holes, structure=eight)
@@ -232,7 +262,7 @@ def fill_gaps(r: Raster, low_tolerance_m: float | None = None, close_cells: int 
     try:
         tri = delaunay_2d(np.column_stack([bc, br]).astype(np.float64))
     except QhullError:  # all border cells on a line
-        return r
+        return None
     h_b = r.height[br, bc].astype(np.float64)
     h_fill = h_b
     if low_tolerance_m is not None:
@@ -250,12 +280,38 @@ def fill_gaps(r: Raster, low_tolerance_m: float | None = None, close_cells: int 
     inside = np.isfinite(lin[:, 0])
     h, h2, u, hf = lin[inside].T
     spread2 = np.maximum(h2 - h ** 2, 0)  # barycentric variance of the triangle's corner heights
-    height, unc, mask = r.height.copy(), r.uncertainty.copy(), r.mask.copy()
-    er, ec = er[inside], ec[inside]
-    height[er, ec] = hf + ref
-    unc[er, ec] = np.sqrt(u ** 2 + spread2)
-    mask[er, ec] = FILLED
-    return Raster(height, unc, mask, r.x0, r.y1, r.gsd)
+    return er[inside], ec[inside], hf + ref, np.sqrt(u ** 2 + spread2)
+
+
+def survey_footprint(ws: DenseWorkspace, r: Raster, ground_z: float, min_views: int = 2,
+                     max_off_nadir_deg: float = 75.0) -> np.ndarray:
+    """Cells of raster ``r`` that at least ``min_views`` photos see, on the horizontal plane
+    at ``ground_z`` (CRS height): (rows, cols) bool. Occlusion is ignored; image corners
+    more than ``max_off_nadir_deg`` from straight down (oblique skies) drop the view."""
+    import cv2
+
+    off = np.asarray(ws.georef.offset, np.float64)
+    rows, cols = r.height.shape
+    count = np.zeros((rows, cols), np.uint16)
+    z = ground_z - off[2]
+    cos_max = np.cos(np.radians(max_off_nadir_deg))
+    for v in ws.views:
+        R, t = v.cam_from_world[:3, :3], v.cam_from_world[:3, 3]
+        centre = -R.T @ t
+        corners = np.array([[-0.5, -0.5, 1], [v.width - 0.5, -0.5, 1],
+                            [v.width - 0.5, v.height - 0.5, 1], [-0.5, v.height - 0.5, 1]])
+        rays = corners @ np.linalg.inv(v.K).T @ R  # world directions (rows)
+        rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+        if centre[2] <= z or np.any(-rays[:, 2] < cos_max):
+            continue
+        ground = centre + rays * ((z - centre[2]) / rays[:, 2])[:, None]
+        cx = (ground[:, 0] + off[0] - r.x0) / r.gsd - 0.5
+        cy = (r.y1 - ground[:, 1] - off[1]) / r.gsd - 0.5
+        poly = np.round(np.column_stack([cx, cy]) * 16).astype(np.int32)
+        layer = np.zeros((rows, cols), np.uint8)
+        cv2.fillPoly(layer, [poly], 1, lineType=cv2.LINE_8, shift=4)
+        count += layer
+    return count >= min_views
 
 
 def hillshade(height: np.ndarray, gsd: float, azimuth: float = 315.0, altitude: float = 45.0) -> np.ndarray:
@@ -368,7 +424,11 @@ def make_dsm(ws: str | Path, out_tif: str | Path, opts: DsmOptions | None = None
     raster = rasterize(points.xyz + georef.offset, points.sigma, points.confidence, gsd,
                        opts.percentile, opts.min_confidence_weight)
     if opts.fill:
-        raster = fill_gaps(raster, opts.fill_low_tolerance_m)
+        survey = None
+        if opts.fill_survey:
+            ground = float(np.percentile(points.xyz[:, 2], 5) + georef.offset[2])
+            survey = survey_footprint(workspace, raster, ground, opts.survey_min_views)
+        raster = fill_gaps(raster, opts.fill_low_tolerance_m, survey=survey)
     paths = write_dsm_products(raster, out_tif, georef.crs, opts.blocksize, opts.images)
     n_meas = int((raster.mask == MEASURED).sum())
     n_fill = int((raster.mask == FILLED).sum())

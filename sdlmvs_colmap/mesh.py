@@ -143,7 +143,8 @@ def mesh(ws: str | Path, out: str | Path, opts: MeshOptions | None = None) -> Me
         raise SdlmvsError(f"{out}: mesh output must end in one of {', '.join(SUFFIXES)}")
     if opts.method not in ("tsdf", "poisson"):
         raise SdlmvsError(f"mesh method must be tsdf or poisson, not {opts.method!r}")
-    workspace = open_workspace(ws, opts.fusion.depth_type)
+    # TSDF integrates the maps as they are: it needs the geometrically filtered ones
+    workspace = open_workspace(ws, opts.fusion.depth_type, filtered=opts.method == "tsdf")
     tri, voxel = _tsdf(workspace, opts) if opts.method == "tsdf" else _poisson(workspace, opts)
     tri.remove_degenerate_triangles()
     tri.remove_unreferenced_vertices()

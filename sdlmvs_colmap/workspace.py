@@ -157,10 +157,15 @@ def read_georef(ws_root: Path) -> Georef:
     return Georef(crs=crs, offset=offset)
 
 
-def open_workspace(path: str | Path, depth_type: str = "auto") -> DenseWorkspace:
+def open_workspace(path: str | Path, depth_type: str = "auto", filtered: bool = False) -> DenseWorkspace:
     """Open ``WS`` or ``WS/dense``; keep the views that have a depth map of ``depth_type``.
 
-    ``depth_type``: "geometric", "photometric" or "auto" (geometric when any exists).
+    ``depth_type``: "geometric", "photometric" or "auto". "auto" is geometric when any
+    exists, except in an SDL-MVS workspace (``stereo/densify.json``) read for fusion: there
+    the geometric maps are the photometric ones masked by the same multi-view check that
+    fusion makes, and checking twice drops a third of the surface (bench/end_to_end.py),
+    so fusion reads the photometric maps. ``filtered=True`` (consumers without their own
+    check, e.g. TSDF integration) keeps geometric.
     Views without a depth map are skipped with a warning (as COLMAP's stereo_fusion does).
     """
     import pycolmap
@@ -175,7 +180,8 @@ def open_workspace(path: str | Path, depth_type: str = "auto") -> DenseWorkspace
         raise SdlmvsError(f"depth type must be auto, geometric or photometric, not {depth_type!r}")
     depth_dir = dense / "stereo" / "depth_maps"
     if depth_type == "auto":
-        depth_type = "geometric" if any(depth_dir.glob("*.geometric.bin")) else "photometric"
+        ours = (dense / "stereo" / "densify.json").exists() and not filtered
+        depth_type = "geometric" if not ours and any(depth_dir.glob("*.geometric.bin")) else "photometric"
 
     views: list[DenseView] = []
     for image_id in sorted(rec.reg_image_ids()):

@@ -158,6 +158,11 @@ def test_rerun_skips_finished_images_and_force_redoes(plane_ws):
     resized = OracleModel(plane_raycast)
     res = densify(root, DensifyOptions(views=3, max_size=96, device="cpu"), model=resized)
     assert len(res.computed) == len(cams) and read_array(target).shape == (64, 96)
+    # new filter thresholds: the network is not rerun, every geometric mask is redone
+    before = target.stat().st_mtime_ns
+    strict = OracleModel(plane_raycast)
+    res = densify(root, DensifyOptions(views=3, max_size=96, device="cpu", max_rel_depth=0.005), model=strict)
+    assert res.computed == [] and strict.calls == [] and target.stat().st_mtime_ns != before
 
 
 def test_geometric_filter_drops_inconsistent_pixels():

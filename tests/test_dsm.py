@@ -8,7 +8,7 @@ import rasterio
 from PIL import Image
 
 from sdlmvs_colmap.dsm import (FILLED, MEASURED, NODATA, DsmOptions, Raster, fill_gaps, hillshade,
-                               make_dsm, rasterize, write_cog)
+                               make_dsm, rasterize, survey_footprint, write_cog)
 from sdlmvs_colmap.errors import SdlmvsError
 from sdlmvs_colmap.fusion import fuse
 
@@ -47,7 +47,9 @@ def test_dsm_georeferencing_and_accuracy(dsm):
     err = np.abs(h[valid] - gt[valid])
     assert np.median(err) < 0.01
     assert np.mean(err > 1.0) < 0.03  # only roof-edge cells, half roof half ground
-    assert dsm.completeness > 0.9
+    # measured / (measured + filled); the filled part includes the open strips at the edge of
+    # the photos' footprint (survey fill), accurate too (the error bounds above cover them)
+    assert dsm.completeness > 0.85 and dsm.filled_fraction > 0.0
 
 
 def test_uncertainty_propagates_sigma_and_confidence(dsm):
@@ -104,6 +106,45 @@ def test_fill_gaps_fills_holes_not_the_outside():
     # Filled uncertainty adds the corner-height spread of the triangle to the interpolated 0.1.
     assert np.all(linear.uncertainty[8:12, 8:12] > 0.1)
     assert np.all(linear.uncertainty[8:12, 8:12] < np.hypot(0.1, 3.75 / 2))
+
+
+def test_survey_fill_closes_open_gaps_inside_the_photos_footprint_only():
+    yy, xx = np.mgrid[0:20, 0:20].astype(np.float32)
+    plane = 0.5 * xx + 0.25 * yy
+    mask = np.full((20, 20), MEASURED, np.uint8)
+    mask[:, :6] = 0  # an open gap reaching the raster edge
+    height = np.where(mask == MEASURED, plane, np.nan).astype(np.float32)
+    unc = np.where(mask == MEASURED, 0.1, np.nan).astype(np.float32)
+    survey = np.zeros((20, 20), bool)
+    survey[:, 3:] = True  # the photos see columns 3.. only
+    r = fill_gaps(Raster(height, unc, mask, 0.0, 20.0, 1.0), survey=survey)
+    assert np.all(r.mask[:, 3:6] == FILLED) and np.all(r.mask[:, :3] == 0)
+    assert np.all(np.isnan(r.height[:, :3])) and np.all(np.isfinite(r.height[:, 3:]))
+    # nearest value (column 6) with uncertainty growing 0.1 m per metre of distance
+    np.testing.assert_allclose(r.height[:, 3], plane[:, 6], atol=1e-4)
+    np.testing.assert_allclose(r.uncertainty[:, 3], np.hypot(0.1, 0.3), atol=1e-4)
+
+
+def test_survey_footprint_of_nadir_photos():
+    """Two nadir photos 100 m up, 100 px at f = 100 px: 100 m squares on the ground, 50 m apart."""
+    from sdlmvs_colmap.workspace import DenseView, DenseWorkspace, Georef
+
+    K = np.array([[100.0, 0, 49.5], [0, 100.0, 49.5], [0, 0, 1]])
+    views = []
+    for i, x in enumerate((0.0, 50.0)):
+        T = np.diag([1.0, -1.0, -1.0, 1.0])  # looking down, image y towards -north
+        T[:3, 3] = -T[:3, :3] @ np.array([x, 0.0, 100.0])
+        views.append(DenseView(name=f"{i}.jpg", K=K, cam_from_world=T, width=100, height=100))
+    off = np.array([500000.0, 4000000.0, 10.0])
+    ws = DenseWorkspace(dense=None, views=views, georef=Georef("EPSG:32633", off), depth_type="geometric")
+    grid = Raster(np.full((200, 200), np.nan, np.float32), np.full((200, 200), np.nan, np.float32),
+                  np.zeros((200, 200), np.uint8), off[0] - 100.0, off[1] + 100.0, 1.0)
+    both = survey_footprint(ws, grid, ground_z=off[2], min_views=2)
+    one = survey_footprint(ws, grid, ground_z=off[2], min_views=1)
+    # overlap x in [0, 50], y in [-50, 50] (local) -> columns 100..150, rows 50..150
+    assert abs(int(both.sum()) - 50 * 100) <= 2 * (50 + 100)
+    assert both[100, 125] and not both[100, 90] and not both[100, 160] and one[100, 160]
+    assert abs(int(one.sum()) - 150 * 100) <= 2 * (150 + 100)
 
 
 def test_hillshade_lights_slopes_facing_north_west():

@@ -99,3 +99,16 @@ def test_no_georef_file_means_unreferenced(ws, tmp_path):
     (root / "georef.json").unlink()
     g = open_workspace(root).georef
     assert g.crs is None and g.epsg is None and not g.offset.any()
+
+
+def test_auto_depth_type_reads_photometric_maps_of_sdlmvs_workspaces_for_fusion(ws, tmp_path):
+    """Our geometric maps are photometric ones already masked by fusion's own check."""
+    root = shutil.copytree(ws, tmp_path / "ws")
+    depth_dir = root / "dense/stereo/depth_maps"
+    for p in depth_dir.glob("*.geometric.bin"):
+        shutil.copy(p, p.with_name(p.name.replace("geometric", "photometric")))
+    assert open_workspace(root).depth_type == "geometric"          # a COLMAP PatchMatch workspace
+    (root / "dense/stereo/densify.json").write_text("{}")          # written by sdlmvs densify
+    assert open_workspace(root).depth_type == "photometric"
+    assert open_workspace(root, filtered=True).depth_type == "geometric"
+    assert open_workspace(root, "geometric").depth_type == "geometric"
