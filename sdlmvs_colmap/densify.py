@@ -344,10 +344,11 @@ def densify(ws: Path, opts: DensifyOptions = DensifyOptions(), model=None) -> De
                                                 (sel.depth_min, sel.depth_max))
         input_size[name] = size
         p = _paths(stereo, name)
-        write_array(p["depth_photometric"], depth)
+        # the depth map last: once it exists, the image's other maps do too
         write_array(p["normal_photometric"], normals_from_depth(depth, _map_K(views[name], depth.shape)))
         write_array(p["confidence"], conf)
         write_array(p["sigma"], sigma)
+        write_array(p["depth_photometric"], depth)
         net_seconds.append(time.perf_counter() - t)
         logger.debug("densified %s (%dx%d, %d views) in %.1f s", name, *size, len(group), net_seconds[-1])
     if reused:
