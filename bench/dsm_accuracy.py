@@ -259,7 +259,7 @@ def main(argv=None) -> int:
         ws, flight = args.ws, args.flight
         truth = json.loads((flight / "truth.json").read_text())
     out = args.work / f"out_{ws.name}"
-    result = {"mode": args.mode, "workspace": str(ws), "flight": str(flight), "seed": args.seed,
+    result = {"mode": args.mode, "workspace": str(ws), "flight": str(flight), "seed": args.seed if args.mode == "gt-depth" else None,
               "images": len(truth["images"]), "image_size": [truth["images"][0]["width"], truth["images"][0]["height"]],
               "depth_scale": args.depth_scale if args.mode == "gt-depth" else None,
               "noise": args.noise if args.mode == "gt-depth" else None,

@@ -43,7 +43,8 @@ class FusionOptions:
     min_views: int = 3  # views that agree on a point, the reference included
     max_reproj_px: float = 1.0
     max_rel_depth: float = 0.01
-    min_confidence: float = 0.5  # ignored when the workspace has no confidence maps
+    min_confidence: float = 0.2  # ignored without confidence maps; 0.5 drops a quarter of the
+    # default network's good pixels (its CLID planes spread the mass): bench/end_to_end.py
     max_sources: int = 8  # most-overlapping source views checked per reference
     min_overlap: float = 0.05  # fraction of the reference that must land in a source
     outlier_neighbors: int = 16  # Open3D statistical outlier removal; 0 turns it off
