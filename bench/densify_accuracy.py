@@ -6,7 +6,9 @@ Chain: ``write_flight`` (seed 777, disjoint from training seeds) -> ``run_sfm`` 
 georegistration) -> ``undistort`` -> ``densify`` -> Debian ``colmap stereo_fusion``
 (geometric) -> every fused point, moved to UTM with georef.json's offset, compared with
 the ground-truth DSM at its (E, N). Prints JSON: median / 90th percentile vertical error
-(target: median <= 0.3 m), the fraction of points within 0.5 m, point count, timings.
+(target: median <= 0.3 m), the fraction of points within 0.5 m, point count, timings; and,
+since GPS georegistration moves the whole cloud, the registered camera centres' mean error
+against the truth and the cloud's error after removing its own median offset.
 Meaningful only with trained weights; ``--weights none`` checks the plumbing.
 """
 from __future__ import annotations
@@ -78,6 +80,15 @@ def main() -> None:
         z[z == ds.nodata] = np.nan
     dz = pts[:, 2] - z
     ok = np.isfinite(dz)
+    # GPS georegistration error (12 fixes, 0.8 / 1.5 m noise) shifts the whole cloud: report
+    # the registered camera centres' error too, and the cloud's error after its own bias.
+    import pycolmap
+
+    truth = {im["name"]: np.array(im["utm"]) for im in json.loads((flight / "truth.json").read_text())["images"]}
+    rec = pycolmap.Reconstruction(str(ws / "sparse"))
+    centre_err = np.array([rec.image(i).projection_center() + np.array(georef.offset, float) - truth[rec.image(i).name]
+                           for i in rec.reg_image_ids()])
+    bias = float(np.median(dz[ok])) if ok.any() else 0.0
     out = {"benchmark": "densify_accuracy", "weights": args.weights, "device": res.device,
            "images": args.images, "size": [args.width, args.height], "max_size": args.max_size,
            "views": args.views, "georef": georef.crs, "n_points": int(len(pts)),
@@ -85,6 +96,9 @@ def main() -> None:
            "median_abs_dz_m": float(np.median(np.abs(dz[ok]))) if ok.any() else None,
            "p90_abs_dz_m": float(np.percentile(np.abs(dz[ok]), 90)) if ok.any() else None,
            "within_0.5m": float(np.mean(np.abs(dz[ok]) < 0.5)) if ok.any() else None,
+           "median_dz_m": bias, "camera_centre_mean_error_m": centre_err.mean(0).tolist(),
+           "median_abs_dz_after_bias_m": float(np.median(np.abs(dz[ok] - bias))) if ok.any() else None,
+           "within_0.5m_after_bias": float(np.mean(np.abs(dz[ok] - bias) < 0.5)) if ok.any() else None,
            "target_median_abs_dz_m": 0.3, "valid_geometric": res.mean_valid_geometric, "seconds": t}
     print(json.dumps(out, indent=2))
 

@@ -33,7 +33,9 @@ Per cell with points p (heights z_p, per-point vertical sigma_p, confidence c_p)
   ``<stem>_mask.tif`` marks cells: 0 nodata, 1 measured, 2 filled.
 
 Outputs beside ``out_tif``: ``<stem>_uncertainty.tif``, ``<stem>_mask.tif`` (COGs, same grid),
-``<stem>_hillshade.png`` and ``<stem>_relief.png`` (colour relief, transparent nodata).
+``<stem>_hillshade.png`` and ``<stem>_relief.png`` (colour relief, transparent nodata);
+interpolated cells are drawn darker / half transparent, so the quick looks show what was
+measured.
 """
 from __future__ import annotations
 
@@ -393,9 +395,13 @@ def write_dsm_products(r: Raster, out_tif: Path, crs: str, blocksize: int = 256,
         "hillshade": None, "relief": None}
     if images:
         shade = hillshade(r.height, r.gsd)
-        grey = np.where(np.isfinite(shade), 30 + 225 * np.nan_to_num(shade), 0).astype(np.uint8)
+        grey = np.where(np.isfinite(shade), 30 + 225 * np.nan_to_num(shade), 0)
+        filled = r.mask == FILLED
+        grey = np.where(filled, 0.55 * grey, grey).astype(np.uint8)  # interpolated cells read darker
         paths["hillshade"] = write_png(Path(f"{stem}_hillshade.png"), grey)
-        paths["relief"] = write_png(Path(f"{stem}_relief.png"), colour_relief(r.height, np.nan_to_num(shade)))
+        relief = colour_relief(r.height, np.nan_to_num(shade))
+        relief[filled, 3] = 150  # and half transparent in the relief
+        paths["relief"] = write_png(Path(f"{stem}_relief.png"), relief)
     return paths
 
 

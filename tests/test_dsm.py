@@ -171,9 +171,11 @@ def test_images_and_points_input(ws, tmp_path):
     shade = np.asarray(Image.open(res.hillshade))
     relief = np.asarray(Image.open(res.relief))
     assert shade.shape == res.shape and relief.shape == (*res.shape, 4)
-    with rasterio.open(res.dsm) as ds:
+    with rasterio.open(res.dsm) as ds, rasterio.open(res.mask) as m:
         nodata = ds.read(1) == NODATA
-    assert np.all(relief[nodata, 3] == 0) and np.all(relief[~nodata, 3] == 255)
+        mask = m.read(1)
+    assert np.all(relief[nodata, 3] == 0) and np.all(relief[mask == MEASURED, 3] == 255)
+    assert (mask == FILLED).any() and np.all(relief[mask == FILLED, 3] == 150)  # filled: half transparent
 
 
 def test_unreferenced_and_bad_inputs(tmp_path, ws):
