@@ -294,7 +294,7 @@ def densify(ws: Path, opts: DensifyOptions = DensifyOptions(), model=None) -> De
     import pycolmap
     from tqdm import tqdm
 
-    from .model.weights import resolve_weights, sha256
+    from .model.weights import weights_checksum
 
     t0 = time.perf_counter()
     dense = find_dense_workspace(ws)
@@ -311,7 +311,7 @@ def densify(ws: Path, opts: DensifyOptions = DensifyOptions(), model=None) -> De
     weights_used = "caller-supplied model" if model is not None else opts.weights
     settings = {"weights": None if weights_used is None else str(weights_used),
                 # the file's checksum too: retrained "default" weights must not reuse old maps
-                "weights_sha256": sha256(resolve_weights(opts.weights)) if model is None and opts.weights else None,
+                "weights_sha256": weights_checksum(opts.weights) if model is None else None,
                 "views": opts.views, "max_size": opts.max_size}
     for sub in ("depth_maps", "normal_maps", "confidence_maps", "sigma_maps"):
         sweep_temporaries(stereo / sub)  # leftovers of a killed run

@@ -31,7 +31,7 @@ from .errors import SdlmvsError
 from .fusion import FusionOptions, fuse
 from .images import discover_images
 from .mesh import MeshOptions, mesh
-from .model.weights import resolve_weights
+from .model.weights import resolve_weights, weights_checksum
 from .sfm import SfmOptions, run_sfm
 from .undistort import UndistortOptions, undistort
 
@@ -247,13 +247,6 @@ def _run_stages(images: Path, out: Path, opts: ReconstructOptions, device: str, 
     return _finish(images, out, opts, device, sfm_res, dens, fus, mes, dsm, stages, georef)
 
 
-def _weights_checksum(weights: str | None) -> str | None:
-    """sha256 of the weights used; None for the random-init network (``weights=None``, tests)."""
-    from .model.weights import sha256
-
-    return None if weights is None else sha256(resolve_weights(weights))
-
-
 def _finish(images, out, opts, device, sfm_res, dens, fus, mes, dsm, stages, georef) -> dict:
     from .report import write_report
     from .workspace import open_workspace
@@ -267,7 +260,7 @@ def _finish(images, out, opts, device, sfm_res, dens, fus, mes, dsm, stages, geo
         "output": str(out.resolve()),
         "device": device,
         "weights": opts.weights,
-        "weights_sha256": _weights_checksum(opts.weights),
+        "weights_sha256": weights_checksum(opts.weights),
         "options": _jsonable(opts),
         "stages": stages,
         "images": {"total": sfm_res["n_images"], "registered": sfm_res["n_registered"],

@@ -77,11 +77,16 @@ def cascade_loss(outputs: dict, depth_gt: torch.Tensor, depth_min: torch.Tensor,
     return total, per_stage
 
 
+def _roots(data) -> list[Path]:
+    """One dataset root or several, as a list of paths."""
+    return [Path(data)] if isinstance(data, (str, os.PathLike)) else [Path(r) for r in data]
+
+
 def split_samples(roots: Path | list[Path], views: int, val_scenes: int):
     """(train, validation) samples: the last ``val_scenes`` scenes of the *first* root's
     index.txt validate; every scene of the other roots trains (so adding a root keeps the
     validation set)."""
-    roots = [Path(roots)] if isinstance(roots, (str, os.PathLike)) else [Path(r) for r in roots]
+    roots = _roots(roots)
     samples = whu.list_samples(roots[0], views)
     scenes = list(dict.fromkeys(s.scene for s in samples))
     if len(scenes) <= val_scenes:
@@ -152,7 +157,7 @@ def train(data: str | os.PathLike | list, out_dir: str | os.PathLike, options: T
     if o.threads:
         torch.set_num_threads(o.threads)
     out_dir = Path(out_dir)
-    roots = [Path(data)] if isinstance(data, (str, os.PathLike)) else [Path(r) for r in data]
+    roots = _roots(data)
     device = torch.device(o.device)
     if device.type == "cuda" and not torch.cuda.is_available():
         raise SdlmvsError("--device cuda requested but CUDA is not available")

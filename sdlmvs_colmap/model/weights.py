@@ -55,6 +55,11 @@ def resolve_weights(name: str | os.PathLike, weights_dir: Path = WEIGHTS_DIR) ->
     return path
 
 
+def weights_checksum(weights: str | os.PathLike | None) -> str | None:
+    """sha256 of the weights ``resolve_weights`` finds; None for ``weights=None`` (random init)."""
+    return None if weights is None else sha256(resolve_weights(weights))
+
+
 def read_checkpoint(path: str | os.PathLike) -> dict:
     """The dict saved in a weights file or training checkpoint (on the CPU)."""
     try:
