@@ -5,8 +5,9 @@
 Each size runs in its own subprocess (so peak RSS is that size's alone) on a synthetic dense
 workspace: ``--images`` nadir PINHOLE views of random texture at that resolution, sparse
 points on the ground. The network input is bounded by ``--max-size`` (default 1600), so a
-20 MP photo costs about what a 2 MP one does. ``--weights none`` (default while no trained
-weights ship) times a random-init network: same cost, meaningless depths. Prints JSON.
+20 MP photo costs about what a 2 MP one does. ``--weights none`` times a random-init network
+with the paper's layout (PSS at every stage, 4 points: slower than the shipped ``default``).
+Prints JSON.
 """
 from __future__ import annotations
 
@@ -69,7 +70,7 @@ def main() -> None:
     ap.add_argument("--views", type=int, default=3)
     ap.add_argument("--images", type=int, default=3)
     ap.add_argument("--max-size", type=int, default=1600)
-    ap.add_argument("--weights", default="none")
+    ap.add_argument("--weights", default="default")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--one", help=argparse.SUPPRESS)  # internal: run one size in this process
     args = ap.parse_args()

@@ -4,7 +4,8 @@
 
 Generates the flight (seed disjoint from training, kept in --work for reruns), runs
 reconstruct in a subprocess (so peak RSS is the run's own), scores ``dsm.tif`` against the
-generator's ground truth with eval-dsm over the inner footprint, and prints one JSON object.
+generator's ground truth with eval-dsm over the inner footprint, and the fused cloud point
+by point against the same truth (``cloud_vs_truth``), and prints one JSON object.
 Target (issue #6): 20 images at 1600x1200 in <= 8 minutes on 2 CPU cores.
 """
 from __future__ import annotations
@@ -17,6 +18,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+import numpy as np
 
 
 def main() -> None:
@@ -53,12 +56,16 @@ def main() -> None:
 
     from dsm_accuracy import inner_footprint_mask  # bench/ sibling: cells seen by >= min_cover images
 
-    from sdlmvs_colmap.eval_dsm import EvalOptions, eval_dsm
+    from sdlmvs_colmap.eval_dsm import EvalOptions, cloud_vs_dsm, eval_dsm
+    from sdlmvs_colmap.fusion import read_ply
+    from sdlmvs_colmap.georef import read_georef
 
     report = json.loads((out / "report.json").read_text())
     truth = json.loads((flight / "truth.json").read_text())
     mask = inner_footprint_mask(truth, flight / "dsm_gt.tif", work / "inner_mask.tif", args.min_cover)
     dsm_eval = eval_dsm(out / "dsm.tif", flight / "dsm_gt.tif", EvalOptions(mask=mask, buffer_m=args.buffer))
+    cloud = read_ply(out / "fused.ply").xyz + np.array(read_georef(out / "georef.json").offset, float)
+    cloud_eval = cloud_vs_dsm(cloud, flight / "dsm_gt.tif", mask=mask)
     print(json.dumps({
         "images": args.images, "size": [width, height], "max_size": args.max_size, "views": args.views,
         "weights": args.weights, "weights_sha256": report["weights_sha256"],
@@ -66,7 +73,7 @@ def main() -> None:
         "seconds_per_stage": {k: round(v["seconds"], 1) for k, v in report["stages"].items()},
         "peak_rss_mb": peak_rss_mb,
         "registered": report["images"]["registered"], "points": report["points"],
-        "dsm": report["dsm"], "dsm_vs_truth": dsm_eval,
+        "dsm": report["dsm"], "dsm_vs_truth": dsm_eval, "cloud_vs_truth": cloud_eval,
         "target_seconds": 480, "work": str(work),
     }, indent=2))
 

@@ -3,9 +3,10 @@
     nice -n 10 .venv/bin/python bench/infer_speed.py [--weights default] [--views 3 5] [--repeats 3]
 
 Each (device, views) case runs in a fresh subprocess so its peak RSS (ru_maxrss) is its own.
-CPU cases use ``--threads`` torch threads (2); CUDA cases (AMP) run when CUDA is available. Speed depends
-only on the architecture, so ``--weights none`` (random init of the default config) is
-valid when no weights are shipped yet. Prints one JSON object.
+CPU cases use ``--threads`` torch threads (2); CUDA cases (AMP) run when CUDA is available.
+Speed depends only on the architecture: ``--weights none`` times a random-init network with
+the paper's layout (PSS at every stage, 4 points), slower than the shipped ``default``
+(stages 1-2, 2 points). Prints one JSON object.
 """
 from __future__ import annotations
 

@@ -63,6 +63,7 @@ class DsmOptions:
     fill_low_tolerance_m: float | None = 1.0  # "low" hole filling (see fill_gaps); None = plain linear
     fill_survey: bool = True  # also fill open gaps inside the photos' footprint (survey_footprint)
     survey_min_views: int = 2  # photos that must see a cell for it to count as surveyed
+    survey_reach_m: float | None = 30.0  # open gaps are filled this far from data (water, margins stay empty)
     min_confidence_weight: float = 0.05  # c_min of the uncertainty model
     points: Path | None = None  # a fused PLY; None = fuse the workspace now
     fusion: FusionOptions = field(default_factory=FusionOptions)
@@ -205,14 +206,16 @@ def delaunay_2d(points: np.ndarray):
 
 
 def fill_gaps(r: Raster, low_tolerance_m: float | None = None, close_cells: int = 3,
-              survey: np.ndarray | None = None) -> Raster:
+              survey: np.ndarray | None = None, survey_reach_m: float | None = None) -> Raster:
     """Linearly interpolate the holes: empty regions enclosed by measured cells.
 
     Empty regions that reach the raster's edge lie outside the data footprint and stay empty;
     gaps narrower than ``2 * close_cells`` do not count as reaching it. With ``survey``
     (rows, cols) bool, the cells the photos cover (:func:`survey_footprint`), every empty
     cell inside it is filled too: by the interpolant where the holes' border cells surround
-    it, else by the nearest value (extrapolated cells; uncertainty grows 0.1 m per metre).
+    it, else by the nearest value (extrapolated cells; uncertainty grows 0.1 m per metre);
+    with ``survey_reach_m``, only the survey cells that close to a measured cell (a lake or
+    the sea at the survey's edge stays empty instead of becoming one long ramp).
     With ``low_tolerance_m`` set, each hole is filled "low": border cells more than that
     above the hole's ground level (10th percentile of its border heights) count as the
     ground level, so the ground a building occludes is filled at the ground, not on a ramp
@@ -228,6 +231,8 @@ def fill_gaps(r: Raster, low_tolerance_m: float | None = None, close_cells: int 
     closed = ndimage.binary_closing(np.pad(measured, close_cells), structure=eight, iterations=close_cells)
     footprint = ndimage.binary_fill_holes(closed[close_cells:-close_cells, close_cells:-close_cells] | measured)
     if survey is not None:
+        if survey_reach_m is not None:
+            survey = survey & (ndimage.distance_transform_edt(~measured) * r.gsd <= survey_reach_m)
         footprint |= survey
     holes = footprint & ~measured
     if not holes.any() or measured.sum() < 3:
@@ -434,7 +439,7 @@ def make_dsm(ws: str | Path, out_tif: str | Path, opts: DsmOptions | None = None
         if opts.fill_survey:
             ground = float(np.percentile(points.xyz[:, 2], 5) + georef.offset[2])
             survey = survey_footprint(workspace, raster, ground, opts.survey_min_views)
-        raster = fill_gaps(raster, opts.fill_low_tolerance_m, survey=survey)
+        raster = fill_gaps(raster, opts.fill_low_tolerance_m, survey=survey, survey_reach_m=opts.survey_reach_m)
     paths = write_dsm_products(raster, out_tif, georef.crs, opts.blocksize, opts.images)
     n_meas = int((raster.mask == MEASURED).sum())
     n_fill = int((raster.mask == FILLED).sum())

@@ -11,6 +11,9 @@ region's cells that have a prediction:
 * with ``align``: the horizontal shift within +-``max_shift_m`` (grid search, step = GT cell)
   minimising the (capped) mean absolute deviation of dz from its median, and the vertical bias (median dz) there;
   the metrics are repeated after removing both.
+
+:func:`cloud_vs_dsm` judges a point cloud the same way, point by point (the yardstick's
+"fused cloud median |dz|, share of points within 0.5 m of the true surface").
 """
 from __future__ import annotations
 
@@ -132,3 +135,41 @@ def _alignment_cost(dz: np.ndarray, cap_m: float = 5.0) -> float:
 
 def _jsonable(d: dict) -> dict:
     return {k: (str(v) if isinstance(v, Path) else v) for k, v in d.items()}
+
+
+def cloud_vs_dsm(xyz: np.ndarray, gt: str | Path, mask: str | Path | None = None,
+                 within_m: float = 0.5) -> dict:
+    """Vertical error of points ``xyz`` (M, 3), in the GT raster's CRS, against the GT DSM
+    cell under each point; with ``mask`` (a raster on the GT grid, nonzero = evaluate) only
+    points over masked cells count. Returns counts, median / 90th percentile |dz|, the
+    share within ``within_m``, the median dz (a georegistration bias shows there) and the
+    median |dz| and share within ``within_m`` after removing it; only the counts when no
+    point lies over the ground truth."""
+    xyz = np.asarray(xyz, np.float64).reshape(-1, 3)
+    with _open(gt, "ground-truth") as g:
+        col, row = ~g.transform * (xyz[:, 0], xyz[:, 1])
+        r, c = np.floor(row).astype(np.int64), np.floor(col).astype(np.int64)
+        inside = (r >= 0) & (c >= 0) & (r < g.height) & (c < g.width)
+        z = np.full(len(xyz), np.nan)
+        gt_h = g.read(1).astype(np.float64)
+        if g.nodata is not None:
+            gt_h[gt_h == g.nodata] = np.nan
+        z[inside] = gt_h[r[inside], c[inside]]
+        if mask is not None:
+            with _open(mask, "mask") as m:
+                if m.shape != g.shape:
+                    raise SdlmvsError(f"{mask}: mask must be on the ground truth's grid")
+                keep = np.zeros(len(xyz), bool)
+                keep[inside] = m.read(1)[r[inside], c[inside]] != 0
+            z[~keep] = np.nan
+    dz = xyz[:, 2] - z
+    dz = dz[np.isfinite(dz)]
+    out = {"n_points": int(len(xyz)), "n_on_dsm": int(dz.size)}
+    if dz.size == 0:
+        return out
+    bias = float(np.median(dz))
+    a, a_unbiased = np.abs(dz), np.abs(dz - bias)
+    return {**out, "median_abs_dz": float(np.median(a)), "p90_abs_dz": float(np.percentile(a, 90)),
+            f"within_{within_m:g}m": float((a < within_m).mean()), "median_dz": bias,
+            "median_abs_dz_after_bias": float(np.median(a_unbiased)),
+            f"within_{within_m:g}m_after_bias": float((a_unbiased < within_m).mean())}

@@ -123,6 +123,9 @@ def test_survey_fill_closes_open_gaps_inside_the_photos_footprint_only():
     # nearest value (column 6) with uncertainty growing 0.1 m per metre of distance
     np.testing.assert_allclose(r.height[:, 3], plane[:, 6], atol=1e-4)
     np.testing.assert_allclose(r.uncertainty[:, 3], np.hypot(0.1, 0.3), atol=1e-4)
+    # with a 2-m reach only columns 4 and 5 (1 and 2 m from column 6) are filled
+    r = fill_gaps(Raster(height, unc, mask, 0.0, 20.0, 1.0), survey=survey, survey_reach_m=2.0)
+    assert np.all(r.mask[:, 4:6] == FILLED) and np.all(r.mask[:, :4] == 0)
 
 
 def test_survey_footprint_of_nadir_photos():

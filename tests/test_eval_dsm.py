@@ -9,7 +9,7 @@ import rasterio
 from rasterio.transform import from_origin
 
 from sdlmvs_colmap.errors import SdlmvsError
-from sdlmvs_colmap.eval_dsm import EvalOptions, eval_dsm
+from sdlmvs_colmap.eval_dsm import EvalOptions, cloud_vs_dsm, eval_dsm
 
 X0, Y1 = 500000.0, 5000100.0
 
@@ -103,3 +103,24 @@ def test_cli_writes_json(tmp_path):
     assert p.returncode == 0, p.stderr
     r = json.loads(out.read_text())
     assert r["median_abs_dz"] == pytest.approx(0.5, abs=1e-4) and r["aligned"]["bias_m"] == pytest.approx(0.5, abs=1e-4)
+
+
+def test_cloud_vs_dsm_point_by_point(tmp_path):
+    gt = _write(tmp_path / "gt.tif", _scene())
+    rng = np.random.default_rng(0)
+    e, n = X0 + rng.uniform(0, 60, 1000), Y1 - rng.uniform(0, 60, 1000)
+    on_box = (np.abs(e - X0 - 30) < 10) & (np.abs(n - Y1 + 30) < 8)
+    z = np.where(on_box, 112.0, 100.0) + 0.2      # 0.2 m high everywhere ...
+    z[:100] += 3.0                                 # ... and 10 % gross errors
+    pts = np.column_stack([e, n, z])
+    off_raster = np.array([[X0 - 50, Y1 + 50, 0.0]])    # not over the GT: not counted
+    r = cloud_vs_dsm(np.vstack([pts, off_raster]), gt)
+    assert r["n_points"] == 1001 and r["n_on_dsm"] == 1000
+    assert r["median_abs_dz"] == pytest.approx(0.2, abs=1e-6) and r["median_dz"] == pytest.approx(0.2, abs=1e-6)
+    assert r["within_0.5m"] == pytest.approx(0.9) and r["within_0.5m_after_bias"] == pytest.approx(0.9)
+    assert r["median_abs_dz_after_bias"] == pytest.approx(0.0, abs=1e-6)
+    mask = np.zeros((60, 60))
+    mask[:, :30] = 1                               # the western half only
+    r = cloud_vs_dsm(pts, gt, mask=_write(tmp_path / "m.tif", mask))
+    assert r["n_on_dsm"] == int((e < X0 + 30).sum())
+    assert cloud_vs_dsm(off_raster, gt) == {"n_points": 1, "n_on_dsm": 0}

@@ -78,3 +78,42 @@ def test_pss_offsets_receive_gradient():
     pss(ref, [src], [H], hyps, hyps.mean(1)).sum().backward()
     grad = pss.head[-1].weight.grad
     assert grad is not None and grad.abs().sum() > 0
+
+
+def test_pss_stages_not_listed_warp_plainly():
+    from sdlmvs_colmap.errors import SdlmvsError
+    from sdlmvs_colmap.model import SDLMVS, SDLMVSConfig
+
+    net = SDLMVS(SDLMVSConfig(pss_stages=(1, 2)))
+    assert [p.mode for p in net.pss] == ["both", "both", "off"]
+    assert not list(net.pss[2].parameters())
+    with pytest.raises(SdlmvsError):
+        SDLMVSConfig(pss_stages=(0, 3))
+
+
+def test_reduce_pss_keeps_the_output_when_dropped_points_carry_no_weight():
+    from sdlmvs_colmap.model import SDLMVS, SDLMVSConfig
+    from sdlmvs_colmap.model.weights import reduce_pss
+
+    torch.manual_seed(3)
+    config = SDLMVSConfig(planes=(8, 8, 4), pss_points=4)
+    net = SDLMVS(config).eval()
+    with torch.no_grad():
+        for p in net.pss:   # live offsets; points 2 and 3 get ~zero softmax weight
+            last = p.head[-1]
+            last.weight.normal_(0, 0.05)
+            last.bias[3 + 2 * 4 + 2:3 + 3 * 4] = -1e4
+    state, reduced = reduce_pss(net.state_dict(), config, points=2, stages=(1, 2, 3))
+    small = SDLMVS(reduced).eval()
+    small.load_state_dict(state)
+    K, T_ref, T_src = _stereo_pair(32, 48)
+    args = (torch.rand(1, 2, 3, 32, 48), K.expand(1, 2, 3, 3), torch.stack([T_ref, T_src])[None],
+            torch.tensor([8.0]), torch.tensor([14.0]))
+    with torch.no_grad():
+        a, b = net(*args)["depth"], small(*args)["depth"]
+    assert torch.allclose(a, b, atol=1e-4)
+    # dropping a stage removes its PSS parameters, and it cannot add any back
+    state3, cfg3 = reduce_pss(state, reduced, points=2, stages=(1, 2))
+    assert not any(k.startswith("pss.2.") for k in state3) and cfg3.pss_stages == (1, 2)
+    with pytest.raises(Exception):
+        reduce_pss(state3, cfg3, points=4, stages=(1, 2))

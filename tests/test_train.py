@@ -69,6 +69,12 @@ def test_train_cli_with_flight_augmentations(tiny_whu, tmp_path):
     assert ckpt["step"] == 2
     assert ckpt["train"]["min_views"] == 3 and tuple(ckpt["train"]["scale_range"]) == (0.5, 1.0)
     assert ckpt["train"]["colmap_range_prob"] == 0.5
+    # the shipped default's cheaper PSS layout is a CLI choice, stored in the config
+    rc = main(["train", "--data", str(tiny_whu), "--out", str(tmp_path / "pss"), "--views", "3", "--steps", "1",
+               "--crop", "64x32", "--pss-stages", "1,2", "--pss-points", "2", "--val-every", "100",
+               "--val-scenes", "1", "--val-crop", "64x32"])
+    cfg = read_checkpoint(tmp_path / "pss" / "last.pt")["config"]
+    assert rc == 0 and tuple(cfg["pss_stages"]) == (1, 2) and cfg["pss_points"] == 2
     with pytest.raises(SdlmvsError, match="min_views"):
         train(tiny_whu, tmp_path / "bad", TrainOptions(views=3, min_views=4, steps=1, crop=(64, 32)))
 

@@ -36,6 +36,8 @@ def register(subparsers) -> None:
     p.add_argument("--no-fill", action="store_true", help="leave gaps as nodata")
     p.add_argument("--no-survey-fill", action="store_true",
                    help="fill only holes enclosed by data, not open gaps inside the photos' footprint")
+    p.add_argument("--survey-reach", type=float, default=d.survey_reach_m, metavar="M",
+                   help="fill open gaps only this far (m) from measured cells (default %(default)s)")
     p.add_argument("--points", type=Path, default=None, help="a fused .ply from `sdlmvs fuse` (default: fuse now)")
     p.add_argument("--no-images", action="store_true", help="skip the hillshade and colour-relief PNGs")
     add_fusion_arguments(p, FusionOptions())
@@ -47,8 +49,8 @@ def run(args) -> int:
     from .fuse import fusion_options
 
     r = make_dsm(args.ws, args.output, DsmOptions(
-        gsd=args.gsd, percentile=args.percentile, fill=not args.no_fill, fill_survey=not args.no_survey_fill, points=args.points,
-        fusion=fusion_options(args), images=not args.no_images))
+        gsd=args.gsd, percentile=args.percentile, fill=not args.no_fill, fill_survey=not args.no_survey_fill,
+        survey_reach_m=args.survey_reach, points=args.points, fusion=fusion_options(args), images=not args.no_images))
     print(f"DSM {r.shape[1]}x{r.shape[0]} cells at {r.gsd:.3f} m, {r.crs}, "
           f"{100 * r.completeness:.1f} % measured -> {r.dsm}")
     return 0

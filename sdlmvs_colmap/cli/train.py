@@ -16,6 +16,10 @@ def _pair(text: str) -> tuple[float, float]:
     return float(lo), float(hi)
 
 
+def _stages(text: str) -> tuple[int, ...]:
+    return tuple(int(k) for k in text.split(",") if k.strip())
+
+
 def register(subparsers) -> None:
     # Option defaults are left to TrainOptions (None here), so --help does not import torch.
     p = subparsers.add_parser("train", help="train the SDL-MVS network on WHU/LuoJia-format data",
@@ -26,6 +30,9 @@ def register(subparsers) -> None:
     p.add_argument("--out", type=Path, required=True, help="run folder (checkpoint, history)")
     p.add_argument("--views", type=int, default=None)
     p.add_argument("--pss", choices=("both", "3d", "2d", "off"), default="both")
+    p.add_argument("--pss-stages", type=_stages, default=(1, 2, 3), metavar="1,2,3",
+                   help="cascade stages that run PSS (the others warp plainly)")
+    p.add_argument("--pss-points", type=int, default=4, help="2D sampling points per frustum point")
     p.add_argument("--dhd-range", choices=("on", "off"), default="on", help="deformable (on) or fixed range")
     p.add_argument("--interval", choices=("clid", "sid", "uniform"), default="clid")
     p.add_argument("--steps", type=int, default=None, help="total steps (batch 1)")
@@ -52,8 +59,8 @@ def run(args) -> int:
     from ..model import SDLMVSConfig
     from ..train import TrainOptions, train
 
-    config = SDLMVSConfig(pss=args.pss, dhd_range=args.dhd_range == "on", interval=args.interval,
-                          seed=args.seed or 0)
+    config = SDLMVSConfig(pss=args.pss, pss_stages=args.pss_stages, pss_points=args.pss_points,
+                          dhd_range=args.dhd_range == "on", interval=args.interval, seed=args.seed or 0)
     given = dict(views=args.views, steps=args.steps, lr=args.lr, crop=args.crop, val_every=args.val_every,
                  val_scenes=args.val_scenes, val_crop=args.val_crop, checkpoint_every_s=args.checkpoint_every, seed=args.seed, threads=args.threads,
                  device=args.device, init=args.init, min_views=args.min_views,

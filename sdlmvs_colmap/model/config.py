@@ -16,6 +16,7 @@ class SDLMVSConfig:
 
     Defaults follow the paper (48/32/8 planes, loss weights 0.5/1/2, PSS in 3D and 2D, DHD with
     a deformable range and CLID intervals) with channel widths slimmed for CPU inference.
+    The shipped ``default`` weights use ``pss_points=2, pss_stages=(1, 2)`` (see ``pss.py``).
     """
 
     planes: tuple[int, int, int] = (48, 32, 8)
@@ -23,6 +24,7 @@ class SDLMVSConfig:
     reg_channels: tuple[int, int, int] = (8, 4, 4)
     # PSS: which offsets are learned ("off" = plain homography warping, Cas-MVSNet).
     pss: str = "both"
+    pss_stages: tuple[int, ...] = (1, 2, 3)  # stages that run PSS; the others warp plainly
     pss_points: int = 4
     pss_max_shift_px: float = 2.0       # bound of the 3D (u, v) offset, pixels of the stage
     pss_max_shift_planes: float = 1.0   # bound of the 3D depth offset, in local plane spacings
@@ -44,6 +46,9 @@ class SDLMVSConfig:
                 raise SdlmvsError(f"SDLMVSConfig.{name} needs 3 values (one per stage), got {value}")
             setattr(self, name, value)
         self.range_floor = tuple(self.range_floor)
+        self.pss_stages = tuple(sorted(set(int(k) for k in self.pss_stages)))
+        if not set(self.pss_stages) <= {1, 2, 3}:
+            raise SdlmvsError(f"pss_stages must be stage numbers 1-3, got {self.pss_stages}")
         self.fixed_range = tuple(self.fixed_range)
         if self.pss not in PSS_MODES:
             raise SdlmvsError(f"pss must be one of {PSS_MODES}, got {self.pss!r}")

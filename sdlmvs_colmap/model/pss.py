@@ -16,6 +16,13 @@ Reading of the paper used here (its equations leave the tensor shapes open):
    weights ``w`` (softmax over the views). The cost volume is the variance of
    ``{F^_1, Y_2, ..., Y_N}``.
 
+Where it runs: ``SDLMVSConfig.pss_stages`` lists the cascade stages with PSS, the others
+warp plainly. The paper uses it at every stage and leaves the number of 2D points open; the
+shipped ``default`` runs 2 points at stages 1 and 2 only, for CPU speed: at full resolution
+the deformable samples cost more than the rest of the network, and removing stage 3's PSS
+from a network trained with it moved validation MAE by only 0.01-0.02 m before retraining
+(``docs/MODEL_CARD.md``).
+
 Offsets are bounded by ``tanh`` and their last layer starts at zero, so training starts from
 plain homography warping (2D points start at fixed random spots within ``point_init_px``,
 the paper's "random point" initialisation; with ``pss="off"`` the module is exactly the
@@ -127,4 +134,4 @@ def _variance(first: torch.Tensor, ys, n: int) -> torch.Tensor:
         else:
             total, sq = total.add_(y), sq.addcmul_(y, y)
     mean = total.div_(n)
-    return sq.add_(first * first).div_(n).sub_(mean * mean)
+    return sq.addcmul_(first, first).div_(n).addcmul_(mean, mean, value=-1)

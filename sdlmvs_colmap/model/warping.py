@@ -33,19 +33,16 @@ def project(H: torch.Tensor, u: torch.Tensor, v: torch.Tensor, depth: torch.Tens
     H: (B, 4, 4). u, v, depth: tensors broadcastable to (B, ...). Returns (x, y) of that
     shape; points behind or on the source camera get coordinates far outside the image.
     """
-    shape = torch.broadcast_shapes(u.shape, v.shape, depth.shape)
     B = H.shape[0]
-    ud, vd = (u * depth).expand(shape).reshape(B, -1), (v * depth).expand(shape).reshape(B, -1)
-    d = depth.expand(shape).reshape(B, -1)
-    Hr = H[:, :3, :, None]  # (B, 3, 4, 1)
-    p = Hr[:, :, 0] * ud[:, None] + Hr[:, :, 1] * vd[:, None] + Hr[:, :, 2] * d[:, None] + Hr[:, :, 3]
-    z = p[:, 2]
+    Hb = H.view(B, 4, 4, *([1] * (depth.dim() - 1)))
+    # H (u d, v d, d, 1) = d * H[:3, :3] (u, v, 1) + H[:3, 3]: the ray is per pixel, only the
+    # last multiply-add is per plane (3 full-size ops instead of 12)
+    x, y, z = (torch.addcmul(Hb[:, j, 3], Hb[:, j, 0] * u + Hb[:, j, 1] * v + Hb[:, j, 2], depth)
+               for j in range(3))
     valid = z > 1e-6
     z = torch.where(valid, z, torch.ones_like(z))
-    far = torch.full_like(z, -1e4)
-    x = torch.where(valid, p[:, 0] / z, far)
-    y = torch.where(valid, p[:, 1] / z, far)
-    return x.reshape(shape), y.reshape(shape)
+    far = torch.tensor(-1e4, dtype=z.dtype, device=z.device)
+    return torch.where(valid, x / z, far), torch.where(valid, y / z, far)
 
 
 def sample(feat: torch.Tensor, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
@@ -55,10 +52,10 @@ def sample(feat: torch.Tensor, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor
     """
     B, C, h, w = feat.shape
     S = x.shape[1:]
-    gx = x.reshape(B, 1, -1) * (2.0 / max(w - 1, 1)) - 1
-    gy = y.reshape(B, 1, -1) * (2.0 / max(h - 1, 1)) - 1
-    grid = torch.stack([gx, gy], -1).float()  # (B, 1, n, 2)
     # float32 features and grid even under AMP: fp16 coordinates are off by up to 0.25 px at 768 px
+    grid = torch.stack([x.reshape(B, 1, -1), y.reshape(B, 1, -1)], -1).float()  # (B, 1, n, 2)
+    scale = torch.tensor([2.0 / max(w - 1, 1), 2.0 / max(h - 1, 1)], device=grid.device)
+    grid = grid.mul_(scale).sub_(1)  # pixel centres -> [-1, 1] with align_corners=True
     out = F.grid_sample(feat.float(), grid, mode="bilinear", padding_mode="zeros", align_corners=True)
     return out.reshape(B, C, *S)
 

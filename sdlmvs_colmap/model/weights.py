@@ -109,3 +109,29 @@ def export_weights(checkpoint: str | os.PathLike, name: str, weights_dir: Path =
                       "config": ckpt["config"]}
     write_json(weights_dir / "weights.json", registry)
     return out
+
+
+def reduce_pss(state: dict, config: SDLMVSConfig, points: int, stages: tuple[int, ...]):
+    """Weights of ``config``'s network with a cheaper PSS: the first ``points`` 2D points of
+    each head (offsets and weight logits; the softmax renormalises over them) and PSS only at
+    ``stages`` (the others fall back to plain warping, which has no parameters).
+
+    Returns ``(state, new_config)``; raises :class:`SdlmvsError` when asked to add points or stages.
+    """
+    if points > config.pss_points or not set(stages) <= set(config.pss_stages):
+        raise SdlmvsError("reduce_pss can only remove PSS points or stages")
+    new = SDLMVSConfig.from_dict({**config.to_dict(), "pss_points": points, "pss_stages": stages})
+    # rows of a head's last conv: [3D offset (3)] [2D offsets (P, 2)] [P point weights] [view logit]
+    lo, P = (3 if config.pss in ("3d", "both") else 0), config.pss_points
+    rows = torch.tensor(list(range(lo + 2 * points)) + list(range(lo + 2 * P, lo + 2 * P + points))
+                        + [lo + 3 * P])
+    out = {}
+    for key, value in state.items():
+        if key.startswith("pss."):
+            if int(key.split(".")[1]) + 1 not in new.pss_stages:
+                continue
+            if key.split(".", 2)[2] in ("head.2.weight", "head.2.bias") and config.pss in ("2d", "both"):
+                value = value[rows].clone()
+        out[key] = value
+    SDLMVS(new).load_state_dict(out)  # the new layout must match exactly
+    return out, new
