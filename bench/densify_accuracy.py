@@ -15,7 +15,10 @@ Meaningful only with trained weights; ``--weights none`` checks the plumbing.
 ``--gps-sigma H,V`` sets the EXIF noise of the flight (std per horizontal axis, vertical):
 0.8,1.5 is a consumer drone, 0.02,0.03 an RTK one. With consumer GPS the absolute error is
 the georegistration's (a mean of 12 noisy fixes), which no dense step can remove; the RTK
-flight measures what the dense chain itself adds. Use one ``--work`` folder per setting.
+flight measures what the dense chain adds, plus the self-calibration's vertical scale
+error of a nadir flight (``SfmOptions.refine_intrinsics``); ``--fixed-intrinsics`` keeps the
+(exact, synthetic) EXIF focal length, as with a calibrated camera. Use one ``--work``
+folder per setting.
 """
 from __future__ import annotations
 
@@ -42,6 +45,7 @@ def main() -> None:
     ap.add_argument("--weights", default="default")
     ap.add_argument("--device", default="auto")
     ap.add_argument("--gps-sigma", default="0.8,1.5", metavar="H,V", help="EXIF GPS noise std (m)")
+    ap.add_argument("--fixed-intrinsics", action="store_true", help="sfm keeps the EXIF focal length")
     ap.add_argument("--reuse-depth", action="store_true", help="keep depth maps already in the workspace")
     args = ap.parse_args()
 
@@ -64,7 +68,8 @@ def main() -> None:
         t["flight"] = time.perf_counter() - t0
     if not (ws / "sparse" / "images.bin").exists():
         t0 = time.perf_counter()
-        run_sfm(flight / "images", ws, SfmOptions(max_image_size=max(args.width, args.height)))
+        run_sfm(flight / "images", ws, SfmOptions(max_image_size=max(args.width, args.height),
+                                                  refine_intrinsics=not args.fixed_intrinsics))
         t["sfm"] = time.perf_counter() - t0
     undistort(ws, UndistortOptions(max_size=max(args.width, args.height)))
     weights = None if args.weights.lower() == "none" else args.weights
@@ -89,7 +94,8 @@ def main() -> None:
     centre_err = np.array([rec.image(i).projection_center() + np.array(georef.offset, float) - truth[rec.image(i).name]
                            for i in rec.reg_image_ids()])
     out = {"benchmark": "densify_accuracy", "weights": args.weights, "device": res.device,
-           "images": args.images, "gps_sigma_m": [sigma_h, sigma_v], "size": [args.width, args.height],
+           "images": args.images, "gps_sigma_m": [sigma_h, sigma_v],
+           "refine_intrinsics": not args.fixed_intrinsics, "size": [args.width, args.height],
            "max_size": args.max_size, "views": args.views, "georef": georef.crs,
            **cloud, "camera_centre_mean_error_m": centre_err.mean(0).tolist(),
            "target_median_abs_dz_m": 0.3, "valid_geometric": res.mean_valid_geometric, "seconds": t}

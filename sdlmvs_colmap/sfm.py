@@ -37,6 +37,13 @@ class SfmOptions:
 
     ``matcher="auto"``: exhaustive up to ``exhaustive_max_images`` images, otherwise spatial
     when the images carry GPS, sequential when not. ``camera_model`` is any COLMAP model name.
+
+    ``refine_intrinsics=False`` keeps the EXIF focal length and zero distortion fixed in
+    bundle adjustment, for a calibrated camera. On a nadir flight at one height, focal length
+    and vertical scale trade off exactly (stretching heights about the camera plane and the
+    focal length by the same factor reprojects identically), so self-calibration can shift the
+    surface by a fraction of a percent of the flying height even with RTK positions; a known
+    calibration, oblique photos or ground control remove it.
     """
 
     max_image_size: int = 2000
@@ -48,6 +55,7 @@ class SfmOptions:
     spatial_max_distance_m: float = 150.0
     sequential_overlap: int = 10
     mapper: str = "incremental"
+    refine_intrinsics: bool = True
     georeference: bool = True
     georef: GeorefOptions = field(default_factory=GeorefOptions)
     seed: int = 0
@@ -66,6 +74,7 @@ class SfmResult:
     mean_reprojection_error_px: float
     matcher: str
     seconds: dict[str, float]
+    focal_change_pct: float | None = None  # largest change of a focal length in BA, EXIF -> refined
 
 
 def _matcher_for(opts: SfmOptions, n_images: int, has_gps: bool) -> str:
@@ -175,11 +184,14 @@ def run_sfm(images: Path, ws: Path, opts: SfmOptions = SfmOptions()) -> SfmResul
         mopts.random_seed = opts.seed
         mopts.num_threads = opts.num_threads
         mopts.min_model_size = min(mopts.min_model_size, max(2, len(names) // 2))
+        mopts.ba_refine_focal_length = mopts.ba_refine_extra_params = opts.refine_intrinsics
         models = pycolmap.incremental_mapping(db, imset.root, mapper_out, options=mopts)
     else:
         gopts = pycolmap.GlobalPipelineOptions()
         gopts.random_seed = opts.seed
         gopts.num_threads = opts.num_threads
+        ba = gopts.mapper.bundle_adjustment
+        ba.refine_focal_length = ba.refine_extra_params = opts.refine_intrinsics
         models = pycolmap.global_mapping(db, imset.root, mapper_out, options=gopts)
     shutil.rmtree(mapper_out)
     seconds["mapping"] = time.perf_counter() - t2
@@ -203,6 +215,13 @@ def run_sfm(images: Path, ws: Path, opts: SfmOptions = SfmOptions()) -> SfmResul
         georef = Georef(crs=None, method="none",
                         details={"reason": "no EXIF GPS" if not gps else "georeferencing disabled"})
     seconds["georef"] = time.perf_counter() - t3
+    focal_change = _focal_change_pct(db, rec)
+    off_nadir = georef.details.get("median_off_nadir_deg")
+    if opts.refine_intrinsics and focal_change is not None and abs(focal_change) > 0.1 \
+            and off_nadir is not None and off_nadir < 15:
+        logger.warning("bundle adjustment moved the focal length %+.2f %% from EXIF on a nadir flight: heights "
+                       "may be off by about as much of the flying height (use --fixed-intrinsics with a "
+                       "calibrated camera, or add oblique photos)", focal_change)
     write_model(rec, ws / "sparse")
     write_georef(ws / "georef.json", georef)
     seconds["total"] = time.perf_counter() - t0
@@ -210,12 +229,26 @@ def run_sfm(images: Path, ws: Path, opts: SfmOptions = SfmOptions()) -> SfmResul
         sparse=ws / "sparse", georef=georef, n_images=len(names), n_registered=len(registered),
         unregistered=unregistered, skipped=imset.skipped, n_points=rec.num_points3D(),
         mean_reprojection_error_px=float(rec.compute_mean_reprojection_error()),
-        matcher=matcher, seconds=seconds)
+        matcher=matcher, seconds=seconds, focal_change_pct=focal_change)
     summary = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(result).items() if k != "georef"}
     write_json(ws / "sfm.json", summary)
     logger.info("registered %d of %d images, %d points, reprojection error %.2f px",
                 result.n_registered, result.n_images, result.n_points, result.mean_reprojection_error_px)
     return result
+
+
+def _focal_change_pct(db: Path, rec) -> float | None:
+    """The largest relative change (%) of a camera's focal length from its EXIF prior in
+    the database to the refined model."""
+    import pycolmap
+
+    database = pycolmap.Database.open(str(db))
+    try:
+        prior = {c.camera_id: c.mean_focal_length() for c in database.read_all_cameras()}
+    finally:
+        database.close()
+    changes = [100.0 * (cam.mean_focal_length() / prior[i] - 1.0) for i, cam in rec.cameras.items() if i in prior]
+    return max(changes, key=abs) if changes else None
 
 
 def _camera_models() -> set[str]:

@@ -27,6 +27,7 @@ from .errors import SdlmvsError
 from .io import whu
 from .model import SDLMVS, SDLMVSConfig
 from .model.data import DataOptions, WhuDataset
+from .model.memory import reuse_freed_buffers
 from .model.weights import read_checkpoint
 
 
@@ -161,6 +162,8 @@ def train(data: str | os.PathLike | list, out_dir: str | os.PathLike, options: T
     device = torch.device(o.device)
     if device.type == "cuda" and not torch.cuda.is_available():
         raise SdlmvsError("--device cuda requested but CUDA is not available")
+    if device.type == "cpu":
+        reuse_freed_buffers()
     last = out_dir / "last.pt"
     start = last if last.exists() else (Path(o.init) if o.init else None)
     ckpt = read_checkpoint(start) if start else None

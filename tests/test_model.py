@@ -1,5 +1,8 @@
 """SDL-MVS network: interface, shapes, loading/exporting weights, the oneDNN 3D conv."""
 import json
+import os
+import subprocess
+import sys
 
 import pytest
 import torch
@@ -107,3 +110,26 @@ def test_onednn_conv3d_matches_reference_gradients(k, bias):
     assert torch.allclose(y, ref_y, atol=1e-5)
     for a, b in zip(ours, ref):
         assert torch.allclose(a, b, atol=1e-4)
+
+
+_FAULTS = """
+import resource, torch
+from sdlmvs_colmap.model.memory import reuse_freed_buffers
+applied = reuse_freed_buffers()
+x = torch.ones(1 << 24)  # 64 MB, far above glibc's default mmap threshold
+del x
+r = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+y = torch.ones(1 << 23)  # 32 MB: fits in the freed block
+print(applied, resource.getrusage(resource.RUSAGE_SELF).ru_minflt - r)
+"""
+
+
+@pytest.mark.parametrize("tuning", ["1", "0"])
+def test_freed_cpu_buffers_are_reused_unless_disabled(tuning):
+    env = {**os.environ, "SDLMVS_MALLOC_TUNING": tuning}
+    out = subprocess.run([sys.executable, "-c", _FAULTS], capture_output=True, text=True, env=env, check=True)
+    applied, faults = out.stdout.split()
+    if tuning == "1":   # the 32 MB tensor lands in the pages the 64 MB one left
+        assert applied == "True" and int(faults) < 1000
+    else:               # glibc maps and zeroes 8 192 fresh pages
+        assert applied == "False" and int(faults) > 6000

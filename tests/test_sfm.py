@@ -99,13 +99,22 @@ def test_no_gps_keeps_the_colmap_frame(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("matcher, mapper", [("spatial", "incremental"), ("sequential", "global")])
-def test_other_matchers_and_the_global_mapper(tmp_path, matcher, mapper):
+@pytest.mark.parametrize("matcher, mapper, refine", [("spatial", "incremental", False),
+                                                     ("sequential", "global", True)])
+def test_other_matchers_and_the_global_mapper(tmp_path, matcher, mapper, refine):
     images = _small_copies(tmp_path / "photos", width=800)
     res = run_sfm(images, tmp_path / "ws", SfmOptions(max_image_size=800, max_num_features=3000,
-                                                      matcher=matcher, mapper=mapper))
+                                                      matcher=matcher, mapper=mapper, refine_intrinsics=refine))
     assert res.matcher == matcher and res.n_registered == 4
     assert res.georef.crs == "EPSG:32615"
+    db = pycolmap.Database.open(str(tmp_path / "ws" / "database.db"))
+    initial = db.read_all_cameras()[0].params  # from EXIF
+    db.close()
+    final = next(iter(pycolmap.Reconstruction(tmp_path / "ws" / "sparse").cameras.values())).params
+    # fixed intrinsics keep the EXIF focal length and zero distortion; BA moves them otherwise
+    assert np.array_equal(final, initial) != refine
+    assert (res.focal_change_pct == 0) != refine
+    assert json.loads((tmp_path / "ws" / "sfm.json").read_text())["focal_change_pct"] == res.focal_change_pct
 
 
 def test_matcher_choice():

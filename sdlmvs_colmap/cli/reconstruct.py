@@ -21,6 +21,8 @@ def register(subparsers) -> None:
     p.add_argument("--dsm-gsd", type=parse_gsd, default=None, metavar="auto|M", help="DSM cell size (default: image GSD)")
     p.add_argument("--weights", default="default", help="default, baseline or a weights file")
     p.add_argument("--mesh", choices=("tsdf", "poisson"), default="tsdf", help="meshing method")
+    p.add_argument("--fixed-intrinsics", action="store_true",
+                   help="sfm keeps the EXIF focal length and zero distortion (a calibrated camera)")
     p.add_argument("--force", action="store_true",
                    help="redo every stage; also allows writing into a folder that holds something else")
     p.set_defaults(func=run)
@@ -28,8 +30,10 @@ def register(subparsers) -> None:
 
 def run(args) -> int:
     from ..reconstruct import ReconstructOptions, reconstruct
+    from ..sfm import SfmOptions
 
     reconstruct(args.images, args.output, ReconstructOptions(
         views=args.views, max_size=args.max_size, depth_size=args.depth_size, device=args.device, dsm_gsd=args.dsm_gsd,
-        weights=args.weights, force=args.force, mesh_method=args.mesh))
+        weights=args.weights, force=args.force, mesh_method=args.mesh,
+        sfm=SfmOptions(refine_intrinsics=not args.fixed_intrinsics)))
     return 0

@@ -20,6 +20,8 @@ def register(subparsers) -> None:
     p.add_argument("--matcher", choices=MATCHERS, default=d.matcher,
                    help="auto: exhaustive for small sets, else spatial (GPS) or sequential")
     p.add_argument("--mapper", choices=MAPPERS, default=d.mapper)
+    p.add_argument("--fixed-intrinsics", action="store_true",
+                   help="keep the EXIF focal length and zero distortion (a calibrated camera)")
     p.add_argument("--no-georef", action="store_true", help="keep COLMAP's frame even with GPS")
     p.add_argument("--seed", type=int, default=d.seed)
     p.set_defaults(func=run)
@@ -35,7 +37,8 @@ def run(args) -> int:
 
     opts = SfmOptions(max_image_size=args.max_image_size, max_num_features=args.max_features,
                       camera_model=args.camera_model, matcher=args.matcher, mapper=args.mapper,
-                      georeference=not args.no_georef, seed=args.seed)
+                      refine_intrinsics=not args.fixed_intrinsics, georeference=not args.no_georef,
+                      seed=args.seed)
     res = run_sfm(args.images, args.output, opts)
     logger.info("%d/%d images registered%s; georef: %s", res.n_registered, res.n_images,
                 f" (not: {', '.join(res.unregistered)})" if res.unregistered else "",

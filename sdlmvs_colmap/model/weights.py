@@ -17,6 +17,7 @@ import torch
 from ..atomic import atomic_path, write_json
 from ..errors import SdlmvsError
 from .config import SDLMVSConfig
+from .memory import reuse_freed_buffers
 from .network import SDLMVS
 
 WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
@@ -77,8 +78,11 @@ def load_model(weights: str | os.PathLike | None = "default", device: str | torc
 
     weights: "default" (full SDL-MVS), "baseline" (PSS off, DHD off, uniform intervals), a
     path to a weights file or training checkpoint, or None for a fixed-seed random init
-    (tests) of ``config`` (default config when None).
+    (tests) of ``config`` (default config when None). On the CPU, glibc is told to keep
+    freed buffers for reuse (:func:`~sdlmvs_colmap.model.memory.reuse_freed_buffers`).
     """
+    if torch.device(device).type == "cpu":
+        reuse_freed_buffers()
     if weights is None:
         cfg = config or SDLMVSConfig()
         with torch.random.fork_rng(devices=[]):  # leave the caller's RNG stream alone
