@@ -30,6 +30,8 @@ def reuse_freed_buffers() -> bool:
                 mallopt = ctypes.CDLL("libc.so.6").mallopt
             except (OSError, AttributeError):  # not glibc (e.g. musl)
                 return False
-            _applied = bool(mallopt(_M_MMAP_THRESHOLD, 1 << 30)) & bool(mallopt(_M_TRIM_THRESHOLD, (1 << 31) - 1))
+            mmap_ok = mallopt(_M_MMAP_THRESHOLD, 1 << 30)  # up to 1 GiB from the heap
+            trim_ok = mallopt(_M_TRIM_THRESHOLD, (1 << 31) - 1)  # never shrink it
+            _applied = bool(mmap_ok and trim_ok)
             logger.debug("glibc malloc thresholds raised: %s", _applied)
     return _applied

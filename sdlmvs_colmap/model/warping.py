@@ -34,7 +34,7 @@ def project(H: torch.Tensor, u: torch.Tensor, v: torch.Tensor, depth: torch.Tens
     shape; points behind or on the source camera get coordinates far outside the image.
     """
     B = H.shape[0]
-    Hb = H.view(B, 4, 4, *([1] * (depth.dim() - 1)))
+    Hb = H.view(B, 4, 4, *([1] * (max(u.dim(), v.dim(), depth.dim()) - 1)))
     # H (u d, v d, d, 1) = d * H[:3, :3] (u, v, 1) + H[:3, 3]: the ray is per pixel, only the
     # last multiply-add is per plane (3 full-size ops instead of 12)
     x, y, z = (torch.addcmul(Hb[:, j, 3], Hb[:, j, 0] * u + Hb[:, j, 1] * v + Hb[:, j, 2], depth)
