@@ -19,6 +19,8 @@ Per cell with points p (heights z_p, per-point vertical sigma_p, confidence c_p)
   between neighbouring pixels -- and ``s_spread = 1.4826 MAD(z_p)``, the robust spread of the
   points in the cell (surface roughness, edges, residual misfit). Points without a sigma
   (NaN) contribute only to the spread.
+* measured patches smaller than ``min_island_m2``, cut off from the rest (stray points over
+  water), are dropped first, so they neither count as data nor anchor fills;
 * holes (empty regions enclosed by data; regions reaching the raster edge through gaps wider
   than 6 cells are outside the footprint and stay nodata) are filled by linear interpolation over a Delaunay
   triangulation of the hole-border cells. Filling is "low": border cells more than
@@ -60,6 +62,7 @@ class DsmOptions:
     gsd_factor: float = 2.0  # auto cell: about 4 fused points a cell, so percentiles mean something
     percentile: float = 75.0  # per-cell height statistic
     fill: bool = True  # interpolate holes (empty regions enclosed by data)
+    min_island_m2: float = 4.0  # measured patches smaller than this (m^2), cut off from the rest, are dropped
     fill_low_tolerance_m: float | None = 1.0  # "low" hole filling (see fill_gaps); None = plain linear
     fill_survey: bool = True  # also fill open gaps inside the photos' footprint (survey_footprint)
     survey_min_views: int = 2  # photos that must see a cell for it to count as surveyed
@@ -203,6 +206,28 @@ def delaunay_2d(points: np.ndarray):
     if hasattr(tri, "_transform"):
         tri._transform = T
     return tri
+
+
+def drop_islands(r: Raster, min_cells: int) -> Raster:
+    """Empty the measured patches (8-connected) of fewer than ``min_cells`` cells.
+
+    Stray points over water or sky-reflecting roofs make single measured cells far from the
+    surface; left in, hole filling spans its triangles between them (long ramps over the sea).
+    """
+    from scipy import ndimage
+
+    if min_cells <= 1:
+        return r
+    labels, n = ndimage.label(r.mask == MEASURED, structure=np.ones((3, 3), bool))
+    if n == 0:
+        return r
+    sizes = np.bincount(labels.ravel())
+    small = (sizes < min_cells)[labels] & (labels > 0)
+    if not small.any():
+        return r
+    height, unc, mask = r.height.copy(), r.uncertainty.copy(), r.mask.copy()
+    height[small], unc[small], mask[small] = np.nan, np.nan, 0
+    return Raster(height, unc, mask, r.x0, r.y1, r.gsd)
 
 
 def fill_gaps(r: Raster, low_tolerance_m: float | None = None, close_cells: int = 3,
@@ -434,6 +459,7 @@ def make_dsm(ws: str | Path, out_tif: str | Path, opts: DsmOptions | None = None
     gsd = opts.gsd if opts.gsd is not None else opts.gsd_factor * estimate_gsd(workspace)
     raster = rasterize(points.xyz + georef.offset, points.sigma, points.confidence, gsd,
                        opts.percentile, opts.min_confidence_weight)
+    raster = drop_islands(raster, int(np.ceil(opts.min_island_m2 / gsd ** 2)))
     if opts.fill:
         survey = None
         if opts.fill_survey:

@@ -237,3 +237,18 @@ def test_precomputed_barycentric_transforms_match_scipy():
     np.testing.assert_array_equal(ours.simplices, theirs.simplices)
     np.testing.assert_allclose(ours.transform, theirs.transform, rtol=1e-9, atol=1e-9)
     assert ours.transform is ours._transform  # scipy uses the precomputed array
+
+
+def test_drop_islands_removes_stray_cells_only():
+    from sdlmvs_colmap.dsm import drop_islands
+
+    mask = np.zeros((30, 30), np.uint8)
+    mask[5:25, 5:15] = MEASURED      # the surface: 200 cells
+    mask[2, 25] = MEASURED           # a stray point over the water
+    mask[20:22, 26:28] = MEASURED    # a 4-cell patch
+    height = np.where(mask == MEASURED, 10.0, np.nan).astype(np.float32)
+    r = drop_islands(Raster(height, height.copy(), mask, 0.0, 30.0, 1.0), min_cells=5)
+    assert r.mask[2, 25] == 0 and np.isnan(r.height[2, 25]) and np.all(r.mask[20:22, 26:28] == 0)
+    assert np.all(r.mask[5:25, 5:15] == MEASURED) and int((r.mask == MEASURED).sum()) == 200
+    kept = drop_islands(Raster(height, height.copy(), mask, 0.0, 30.0, 1.0), min_cells=4)
+    assert np.all(kept.mask[20:22, 26:28] == MEASURED) and kept.mask[2, 25] == 0

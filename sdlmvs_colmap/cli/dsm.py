@@ -38,6 +38,8 @@ def register(subparsers) -> None:
                    help="fill only holes enclosed by data, not open gaps inside the photos' footprint")
     p.add_argument("--survey-reach", type=float, default=d.survey_reach_m, metavar="M",
                    help="fill open gaps only this far (m) from measured cells (default %(default)s)")
+    p.add_argument("--min-island", type=float, default=d.min_island_m2, metavar="M2",
+                   help="drop isolated measured patches smaller than this (m^2; default %(default)s)")
     p.add_argument("--points", type=Path, default=None, help="a fused .ply from `sdlmvs fuse` (default: fuse now)")
     p.add_argument("--no-images", action="store_true", help="skip the hillshade and colour-relief PNGs")
     add_fusion_arguments(p, FusionOptions())
@@ -50,7 +52,8 @@ def run(args) -> int:
 
     r = make_dsm(args.ws, args.output, DsmOptions(
         gsd=args.gsd, percentile=args.percentile, fill=not args.no_fill, fill_survey=not args.no_survey_fill,
-        survey_reach_m=args.survey_reach, points=args.points, fusion=fusion_options(args), images=not args.no_images))
+        survey_reach_m=args.survey_reach, min_island_m2=args.min_island, points=args.points,
+        fusion=fusion_options(args), images=not args.no_images))
     print(f"DSM {r.shape[1]}x{r.shape[0]} cells at {r.gsd:.3f} m, {r.crs}, "
           f"{100 * r.completeness:.1f} % measured -> {r.dsm}")
     return 0
