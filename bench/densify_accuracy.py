@@ -83,7 +83,8 @@ def main() -> None:
     t["fusion"] = time.perf_counter() - t0
 
     georef = read_georef(ws / "georef.json")
-    pts = np.asarray(o3d.io.read_point_cloud(str(fused)).points).reshape(-1, 3) + np.array(georef.offset, float)
+    offset = np.array(georef.offset, float)
+    pts = np.asarray(o3d.io.read_point_cloud(str(fused)).points).reshape(-1, 3) + offset
     cloud = cloud_vs_dsm(pts, flight / "dsm_gt.tif")
     # GPS georegistration error (12 noisy fixes) shifts the whole cloud: report the
     # registered camera centres' error too (the cloud's own bias is in ``cloud``).
@@ -91,7 +92,7 @@ def main() -> None:
 
     truth = {im["name"]: np.array(im["utm"]) for im in json.loads((flight / "truth.json").read_text())["images"]}
     rec = pycolmap.Reconstruction(str(ws / "sparse"))
-    centre_err = np.array([rec.image(i).projection_center() + np.array(georef.offset, float) - truth[rec.image(i).name]
+    centre_err = np.array([rec.image(i).projection_center() + offset - truth[rec.image(i).name]
                            for i in rec.reg_image_ids()])
     out = {"benchmark": "densify_accuracy", "weights": args.weights, "device": res.device,
            "images": args.images, "gps_sigma_m": [sigma_h, sigma_v],

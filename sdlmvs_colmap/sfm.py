@@ -156,6 +156,11 @@ def run_sfm(images: Path, ws: Path, opts: SfmOptions = SfmOptions()) -> SfmResul
                                   reader_options=reader, extraction_options=extraction,
                                   device=pycolmap.Device.auto)
     seconds["features"] = time.perf_counter() - t0
+    if not opts.refine_intrinsics:
+        no_prior = [c.camera_id for c in _database_cameras(db) if not c.has_prior_focal_length]
+        if no_prior:
+            raise SdlmvsError(f"fixed intrinsics need the focal length from EXIF, and {len(no_prior)} "
+                              f"camera(s) have none: refine them instead (drop --fixed-intrinsics)")
 
     t1 = time.perf_counter()
     logger.info("matching (%s)", matcher)
@@ -219,9 +224,10 @@ def run_sfm(images: Path, ws: Path, opts: SfmOptions = SfmOptions()) -> SfmResul
     off_nadir = georef.details.get("median_off_nadir_deg")
     if opts.refine_intrinsics and focal_change is not None and abs(focal_change) > 0.1 \
             and off_nadir is not None and off_nadir < 15:
-        logger.warning("bundle adjustment moved the focal length %+.2f %% from EXIF on a nadir flight: heights "
-                       "may be off by about as much of the flying height (use --fixed-intrinsics with a "
-                       "calibrated camera, or add oblique photos)", focal_change)
+        logger.warning("nadir flight with a self-calibrated focal length (%+.2f %% from its EXIF value): focal "
+                       "length and vertical scale are not separable here, so absolute heights can be off by "
+                       "the focal length's relative error times the flying height; use a calibrated camera "
+                       "(--fixed-intrinsics), oblique photos or ground control", focal_change)
     write_model(rec, ws / "sparse")
     write_georef(ws / "georef.json", georef)
     seconds["total"] = time.perf_counter() - t0
@@ -237,16 +243,21 @@ def run_sfm(images: Path, ws: Path, opts: SfmOptions = SfmOptions()) -> SfmResul
     return result
 
 
-def _focal_change_pct(db: Path, rec) -> float | None:
-    """The largest relative change (%) of a camera's focal length from its EXIF prior in
-    the database to the refined model."""
+def _database_cameras(db: Path) -> list:
+    """The cameras feature extraction wrote into the database (focal lengths from EXIF)."""
     import pycolmap
 
     database = pycolmap.Database.open(str(db))
     try:
-        prior = {c.camera_id: c.mean_focal_length() for c in database.read_all_cameras()}
+        return database.read_all_cameras()
     finally:
         database.close()
+
+
+def _focal_change_pct(db: Path, rec) -> float | None:
+    """The largest relative change (%) of a camera's focal length from its EXIF prior in
+    the database to the refined model; None when no camera had an EXIF focal length."""
+    prior = {c.camera_id: c.mean_focal_length() for c in _database_cameras(db) if c.has_prior_focal_length}
     changes = [100.0 * (cam.mean_focal_length() / prior[i] - 1.0) for i, cam in rec.cameras.items() if i in prior]
     return max(changes, key=abs) if changes else None
 

@@ -138,3 +138,15 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     assert "at least 2 readable images" in capsys.readouterr().err
     assert main(["sfm", str(tmp_path), "-o", str(tmp_path / "ws"), "--camera-model", "BANANA"]) == 2
     assert "unknown COLMAP camera model" in capsys.readouterr().err
+
+
+def test_fixed_intrinsics_need_an_exif_focal_length(tmp_path):
+    src = _small_copies(tmp_path / "photos", keep_gps=False, width=640)
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    for p in src.iterdir():  # no EXIF at all: COLMAP guesses the focal length
+        with Image.open(p) as im:
+            im.save(bare / p.name, quality=92)
+    with pytest.raises(SdlmvsError, match="focal length from EXIF"):
+        run_sfm(bare, tmp_path / "ws", SfmOptions(max_image_size=640, max_num_features=1000,
+                                                  refine_intrinsics=False))
