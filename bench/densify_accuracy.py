@@ -49,10 +49,9 @@ def main() -> None:
     ap.add_argument("--reuse-depth", action="store_true", help="keep depth maps already in the workspace")
     args = ap.parse_args()
 
-    import open3d as o3d
-
     from sdlmvs_colmap.densify import DensifyOptions, densify
     from sdlmvs_colmap.eval_dsm import cloud_vs_dsm
+    from sdlmvs_colmap.fusion import read_ply
     from sdlmvs_colmap.georef import read_georef
     from sdlmvs_colmap.sfm import SfmOptions, run_sfm
     from sdlmvs_colmap.synth import FlightOptions, write_flight
@@ -84,7 +83,7 @@ def main() -> None:
 
     georef = read_georef(ws / "georef.json")
     offset = np.array(georef.offset, float)
-    pts = np.asarray(o3d.io.read_point_cloud(str(fused)).points).reshape(-1, 3) + offset
+    pts = read_ply(fused).xyz + offset
     cloud = cloud_vs_dsm(pts, flight / "dsm_gt.tif")
     # GPS georegistration error (12 noisy fixes) shifts the whole cloud: report the
     # registered camera centres' error too (the cloud's own bias is in ``cloud``).
