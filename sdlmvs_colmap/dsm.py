@@ -390,7 +390,7 @@ def write_png(path: Path, image: np.ndarray) -> Path:
     return path
 
 
-def write_cog(path: Path, array: np.ndarray, r: Raster, crs: str, nodata: float | int,
+def write_cog(path: Path, array: np.ndarray, r: Raster, crs: str | None, nodata: float | int,
               blocksize: int = 256, resampling: str = "average") -> Path:
     """One-band Cloud-Optimized GeoTIFF (deflate, internal overviews) of ``array`` on r's grid."""
     import rasterio
@@ -406,12 +406,12 @@ def write_cog(path: Path, array: np.ndarray, r: Raster, crs: str, nodata: float 
             rasterio.shutil.copy(src, tmp, driver="COG", compress="DEFLATE", blocksize=blocksize,
                                  overview_resampling=resampling, overviews="AUTO")
     with rasterio.open(path) as check:  # the COG driver silently drops bad options: verify
-        if check.crs is None:
+        if crs is not None and check.crs is None:
             raise SdlmvsError(f"{path}: GDAL wrote no CRS for {crs}")
     return path
 
 
-def write_dsm_products(r: Raster, out_tif: Path, crs: str, blocksize: int = 256,
+def write_dsm_products(r: Raster, out_tif: Path, crs: str | None, blocksize: int = 256,
                        images: bool = True) -> dict[str, Path | None]:
     """Write the DSM, uncertainty and mask COGs (and PNGs) of a filled raster."""
     stem = out_tif.with_suffix("")
@@ -436,9 +436,10 @@ def write_dsm_products(r: Raster, out_tif: Path, crs: str, blocksize: int = 256,
 
 
 def make_dsm(ws: str | Path, out_tif: str | Path, opts: DsmOptions | None = None) -> DsmResult:
-    """Rasterise the fused cloud of a georeferenced workspace into ``out_tif`` and its siblings.
+    """Rasterise the fused cloud of a workspace into ``out_tif`` and its siblings.
 
-    Heights are in the CRS's vertical datum of the georef (local z + offset z).
+    Heights are in the CRS's vertical datum of the georef (local z + offset z). A workspace
+    in a local levelled frame (no GPS, no GCPs) gets a DSM without CRS, in COLMAP's units.
     """
     opts = opts or DsmOptions()
     out_tif = Path(out_tif)
@@ -448,9 +449,11 @@ def make_dsm(ws: str | Path, out_tif: str | Path, opts: DsmOptions | None = None
         raise SdlmvsError(f"percentile must be in [0, 100], got {opts.percentile}")
     workspace = open_workspace(ws, opts.fusion.depth_type)
     georef = workspace.georef
+    if not georef.levelled:
+        raise SdlmvsError(f"{workspace.dense.parent}: the model is neither georeferenced nor levelled "
+                          "(georef.json has no crs); rerun sfm with georeferencing on")
     if georef.crs is None:
-        raise SdlmvsError(f"{workspace.dense.parent}: the model is not georeferenced (georef.json has no crs); "
-                          "a DSM needs a CRS -- run georef first")
+        logger.warning("DSM in a local levelled frame: no CRS, heights and cells in COLMAP's arbitrary units")
     if opts.points is not None:
         points: FusedPoints = read_ply(opts.points)
     else:

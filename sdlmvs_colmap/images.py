@@ -1,4 +1,4 @@
-"""Image input: discover photos in a folder, validate them, read EXIF GPS.
+"""Image input: discover photos in a folder, validate them, read EXIF GPS and DJI XMP.
 
 COLMAP reads images itself, so this module only makes sure that what it will read is sane:
 every discovered file is fully decoded once (a truncated or corrupt file is skipped with a
@@ -8,7 +8,9 @@ or modified, and the input folder is never written to.
 """
 from __future__ import annotations
 
+import datetime as dt
 import os
+import re
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,16 +24,45 @@ from .errors import SdlmvsError
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff")
 
-_EXIF_MAKE, _EXIF_MODEL, _GPS_IFD = 0x010F, 0x0110, 0x8825
+_EXIF_MAKE, _EXIF_MODEL, _GPS_IFD, _EXIF_IFD = 0x010F, 0x0110, 0x8825, 0x8769
+_GPS_DOP, _GPS_H_ERROR, _DATETIME_ORIGINAL = 0x000B, 0x001F, 0x9003
+# DJI RtkFlag values: 50 = fixed solution, 34 = float; anything else is a plain GNSS fix.
+_RTK_FIXED, _RTK_FLOAT = 50, 34
 
 
 @dataclass(frozen=True)
 class GpsFix:
-    """An EXIF GPS fix: WGS84 degrees (east / north positive) and altitude in metres (or None)."""
+    """An EXIF GPS fix: WGS84 degrees (east / north positive) and altitude in metres (or None).
+
+    ``sigma_h`` / ``sigma_v``: the receiver's own 1-sigma accuracy (m) when the photo states
+    one (DJI RTK standard deviations, EXIF GPSHPositioningError or GPSDOP), else None.
+    """
 
     lat: float
     lon: float
     alt: float | None
+    sigma_h: float | None = None
+    sigma_v: float | None = None
+    rtk: bool = False
+
+
+@dataclass(frozen=True)
+class CaptureMeta:
+    """What a photo says about where and how it was taken, beyond pixels.
+
+    ``gimbal_ypr_deg``: DJI XMP GimbalYaw/Pitch/RollDegree (yaw clockwise from north, pitch
+    -90 = nadir): the camera's attitude, gravity-referenced by the gimbal's IMU.
+    ``relative_alt``: XMP RelativeAltitude (m above take-off, barometric): precise *changes*
+    of height with an unknown zero. ``time``: DateTimeOriginal as POSIX seconds (naive,
+    only differences are used).
+    """
+
+    gps: GpsFix | None = None
+    time: float | None = None
+    gimbal_ypr_deg: tuple[float, float, float] | None = None
+    flight_ypr_deg: tuple[float, float, float] | None = None
+    relative_alt: float | None = None
+    absolute_alt: float | None = None
 
 
 @dataclass
@@ -45,6 +76,7 @@ class ImageInfo:
     camera_key: tuple[str, str, int, int]  # (EXIF make, EXIF model, width, height)
     gps: GpsFix | None
     normalised: bool  # True when the workspace holds a converted 8-bit RGB copy
+    meta: CaptureMeta = field(default_factory=CaptureMeta)
 
 
 @dataclass
@@ -57,6 +89,9 @@ class ImageSet:
 
     def gps(self) -> dict[str, GpsFix]:
         return {im.name: im.gps for im in self.images if im.gps is not None}
+
+    def meta(self) -> dict[str, CaptureMeta]:
+        return {im.name: im.meta for im in self.images}
 
 
 def discover_images(folder: Path) -> list[Path]:
@@ -82,8 +117,13 @@ def _dms(value) -> float:
     return d + m / 60.0 + s / 3600.0
 
 
-def gps_from_exif(exif: Image.Exif) -> GpsFix | None:
-    """The GPS fix in a Pillow ``Exif`` block, or None when there is none (or it is unusable)."""
+def gps_from_exif(exif: Image.Exif, xmp: dict[str, str] | None = None) -> GpsFix | None:
+    """The GPS fix in a Pillow ``Exif`` block, or None when there is none (or it is unusable).
+
+    Accuracy comes from DJI's XMP RTK tags when ``xmp`` has them, else from EXIF
+    GPSHPositioningError, else from GPSDOP (sigma_h = 2 m x DOP: a consumer receiver's
+    range error of ~2 m scaled by the geometry; our reading, no standard gives one).
+    """
     gps = exif.get_ifd(_GPS_IFD)
     try:
         lat = _dms(gps[2]) * (-1.0 if str(gps.get(1, "N")).upper().startswith("S") else 1.0)
@@ -101,13 +141,82 @@ def gps_from_exif(exif: Image.Exif) -> GpsFix | None:
                 alt = -alt
         except (TypeError, ValueError, ZeroDivisionError):
             alt = None
-    return GpsFix(lat, lon, alt)
+    sigma_h = sigma_v = None
+    rtk = False
+    xmp = xmp or {}
+    flag = _xmp_float(xmp, "RtkFlag")
+    std = [_xmp_float(xmp, k) for k in ("RtkStdLon", "RtkStdLat", "RtkStdHgt")]
+    if flag in (_RTK_FIXED, _RTK_FLOAT) and None not in std:
+        rtk = flag == _RTK_FIXED
+        sigma_h, sigma_v = float(np.hypot(std[0], std[1]) / np.sqrt(2)), float(std[2])
+    else:
+        try:
+            if _GPS_H_ERROR in gps:
+                sigma_h = _rational(gps[_GPS_H_ERROR])
+            elif _GPS_DOP in gps:
+                sigma_h = 2.0 * _rational(gps[_GPS_DOP])
+        except (TypeError, ValueError, ZeroDivisionError):
+            sigma_h = None
+        if sigma_h is not None and not (0 < sigma_h < 1000):
+            sigma_h = None
+    return GpsFix(lat, lon, alt, sigma_h, sigma_v, rtk)
+
+
+_XMP_ATTR = re.compile(r'([A-Za-z][\w.-]*):([A-Za-z]\w*)\s*=\s*"([^"]*)"')
+_XMP_ELEM = re.compile(r"<([A-Za-z][\w.-]*):([A-Za-z]\w*)>([^<]*)</\1:\2>")
+
+
+def parse_xmp(xmp: bytes | str | None) -> dict[str, str]:
+    """Flat ``{tag: value}`` of an XMP packet's simple properties, namespace prefixes dropped
+    (DJI writes them as attributes, other tools as elements; both are read)."""
+    if not xmp:
+        return {}
+    text = xmp.decode("utf-8", "replace") if isinstance(xmp, bytes) else xmp
+    tags = {name: value.strip() for _, name, value in _XMP_ELEM.findall(text)}
+    tags.update({name: value.strip() for ns, name, value in _XMP_ATTR.findall(text) if ns != "xmlns"})
+    return tags
+
+
+def _xmp_float(tags: dict[str, str], key: str) -> float | None:
+    try:
+        v = float(tags[key])
+    except (KeyError, ValueError):
+        return None
+    return v if np.isfinite(v) else None
+
+
+def _xmp_triple(tags: dict[str, str], prefix: str) -> tuple[float, float, float] | None:
+    v = [_xmp_float(tags, f"{prefix}{k}Degree") for k in ("Yaw", "Pitch", "Roll")]
+    return None if None in v else (v[0], v[1], v[2])
+
+
+def _exif_time(exif: Image.Exif) -> float | None:
+    raw = exif.get_ifd(_EXIF_IFD).get(_DATETIME_ORIGINAL) or exif.get(0x0132)
+    try:
+        when = dt.datetime.strptime(str(raw).strip("\x00 "), "%Y:%m:%d %H:%M:%S")
+    except ValueError:
+        return None
+    return when.replace(tzinfo=dt.timezone.utc).timestamp()
+
+
+def capture_meta(exif: Image.Exif, xmp: bytes | str | None) -> CaptureMeta:
+    """GPS, capture time and DJI XMP attitude / altitude of one photo."""
+    tags = parse_xmp(xmp)
+    return CaptureMeta(gps=gps_from_exif(exif, tags), time=_exif_time(exif),
+                       gimbal_ypr_deg=_xmp_triple(tags, "Gimbal"), flight_ypr_deg=_xmp_triple(tags, "Flight"),
+                       relative_alt=_xmp_float(tags, "RelativeAltitude"),
+                       absolute_alt=_xmp_float(tags, "AbsoluteAltitude"))
+
+
+def read_meta(path: Path) -> CaptureMeta:
+    """GPS, time and XMP attitude of an image file."""
+    with Image.open(path) as im:
+        return capture_meta(im.getexif(), im.info.get("xmp"))
 
 
 def read_gps(path: Path) -> GpsFix | None:
     """EXIF GPS of an image file, or None."""
-    with Image.open(path) as im:
-        return gps_from_exif(im.getexif())
+    return read_meta(path).gps
 
 
 def _to_rgb8(im: Image.Image) -> Image.Image:
@@ -160,7 +269,7 @@ def prepare_images(folder: Path, out_dir: Path) -> ImageSet:
             with Image.open(path) as im:
                 im.load()  # decodes everything: raises on truncated or corrupt data
                 exif = im.getexif()
-                gps = gps_from_exif(exif)
+                meta = capture_meta(exif, im.info.get("xmp"))
                 make = str(exif.get(_EXIF_MAKE, "")).strip("\x00 ")
                 model = str(exif.get(_EXIF_MODEL, "")).strip("\x00 ")
                 w, h = im.size
@@ -182,7 +291,7 @@ def prepare_images(folder: Path, out_dir: Path) -> ImageSet:
             continue
         if not normalised:
             _link_or_copy(path, out_dir / path.name)
-        images.append(ImageInfo(path.name, path, w, h, (make, model, w, h), gps, normalised))
+        images.append(ImageInfo(path.name, path, w, h, (make, model, w, h), meta.gps, normalised, meta))
     if len(images) < 2:
         raise SdlmvsError(f"need at least 2 readable images, found {len(images)} in {folder}"
                           + (f" ({len(skipped)} unreadable)" if skipped else ""))

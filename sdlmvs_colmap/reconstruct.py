@@ -202,7 +202,9 @@ def _run_stages(images: Path, out: Path, opts: ReconstructOptions, device: str, 
     stages: dict[str, dict] = {}
     results: dict[str, dict] = {}
 
-    def stage(index: int, name: str, fn):
+    def stage(index: int, name: str, fn, optional: bool = False):
+        """Run (or resume) one stage. An ``optional`` stage that cannot make its product logs
+        why and returns None, so the later stages and the report still come."""
         marker = state / f"{name}.json"
         progress.start(name, index)
         if marker.exists():
@@ -211,7 +213,15 @@ def _run_stages(images: Path, out: Path, opts: ReconstructOptions, device: str, 
             logger.info("[%d/%d %s] already done, skipped", index, len(STAGE_WEIGHTS), name)
         else:
             t0 = time.perf_counter()
-            res = _jsonable(fn())
+            try:
+                res = _jsonable(fn())
+            except SdlmvsError as e:
+                if not optional:
+                    raise
+                logger.warning("[%d/%d %s] no %s product: %s", index, len(STAGE_WEIGHTS), name, name, e)
+                stages[name] = {"seconds": time.perf_counter() - t0, "skipped": False, "failed": str(e)}
+                progress.finish(name)
+                return None
             res["_seconds"] = time.perf_counter() - t0
             write_json(marker, res)
             results[name] = res
@@ -227,21 +237,20 @@ def _run_stages(images: Path, out: Path, opts: ReconstructOptions, device: str, 
         return res
 
     sfm_res = stage(1, "sfm", run_sfm_checked)
+    georef = json.loads((out / "georef.json").read_text())
+    if not georef.get("crs"):
+        logger.warning("no real coordinates (%s): products are in the %s frame", georef.get("reason", "no GPS or GCPs"),
+                       georef.get("frame", "colmap"))
     stage(2, "undistort", lambda: undistort(out, UndistortOptions(max_size=opts.max_size, force=opts.force)))
     depth_size = opts.depth_size or (opts.max_size if device == "cuda" else min(opts.max_size, CPU_DEPTH_SIZE))
     logger.info("depth maps at %d px on the long side (%s)", depth_size, device)
     dens = stage(3, "densify", lambda: densify(out, DensifyOptions(
         views=opts.views, max_size=depth_size, weights=opts.weights, device=device, force=opts.force)))
-    fus = stage(4, "fuse", lambda: fuse(out, out / "fused.ply", opts.fusion))
+    fus = stage(4, "fuse", lambda: fuse(out, out / "fused.ply", opts.fusion), optional=True)
     mes = stage(5, "mesh", lambda: mesh(out, out / "mesh.ply", MeshOptions(method=opts.mesh_method,
-                                                                         fusion=opts.fusion)))
-    georef = json.loads((out / "georef.json").read_text())
-    if georef.get("crs"):
-        dsm = stage(6, "dsm", lambda: make_dsm(out, out / "dsm.tif", DsmOptions(
-            gsd=opts.dsm_gsd, points=out / "fused.ply", fusion=opts.fusion)))
-    else:
-        logger.warning("the model is not georeferenced (no GPS in the photos): no DSM is written")
-        dsm = None
+                                                                         fusion=opts.fusion)), optional=True)
+    dsm = stage(6, "dsm", lambda: make_dsm(out, out / "dsm.tif", DsmOptions(
+        gsd=opts.dsm_gsd, points=out / "fused.ply" if fus else None, fusion=opts.fusion)), optional=True)
     progress.done = progress.total
     logger.info("[done] 100 % overall")
     return _finish(images, out, opts, device, sfm_res, dens, fus, mes, dsm, stages, georef)
@@ -255,6 +264,12 @@ def _finish(images, out, opts, device, sfm_res, dens, fus, mes, dsm, stages, geo
     warnings += [f"not registered by SfM: {n}" for n in sfm_res.get("unregistered", [])]
     warnings += [f"no source view with parallax, no depth map: {n}" for n in dens.get("no_sources", [])]
     warnings += [f"depth range borrowed from neighbours: {n}" for n in dens.get("fallback_ranges", [])]
+    warnings += [f"{name}: {s['failed']}" for name, s in stages.items() if s.get("failed")]
+    if not georef.get("crs"):
+        warnings.append(f"not georeferenced ({georef.get('reason', 'no GPS or GCPs')}): products in the "
+                        f"{georef.get('frame', 'colmap')} frame, no CRS")
+    elif georef.get("tilt_sigma_deg", 0) > 0.5:
+        warnings.append(f"uncertain vertical: tilt sigma {georef['tilt_sigma_deg']:.2f} deg")
     report = {
         "input": str(images.resolve()),
         "output": str(out.resolve()),
@@ -270,21 +285,26 @@ def _finish(images, out, opts, device, sfm_res, dens, fus, mes, dsm, stages, geo
         "georef": georef,
         "densify": {k: dens.get(k) for k in ("n_images", "mean_valid_photometric", "mean_valid_geometric",
                                              "seconds_per_image", "device")},
-        "points": fus["n_points"],
-        "mesh": {"vertices": mes["n_vertices"], "triangles": mes["n_triangles"], "method": mes["method"]},
-        "dsm": None if dsm is None else {"crs": dsm["crs"], "gsd_m": dsm["gsd"], "extent": dsm["bounds"],
-                                         "shape": dsm["shape"], "completeness": dsm["completeness"],
-                                         "filled_fraction": dsm["filled_fraction"]},
+        "points": None if fus is None else fus["n_points"],
+        "mesh": None if mes is None else {"vertices": mes["n_vertices"], "triangles": mes["n_triangles"],
+                                          "method": mes["method"]},
+        "dsm": None if dsm is None else {"crs": dsm["crs"], "frame": georef.get("frame", "crs"), "gsd_m": dsm["gsd"],
+                                         "extent": dsm["bounds"], "shape": dsm["shape"],
+                                         "completeness": dsm["completeness"], "filled_fraction": dsm["filled_fraction"]},
+        "products": sorted(p for p in ("fused.ply", "fused.laz", "mesh.ply", "mesh.glb", "dsm.tif")
+                           if (out / p).exists()),
         "warnings": warnings,
     }
     report["summary"] = {
         "registered images": f"{sfm_res['n_registered']} / {sfm_res['n_images']}",
         "reprojection error": f"{sfm_res['mean_reprojection_error_px']:.2f} px",
-        "fused points": fus["n_points"],
-        "mesh triangles": mes["n_triangles"],
+        "fused points": "n/a" if fus is None else fus["n_points"],
+        "mesh triangles": "n/a" if mes is None else mes["n_triangles"],
         "DSM GSD": "n/a" if dsm is None else f"{dsm['gsd']:.3f} m",
         "DSM completeness": "n/a" if dsm is None else f"{100 * dsm['completeness']:.1f} %",
-        "CRS": georef.get("crs") or "none (COLMAP frame)",
+        "CRS": georef.get("crs") or f"none ({georef.get('frame', 'colmap')} frame)",
+        "georeferenced from": ", ".join(georef.get("sources_used", [])) or "n/a",
+        "tilt uncertainty": "n/a" if georef.get("tilt_sigma_deg") is None else f"{georef['tilt_sigma_deg']:.3f} deg",
         "total time": f"{sum(s['seconds'] for s in stages.values()):.0f} s",
     }
     ws = open_workspace(out, "geometric")
@@ -298,8 +318,8 @@ def _finish(images, out, opts, device, sfm_res, dens, fus, mes, dsm, stages, geo
                  "dsm_hillshade.png", "report.html"):
         if (out / name).exists():
             logger.info("  %s", _file_summary(out / name))
-    logger.info("  %d points, %d triangles, %s", fus["n_points"], mes["n_triangles"],
-                report["summary"]["total time"])
+    logger.info("  %s points, %s triangles, %s", report["summary"]["fused points"],
+                report["summary"]["mesh triangles"], report["summary"]["total time"])
     return report
 
 

@@ -85,6 +85,31 @@ def _fmt(v, unit=""):
     return f"{v}{unit}" if v is not None else "n/a"
 
 
+def _georef_html(g: dict) -> str:
+    """Sources, their residuals and the GCP / checkpoint tables of georef.json."""
+    rows = [("CRS", g.get("crs") or f"none ({g.get('frame', 'colmap')} frame)"),
+            ("method", g.get("method", "none")), ("tilt sigma", _fmt(g.get("tilt_sigma_deg"), " deg")),
+            ("vertical datum", g.get("vertical_datum", "n/a")), ("GPS altitudes", g.get("gps_v", "n/a"))]
+    if g.get("reason"):
+        rows.append(("why not georeferenced", g["reason"]))
+    for name, src in (g.get("sources") or {}).items():
+        rms = src.get("rms_m", src.get("rms_deg"))
+        unit = " deg" if "rms_deg" in src else " m"
+        rms_txt = ", ".join(_fmt(v, unit) for v in rms) if isinstance(rms, list) else _fmt(rms, unit)
+        rows.append((f"source {name}", f"{src.get('n')} obs, sigma {_fmt(src.get('sigma'))}, RMS {rms_txt}"))
+    parts = [_table(rows)]
+    for key, rms_key, title in (("gcps", "gcp_rms_m", "GCPs (in the fit)"),
+                                ("checkpoints", "checkpoint_rms_m", "Checkpoints (held out)")):
+        if g.get(key):
+            cells = [(r["name"], f"dx {r['dx']:+.3f}  dy {r['dy']:+.3f}  dz {r['dz']:+.3f} m, "
+                                 f"{r['n_images']} images, {r['reprojection_px']:.1f} px") for r in g[key]]
+            rms = g.get(rms_key)
+            if rms:
+                cells.append(("RMS", f"horizontal {rms['horizontal']:.3f} m, vertical {rms['vertical']:.3f} m"))
+            parts.append(f"<h3>{title}</h3>{_table(cells)}")
+    return "".join(parts)
+
+
 def write_report(out_dir: Path, report: dict, depth_maps: list[Path] = (), hillshade: Path | None = None,
                  camera_centres=None, camera_registered=None, max_thumbs: int = 12) -> tuple[Path, Path]:
     """Write ``report.json`` and a self-contained ``report.html`` into ``out_dir``."""
@@ -115,7 +140,8 @@ def write_report(out_dir: Path, report: dict, depth_maps: list[Path] = (), hills
     layout = ""
     if camera_centres is not None and len(camera_centres):
         reg = camera_registered if camera_registered is not None else [True] * len(camera_centres)
-        layout = camera_layout_svg(camera_centres, reg, report.get("dsm", {}).get("extent"))
+        layout = camera_layout_svg(camera_centres, reg, (report.get("dsm") or {}).get("extent"))
+    georef_html = _georef_html(report.get("georef") or {})
     warnings = report.get("warnings", [])
     warn_html = "".join(f"<li>{html.escape(w)}</li>" for w in warnings) or "<li>none</li>"
 
@@ -132,6 +158,7 @@ img.wide {{ max-width: 100%; }} .cols {{ display: flex; gap: 2em; flex-wrap: wra
 <h1>sdlmvs-colmap {html.escape(__version__)} &mdash; {html.escape(str(report.get('input', '')))}</h1>
 <div class="cols"><div><h2>Summary</h2>{_table(summary_rows)}</div>
 <div><h2>Stages</h2>{_table(stage_rows)}</div></div>
+<h2>Georeferencing</h2>{georef_html}
 <h2>DSM hillshade</h2>{hill or '<p>no DSM</p>'}
 <h2>Camera layout</h2><p>green: registered, red: not registered; dashed: DSM extent</p>{layout}
 <h2>Depth maps</h2>{''.join(thumbs) or '<p>none</p>'}

@@ -5,7 +5,8 @@ Workspace written by :func:`run_sfm`::
     WS/images/        the input images as COLMAP reads them (links, or normalised copies)
     WS/database.db    COLMAP feature/match database
     WS/sparse/        cameras.bin images.bin points3D.bin (+ rigs.bin frames.bin): largest model
-    WS/georef.json    world frame: UTM - offset, or COLMAP's frame (crs null)
+    WS/georef.json    world frame: CRS - offset (GPS: UTM; GCPs: their CRS), or a local
+                      levelled frame (crs null) when neither is usable
     WS/sfm.json       summary (counts, unregistered images, reprojection error, timings)
 
 One COLMAP camera is shared per (EXIF make, model, width, height) group; camera poses follow
@@ -24,6 +25,7 @@ import numpy as np
 from . import logger
 from .atomic import write_json
 from .errors import SdlmvsError
+from .gcp import read_gcp_file
 from .georef import Georef, GeorefOptions, georegister, write_georef
 from .images import prepare_images
 
@@ -57,6 +59,7 @@ class SfmOptions:
     mapper: str = "incremental"
     refine_intrinsics: bool = True
     georeference: bool = True
+    gcp_file: Path | None = None  # ODM gcp_list.txt; checkpoints: georef.checkpoints
     georef: GeorefOptions = field(default_factory=GeorefOptions)
     seed: int = 0
     num_threads: int = -1
@@ -126,12 +129,20 @@ def run_sfm(images: Path, ws: Path, opts: SfmOptions = SfmOptions()) -> SfmResul
     if opts.camera_model not in _camera_models():
         raise SdlmvsError(f"unknown COLMAP camera model {opts.camera_model!r}")
     ws = Path(ws)
+    gcps = read_gcp_file(opts.gcp_file) if opts.gcp_file is not None else None  # bad file: fail before work
+    if opts.georef.checkpoints and gcps is None:
+        raise SdlmvsError("checkpoints need a GCP file (--gcp)")
     ws.mkdir(parents=True, exist_ok=True)
     seconds: dict[str, float] = {}
     t0 = time.perf_counter()
     imset = prepare_images(Path(images), ws / "images")
     gps = imset.gps()
     names = [im.name for im in imset.images]
+    if gcps is not None:
+        unknown = sorted({nm for p in gcps.points for nm, _, _ in p.observations} - set(names))
+        if unknown:
+            logger.warning("GCP observations in %d photos that are not among the images are ignored: %s",
+                           len(unknown), ", ".join(unknown[:10]))
     matcher = _matcher_for(opts, len(names), len(gps) >= 2)
     pycolmap.set_random_seed(opts.seed)
 
@@ -214,11 +225,10 @@ def run_sfm(images: Path, ws: Path, opts: SfmOptions = SfmOptions()) -> SfmResul
                        ", ".join(unregistered))
 
     t3 = time.perf_counter()
-    if opts.georeference and gps:
-        georef = georegister(rec, gps, opts.georef)
+    if opts.georeference:
+        georef = georegister(rec, imset.meta(), opts.georef, gcps)
     else:
-        georef = Georef(crs=None, method="none",
-                        details={"reason": "no EXIF GPS" if not gps else "georeferencing disabled"})
+        georef = Georef(crs=None, method="none", details={"frame": "colmap", "reason": "georeferencing disabled"})
     seconds["georef"] = time.perf_counter() - t3
     focal_change = _focal_change_pct(db, rec)
     off_nadir = georef.details.get("median_off_nadir_deg")

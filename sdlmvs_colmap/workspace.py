@@ -33,10 +33,18 @@ DEPTH_TYPES = ("geometric", "photometric")
 
 @dataclass(frozen=True)
 class Georef:
-    """World frame of the workspace: ``crs`` coordinates = local coordinates + ``offset``."""
+    """World frame of the workspace: ``crs`` coordinates = local coordinates + ``offset``.
+
+    ``frame``: "crs" (real coordinates), "local-levelled" (z up, COLMAP's scale, no CRS) or
+    "colmap" (COLMAP's arbitrary frame)."""
 
     crs: str | None
     offset: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    frame: str = "colmap"
+
+    @property
+    def levelled(self) -> bool:
+        return self.frame in ("crs", "local-levelled")
 
     @property
     def epsg(self) -> int | None:
@@ -152,9 +160,10 @@ def read_georef(ws_root: Path) -> Georef:
         data = json.loads(path.read_text())
         offset = np.asarray(data.get("offset") or [0, 0, 0], dtype=np.float64).reshape(3)
         crs = data.get("crs")
+        frame = data.get("frame") or ("crs" if crs else "colmap")
     except (ValueError, TypeError) as e:
         raise SdlmvsError(f"{path}: malformed georef.json ({e})") from None
-    return Georef(crs=crs, offset=offset)
+    return Georef(crs=crs, offset=offset, frame=frame)
 
 
 def open_workspace(path: str | Path, depth_type: str = "auto", filtered: bool = False) -> DenseWorkspace:

@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from sdlmvs_colmap.io.colmap_bin import read_array
@@ -89,3 +90,48 @@ def test_kill_during_densify_then_resume(odd_input, tmp_path):
     assert again.returncode == 0, again.stderr[-3000:]
     assert all(s["skipped"] for s in json.loads((out / "report.json").read_text())["stages"].values())
     assert _hashes(odd_input) == before
+
+
+@pytest.fixture(scope="module")
+def no_gps_flight(tmp_path_factory) -> Path:
+    """8 photos without any GPS tag (the EXIF a camera without a receiver writes)."""
+    from sdlmvs_colmap.synth import FlightOptions, write_flight
+
+    root = tmp_path_factory.mktemp("no_gps")
+    write_flight(root, FlightOptions(n_images=8, width=480, height=360, seed=11, gps="none"))
+    return root / "images"
+
+
+@pytest.mark.slow
+def test_no_gps_run_writes_a_local_frame_dsm_and_survives_a_failed_stage(no_gps_flight, tmp_path, monkeypatch):
+    """No GPS, no GCPs: the model is levelled and the DSM written without CRS; a stage that
+    cannot make its product (mesh here) is reported and the later ones still run."""
+    import rasterio
+
+    from sdlmvs_colmap import reconstruct as rc
+    from sdlmvs_colmap.errors import SdlmvsError
+    from sdlmvs_colmap.images import read_gps
+
+    assert read_gps(sorted(no_gps_flight.iterdir())[0]) is None
+
+    def broken_mesh(*args, **kwargs):
+        raise SdlmvsError("no surface to mesh")
+
+    monkeypatch.setattr(rc, "mesh", broken_mesh)
+    out = tmp_path / "out"
+    report = rc.reconstruct(no_gps_flight, out, rc.ReconstructOptions(max_size=480, views=3)).report
+    assert report["georef"]["crs"] is None and report["georef"]["frame"] == "local-levelled"
+    assert report["mesh"] is None and report["stages"]["mesh"]["failed"] == "no surface to mesh"
+    assert report["dsm"] is not None and report["dsm"]["crs"] is None and report["dsm"]["frame"] == "local-levelled"
+    assert "dsm.tif" in report["products"] and "mesh.ply" not in report["products"]
+    assert "fused.laz" not in report["products"]  # no CRS, no LAZ
+    assert any("mesh: no surface to mesh" in w for w in report["warnings"])
+    assert any("not georeferenced" in w for w in report["warnings"])
+    with rasterio.open(out / "dsm.tif") as ds:
+        assert ds.crs is None and ds.read(1, masked=True).count() > 100
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(out / "sparse"))
+    views = np.array([im.viewing_direction() for im in rec.images.values()])
+    assert np.degrees(np.arccos(-np.median(views[:, 2]))) < 3.0  # levelled: the nadir photos look down
+    assert (out / "report.html").exists() and "local-levelled" in (out / "report.html").read_text()

@@ -4,6 +4,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from .dsm import parse_gsd
+from .sfm import add_gcp_arguments, georef_options
 
 ORDER = 5
 
@@ -23,6 +24,7 @@ def register(subparsers) -> None:
     p.add_argument("--mesh", choices=("tsdf", "poisson"), default="tsdf", help="meshing method")
     p.add_argument("--fixed-intrinsics", action="store_true",
                    help="sfm keeps the EXIF focal length and zero distortion (a calibrated camera)")
+    add_gcp_arguments(p)
     p.add_argument("--force", action="store_true",
                    help="redo every stage; also allows writing into a folder that holds something else")
     p.set_defaults(func=run)
@@ -35,5 +37,6 @@ def run(args) -> int:
     reconstruct(args.images, args.output, ReconstructOptions(
         views=args.views, max_size=args.max_size, depth_size=args.depth_size, device=args.device, dsm_gsd=args.dsm_gsd,
         weights=args.weights, force=args.force, mesh_method=args.mesh,
-        sfm=SfmOptions(refine_intrinsics=not args.fixed_intrinsics)))
+        sfm=SfmOptions(refine_intrinsics=not args.fixed_intrinsics, gcp_file=args.gcp,
+                       georef=georef_options(args))))
     return 0

@@ -1,4 +1,4 @@
-"""``sdlmvs sfm IMAGES -o WS``: COLMAP structure from motion, georegistered to EXIF GPS."""
+"""``sdlmvs sfm IMAGES -o WS``: COLMAP structure from motion, georegistered to GPS, XMP attitude and GCPs."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -23,8 +23,26 @@ def register(subparsers) -> None:
     p.add_argument("--fixed-intrinsics", action="store_true",
                    help="keep the EXIF focal length and zero distortion (a calibrated camera)")
     p.add_argument("--no-georef", action="store_true", help="keep COLMAP's frame even with GPS")
+    add_gcp_arguments(p)
     p.add_argument("--seed", type=int, default=d.seed)
     p.set_defaults(func=run)
+
+
+def add_gcp_arguments(p) -> None:
+    p.add_argument("--gcp", type=Path, default=None, metavar="FILE",
+                   help="ground control points in ODM's gcp_list.txt format (products in their CRS)")
+    p.add_argument("--checkpoints", type=_names, default=(), metavar="NAME,NAME",
+                   help="GCPs held out of the fit and only reported (needs --gcp)")
+
+
+def _names(text: str) -> tuple[str, ...]:
+    return tuple(n.strip() for n in text.split(",") if n.strip())
+
+
+def georef_options(args):
+    from ..georef import GeorefOptions
+
+    return GeorefOptions(checkpoints=args.checkpoints)
 
 
 def run(args) -> int:
@@ -38,9 +56,9 @@ def run(args) -> int:
     opts = SfmOptions(max_image_size=args.max_image_size, max_num_features=args.max_features,
                       camera_model=args.camera_model, matcher=args.matcher, mapper=args.mapper,
                       refine_intrinsics=not args.fixed_intrinsics, georeference=not args.no_georef,
-                      seed=args.seed)
+                      gcp_file=args.gcp, georef=georef_options(args), seed=args.seed)
     res = run_sfm(args.images, args.output, opts)
     logger.info("%d/%d images registered%s; georef: %s", res.n_registered, res.n_images,
                 f" (not: {', '.join(res.unregistered)})" if res.unregistered else "",
-                res.georef.crs or "none (COLMAP frame)")
+                res.georef.crs or res.georef.details.get("frame", "none"))
     return 0

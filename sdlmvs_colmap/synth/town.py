@@ -38,6 +38,8 @@ class TownOptions:
 
     size: float = 260.0                 # side of the square town
     terrain_relief: float = 4.0         # peak-to-peak scale of the smooth terrain
+    slope_deg: float = 0.0              # a planar slope under the relief...
+    slope_azimuth_deg: float = 0.0      # ...rising towards this compass direction
     terrain_cell: float = 2.0           # terrain mesh spacing
     road_spacing: tuple[float, float] = (45.0, 75.0)
     road_width: tuple[float, float] = (6.0, 9.0)
@@ -82,6 +84,7 @@ class Town:
     sun_dir: np.ndarray
     _terrain_coef: np.ndarray = field(repr=False)
     _scene: object = field(default=None, repr=False)
+    gcp_centres: np.ndarray | None = field(default=None, repr=False)  # ground targets (synth.flight)
     _textures: object = field(default=None, repr=False)
 
     @property
@@ -90,7 +93,8 @@ class Town:
 
     def ground_height(self, x, y) -> np.ndarray:
         """Smooth terrain height z(x, y) (the mesh interpolates it linearly between nodes)."""
-        return _terrain(np.asarray(x, np.float64), np.asarray(y, np.float64), self._terrain_coef)
+        return _terrain(np.asarray(x, np.float64), np.asarray(y, np.float64), self._terrain_coef,
+                        _slope_gradient(self.options))
 
     @property
     def scene(self):
@@ -128,9 +132,15 @@ class Town:
         return z.reshape(h, w).astype(np.float32)
 
 
-def _terrain(x, y, coef):
-    # coef rows: (amplitude, kx, ky, phase); a sum of a few long-wavelength waves.
-    z = np.zeros(np.broadcast(x, y).shape)
+def _slope_gradient(o: TownOptions) -> tuple[float, float]:
+    g = np.tan(np.radians(o.slope_deg))
+    a = np.radians(o.slope_azimuth_deg)
+    return float(g * np.sin(a)), float(g * np.cos(a))
+
+
+def _terrain(x, y, coef, gradient=(0.0, 0.0)):
+    # coef rows: (amplitude, kx, ky, phase); a sum of a few long-wavelength waves on a plane.
+    z = gradient[0] * x + gradient[1] * y + np.zeros(np.broadcast(x, y).shape)
     for a, kx, ky, ph in coef:
         z += a * np.sin(kx * x + ky * y + ph)
     return z
@@ -268,7 +278,8 @@ def _terrain_mesh(mb: _MeshBuilder, o: TownOptions, coef: np.ndarray) -> None:
     idx = np.arange(m * m).reshape(m, m)
     a, b, c, d = idx[:-1, :-1], idx[:-1, 1:], idx[1:, 1:], idx[1:, :-1]
     tris = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)])
-    mb.add(np.stack([gx, gy, _terrain(gx, gy, coef)], -1).reshape(-1, 3), tris, GROUND, (1, 1, 1))
+    mb.add(np.stack([gx, gy, _terrain(gx, gy, coef, _slope_gradient(o))], -1).reshape(-1, 3), tris, GROUND,
+           (1, 1, 1))
 
 
 def _place_buildings(mb, rng, o: TownOptions, coef, blocked: np.ndarray) -> np.ndarray:
@@ -294,7 +305,7 @@ def _place_buildings(mb, rng, o: TownOptions, coef, blocked: np.ndarray) -> np.n
         if blocked[py0:py1, px0:px1].any() or built[py0:py1, px0:px1].any():
             continue
         built[to_px(y0):to_px(y1), to_px(x0):to_px(x1)] = True
-        corners_z = _terrain(np.array([x0, x1, x1, x0]), np.array([y0, y0, y1, y1]), coef)
+        corners_z = _terrain(np.array([x0, x1, x1, x0]), np.array([y0, y0, y1, y1]), coef, _slope_gradient(o))
         zb = corners_z.min() - 0.5          # sunk into the ground: no gap on slopes
         ze = corners_z.max() + rng.uniform(*o.building_height)
         gable = rng.random() < o.gable_fraction
@@ -320,7 +331,7 @@ def _place_trees(mb, rng, o: TownOptions, coef, free: np.ndarray) -> None:
         r = rng.uniform(1.8, 4.0)
         rz = r * rng.uniform(0.8, 1.3)
         trunk = rng.uniform(1.5, 4.0)
-        z = float(_terrain(np.array(x), np.array(y), coef)) + trunk + rz
+        z = float(_terrain(np.array(x), np.array(y), coef, _slope_gradient(o))) + trunk + rz
         # Jitter the sphere radius per vertex so crowns are not perfect ellipsoids.
         jit = 1 + 0.12 * rng.standard_normal(len(_SPHERE_V))
         verts = _SPHERE_V * jit[:, None] * np.array([r, r, rz]) + np.array([x, y, z])
@@ -389,6 +400,29 @@ def make_town(seed: int, options: TownOptions | None = None) -> Town:
                 sun_dir=sun, _terrain_coef=coef)
 
 
+def add_target(town: Town, x: float, y: float, size: float = 1.2) -> np.ndarray:
+    """Lay a flat square ground-control target (material MARKER, pure white) centred at
+    (x, y), just above the terrain; returns its centre (3,), the surveyed point."""
+    h = size / 2
+    cx, cy = np.array([-h, h, h, -h]) + x, np.array([-h, -h, h, h]) + y
+    # 5 cm above the highest terrain under it: the terrain mesh interpolates between nodes.
+    z = float(np.max(town.ground_height(np.r_[cx, x], np.r_[cy, y]))) + 0.05
+    _add_triangles(town, np.c_[cx, cy, np.full(4, z)], np.array([[0, 1, 2], [0, 2, 3]]))
+    return np.array([x, y, z])
+
+
+def _add_triangles(town: Town, corners: np.ndarray, faces: np.ndarray) -> None:
+    nv = len(town.vertices)
+    k = len(faces)
+    town.vertices = np.concatenate([town.vertices, corners.astype(np.float32)])
+    town.triangles = np.concatenate([town.triangles, (faces + nv).astype(np.int32)])
+    town.material = np.concatenate([town.material, np.full(k, MARKER, np.uint8)])
+    town.albedo = np.concatenate([town.albedo, np.ones((k, 3), np.float32)])
+    town.u_axis = np.concatenate([town.u_axis, np.tile(np.float32([1, 0]), (k, 1))])
+    town.spacing = np.concatenate([town.spacing, np.ones(k, np.float32)])
+    town._scene = None
+
+
 def add_marker(town: Town, centre, size: float = 0.3) -> None:
     """Add a small axis-aligned cube of material MARKER (rendered pure white, unshaded).
 
@@ -399,11 +433,4 @@ def add_marker(town: Town, centre, size: float = 0.3) -> None:
     corners = np.array([[x, y, z] for z in (-h, h) for y in (-h, h) for x in (-h, h)]) + c
     faces = np.array([[0, 2, 1], [1, 2, 3], [4, 5, 6], [5, 7, 6], [0, 1, 4], [1, 5, 4],
                       [2, 6, 3], [3, 6, 7], [0, 4, 2], [2, 4, 6], [1, 3, 5], [3, 7, 5]])
-    nv = len(town.vertices)
-    town.vertices = np.concatenate([town.vertices, corners.astype(np.float32)])
-    town.triangles = np.concatenate([town.triangles, (faces + nv).astype(np.int32)])
-    town.material = np.concatenate([town.material, np.full(12, MARKER, np.uint8)])
-    town.albedo = np.concatenate([town.albedo, np.ones((12, 3), np.float32)])
-    town.u_axis = np.concatenate([town.u_axis, np.tile(np.float32([1, 0]), (12, 1))])
-    town.spacing = np.concatenate([town.spacing, np.ones(12, np.float32)])
-    town._scene = None
+    _add_triangles(town, corners, faces)
