@@ -10,7 +10,10 @@ models (GPS: rtk 2/3 cm, consumer 2/4 m, drift = consumer + 1.5 m per photo + ra
 none; DJI XMP gimbal attitude with 0.3 deg noise and barometric altitude, or none; 6 GCP
 targets with 2 held out as checkpoints, or none), runs ``georegister`` on the COLMAP-frame
 model and moves the floor's fused cloud by the resulting similarity relative to the true
-one: the cell's DSM differs from the floor only by its georegistration.
+one: the cell's DSM differs from the floor only by its georegistration. Where survey-grade
+GPS triggers COLMAP's pose-prior BA the model is also reshaped, which a moved cloud cannot
+show: there the best similarity of the camera centres moves it, and ``target_rms_m`` (all
+six targets triangulated in the cell's final model vs their true positions) shows the gain.
 
 Per cell: tilt error (deg, angle between the true and estimated vertical), horizontal and
 vertical camera-centre RMS error (m), DSM median |dz| and completeness@1 m against the true
@@ -121,7 +124,7 @@ def _dsm_metrics(xyz_crs: np.ndarray, points, gt: Path, gsd: float, tmp: Path, c
 def _cell(args, prep: dict, gps: str, xmp: bool, gcp: bool, seed: int, floor_points) -> dict:
     import pycolmap
 
-    from sdlmvs_colmap.gcp import read_gcp_file
+    from sdlmvs_colmap.gcp import read_gcp_file, triangulate_gcps
     from sdlmvs_colmap.georef import GeorefOptions, georegister
     from sdlmvs_colmap.georef import similarity_3d
     from sdlmvs_colmap.synth.flight import capture_metadata
@@ -162,6 +165,15 @@ def _cell(args, prep: dict, gps: str, xmp: bool, gcp: bool, seed: int, floor_poi
     xyz = p_sfm @ (s_est * R_est).T + t_est + off_est
     row["dsm"] = _dsm_metrics(xyz, floor_points, prep["flight"] / "dsm_gt.tif", 2 * truth["gsd"],
                               args.work / "cell.tif", g.crs)
+    # Every cell: the targets triangulated in its final model against their true positions
+    # (an independent check that also sees a reshaped model, e.g. after pose-prior BA).
+    placed, _ = triangulate_gcps(rec, read_gcp_file(prep["flight"] / "gcp_list.txt"))
+    true_t = {t["name"]: np.array(t["true_local"]) + off_true for t in truth["gcps"]}
+    d = np.array([p.xyz_model + off_est - true_t[p.name] for p in placed]).reshape(-1, 3)
+    if len(d):
+        row["target_rms_m"] = {"horizontal": float(np.sqrt(np.mean(np.sum(d[:, :2] ** 2, 1)))),
+                               "vertical": float(np.sqrt(np.mean(d[:, 2] ** 2))), "mean_dz": float(d[:, 2].mean())}
+    row["pose_prior_ba"] = "pose_prior_ba" in g.details
     cp = g.details.get("checkpoint_rms_m")
     if cp:
         row["checkpoint_rms_m"] = cp

@@ -450,7 +450,7 @@ def make_dsm(ws: str | Path, out_tif: str | Path, opts: DsmOptions | None = None
     workspace = open_workspace(ws, opts.fusion.depth_type)
     georef = workspace.georef
     if not georef.levelled:
-        raise SdlmvsError(f"{workspace.dense.parent}: the model is neither georeferenced nor levelled "
+        raise SdlmvsError(f"{workspace.dense.parent}: the model is not georeferenced and not levelled "
                           "(georef.json has no crs); rerun sfm with georeferencing on")
     if georef.crs is None:
         logger.warning("DSM in a local levelled frame: no CRS, heights and cells in COLMAP's arbitrary units")

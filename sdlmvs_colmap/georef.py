@@ -73,6 +73,8 @@ class GeorefOptions:
     sigma_gcp: float = 0.05
     max_gcp_reprojection_px: float = 8.0
     checkpoints: tuple[str, ...] = ()
+    pose_prior_ba: bool = True  # survey-grade GPS: COLMAP's pose-prior BA after the similarity
+    pose_prior_ba_max_sigma: float = 0.1
     seed: int = 0
 
 
@@ -739,6 +741,16 @@ def georegister(rec, meta: dict, opts: GeorefOptions = GeorefOptions(), gcps=Non
 
     inl = info.pop("gps_inliers")
     rec.transform(pycolmap.Sim3d(fit.scale, pycolmap.Rotation3d(fit.R), fit.t))
+    if _precise_gps(fit, info, opts):
+        info["pose_prior_ba"] = pose_prior_bundle_adjustment(rec, obs, inl, fit)
+        # The model is now in the world frame and reshaped: re-read what the checks use.
+        obs = collect_observations(rec, meta, crs, offset)
+        points = np.array([p.xyz for p in rec.points3D.values()]) if rec.num_points3D() else None
+        fit = Fit(1.0, np.eye(3), np.zeros(3), fit.extras, fit.sources, fit.tilt_cov)
+        if gcp_report is not None:
+            placed, _ = triangulate_gcps(rec, gcps, opts.max_gcp_reprojection_px)
+            gcp_report["placed"] = placed
+            check = [p for p in placed if p.name in opts.checkpoints]
     views = obs.view_dirs @ fit.R.T
     off_nadir = np.degrees(np.arccos(np.clip(-views[:, 2], -1.0, 1.0)))
     C = fit.apply(obs.centres)
@@ -777,6 +789,53 @@ def georegister(rec, meta: dict, opts: GeorefOptions = GeorefOptions(), gcps=Non
                 ", ".join(sorted(fit.sources)), "n/a" if residual is None else f"{residual:.2f} m",
                 fit.tilt_sigma_deg)
     return Georef(crs=crs, offset=offset, method=method, residual_m=residual, details=details)
+
+
+def _precise_gps(fit: Fit, info: dict, opts: GeorefOptions) -> bool:
+    """Survey-grade positions (a posteriori sigmas within ``pose_prior_ba_max_sigma``) that
+    also set the tilt: then they can correct the model's shape, not only its pose."""
+    h, v = fit.sources.get("gps_h"), fit.sources.get("gps_v")
+    return (opts.pose_prior_ba and h is not None and v is not None and info.get("gps_v") == "tilt and height"
+            and h["sigma"] <= opts.pose_prior_ba_max_sigma and v["sigma"] <= 1.5 * opts.pose_prior_ba_max_sigma)
+
+
+def pose_prior_bundle_adjustment(rec, obs: Observations, inliers: np.ndarray, fit: Fit) -> dict:
+    """COLMAP's pose-prior bundle adjustment with the GPS positions (already in the model's
+    world frame) and their a-posteriori sigmas, in place; returns what changed.
+
+    Why: on a nadir flight self-calibration trades the focal length against the vertical
+    scale (tests/bench: the ground ~0.3 % of the flying height off with perfect camera
+    positions); precise positions at known heights fix that, which no similarity can.
+    Not for metre-grade GPS: BA has no gravity term, so weak vertical priors would tilt it.
+    """
+    import pycolmap
+
+    sh, sv = fit.sources["gps_h"]["sigma"], fit.sources["gps_v"]["sigma"]
+    focal0 = {i: c.mean_focal_length() for i, c in rec.cameras.items()}
+    by_name = {rec.image(i).name: rec.image(i) for i in rec.reg_image_ids()}
+    priors = []
+    for name, ok, pos in zip(obs.names, inliers, obs.gps):
+        if not ok or not np.all(np.isfinite(pos)):
+            continue
+        prior = pycolmap.PosePrior()
+        prior.corr_data_id = by_name[name].data_id
+        prior.position = pos
+        prior.position_covariance = np.diag([sh ** 2, sh ** 2, sv ** 2])
+        prior.coordinate_system = pycolmap.PosePriorCoordinateSystem.CARTESIAN
+        priors.append(prior)
+    config = pycolmap.BundleAdjustmentConfig()
+    for i in rec.reg_image_ids():
+        config.add_image(i)
+    ba_opts = pycolmap.BundleAdjustmentOptions()
+    ba_opts.print_summary = False
+    ba_opts.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+    summary = pycolmap.create_pose_prior_bundle_adjuster(
+        ba_opts, pycolmap.PosePriorBundleAdjustmentOptions(), config, priors, rec).solve()
+    change = {str(i): 100.0 * (c.mean_focal_length() / focal0[i] - 1.0) for i, c in rec.cameras.items()}
+    logger.info("pose-prior bundle adjustment with %d survey-grade positions: focal length change %s %%",
+                len(priors), ", ".join(f"{v:+.3f}" for v in change.values()))
+    return {"n_priors": len(priors), "termination": str(summary.termination_type).split(".")[-1],
+            "focal_change_pct": change}
 
 
 def _rms(x) -> float | None:
