@@ -31,11 +31,12 @@ from pathlib import Path
 
 import numpy as np
 
-TERRAINS = {  # name: (slope deg, undulation m, mission)
-    "flat": (0.0, 3.0, "constant"),
-    "slope4": (4.0, 8.0, "terrain-following"),
-    "slope8": (8.0, 8.0, "constant"),
-    "slope8-follow": (8.0, 10.0, "terrain-following"),
+TERRAINS = {  # name: (slope deg, undulation m, mission, oblique)
+    "flat": (0.0, 3.0, "constant", False),
+    "slope4": (4.0, 8.0, "terrain-following", False),
+    "slope8": (8.0, 8.0, "constant", False),
+    "slope8-follow": (8.0, 10.0, "terrain-following", False),
+    "oblique6": (6.0, 8.0, "constant", True),  # every photo 30 deg off nadir, in turn fwd/right/back/left
 }
 GPS = {
     "rtk": dict(gps="rtk"),
@@ -49,10 +50,10 @@ CHECKPOINTS = ("GCP02", "GCP05")
 def _flight_options(args, terrain: str, seed: int, **extra):
     from sdlmvs_colmap.synth import FlightOptions
 
-    slope, relief, mission = TERRAINS[terrain]
-    return FlightOptions(n_images=args.images, width=args.width, height=args.height, seed=seed,
-                         terrain_slope_deg=slope, terrain_relief=relief, mission=mission,
-                         n_gcps=6, **extra)
+    slope, relief, mission, oblique = TERRAINS[terrain]
+    return FlightOptions(n_images=args.images * (2 if oblique else 1), width=args.width, height=args.height,
+                         seed=seed, terrain_slope_deg=slope, terrain_relief=relief, mission=mission,
+                         oblique=oblique, forward_overlap=0.8 if oblique else 0.75, n_gcps=6, **extra)
 
 
 def _true_alignment(rec, truth: dict):
@@ -202,8 +203,8 @@ def main() -> None:
     pycolmap.logging.minloglevel = int(pycolmap.logging.WARNING)
     args.work.mkdir(parents=True, exist_ok=True)
     rows, floors, seconds = [], {}, {}
-    for k, terrain in enumerate(args.terrains.split(",")):
-        seed = 5101 + k
+    for terrain in args.terrains.split(","):
+        seed = 5101 + list(TERRAINS).index(terrain)
         prep = _prepare(args, terrain, seed)
         seconds[terrain] = prep["seconds"]
         pts = read_ply(prep["aligned"] / "fused.ply")

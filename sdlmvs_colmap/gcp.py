@@ -107,6 +107,15 @@ def read_gcp_file(path: Path) -> GcpSet:
     return _to_metres(GcpSet(crs, list(points.values())))
 
 
+def load_gcps(path: Path | None, checkpoints=()) -> GcpSet | None:
+    """The GCP file of a run (None without one); checkpoints need one."""
+    if path is None:
+        if checkpoints:
+            raise SdlmvsError("checkpoints need a GCP file (--gcp)")
+        return None
+    return read_gcp_file(path)
+
+
 def _to_metres(gcps: GcpSet) -> GcpSet:
     """Geographic GCPs (lon, lat, h) -> their UTM zone; projected ones are returned as they are."""
     from pyproj import CRS, Transformer

@@ -26,6 +26,16 @@ test); otherwise they set the vertical offset alone. With no usable GPS and no G
 model is levelled (attitude sources, else the ground plane) and left at COLMAP's scale in
 a local frame, marked ``crs: null, frame: local-levelled``.
 
+What pycolmap 4.2 offers, and how it is used: ``PosePrior`` holds a position with covariance
+(WGS84 or Cartesian) and a gravity vector; ``IncrementalPipelineOptions.use_prior_position``
+and ``create_pose_prior_bundle_adjuster`` align the model to the priors and add
+position-prior costs to bundle adjustment, but no gravity cost, so with metre-grade
+altitudes the tilt of a nadir block is whatever the altitudes say (about 1 deg for 4 m
+noise over 200 m); ``run_gravity_refinement`` refines gravity priors from relative rotations
+for the global mapper. Hence the similarity here, and COLMAP's pose-prior BA only after it
+and only for survey-grade positions (``pose_prior_bundle_adjustment``), where it also
+corrects the model's shape.
+
 Conventions: world axes x east, y north, z up, metres; ``R_i`` are cam_from_model rotations
 (OpenCV camera axes); gravity vectors are world "down" (0, 0, -1) seen in the camera frame.
 """

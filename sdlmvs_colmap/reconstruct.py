@@ -29,6 +29,7 @@ from .densify import DensifyOptions, densify, resolve_device
 from .dsm import DsmOptions, make_dsm
 from .errors import SdlmvsError
 from .fusion import FusionOptions, fuse
+from .gcp import load_gcps
 from .images import discover_images
 from .mesh import MeshOptions, mesh
 from .model.weights import resolve_weights, weights_checksum
@@ -167,6 +168,7 @@ def reconstruct(images: Path, out: Path, opts: ReconstructOptions | None = None)
         raise SdlmvsError(f"only {len(files)} image in {images}: a reconstruction needs overlapping photos "
                           f"(at least {MIN_REGISTERED})")
     check_output_folder(images, out, opts.force)
+    load_gcps(opts.sfm.gcp_file, opts.sfm.georef.checkpoints)
     device = resolve_device(opts.device)
     if opts.weights is not None:
         resolve_weights(opts.weights)

@@ -25,7 +25,7 @@ import numpy as np
 from . import logger
 from .atomic import write_json
 from .errors import SdlmvsError
-from .gcp import read_gcp_file
+from .gcp import load_gcps
 from .georef import Georef, GeorefOptions, georegister, write_georef
 from .images import prepare_images
 
@@ -129,9 +129,7 @@ def run_sfm(images: Path, ws: Path, opts: SfmOptions = SfmOptions()) -> SfmResul
     if opts.camera_model not in _camera_models():
         raise SdlmvsError(f"unknown COLMAP camera model {opts.camera_model!r}")
     ws = Path(ws)
-    gcps = read_gcp_file(opts.gcp_file) if opts.gcp_file is not None else None  # bad file: fail before work
-    if opts.georef.checkpoints and gcps is None:
-        raise SdlmvsError("checkpoints need a GCP file (--gcp)")
+    gcps = load_gcps(opts.gcp_file, opts.georef.checkpoints)  # a bad file fails before any work
     ws.mkdir(parents=True, exist_ok=True)
     seconds: dict[str, float] = {}
     t0 = time.perf_counter()

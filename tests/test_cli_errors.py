@@ -163,3 +163,14 @@ def test_debug_shows_traceback(tmp_path):
     proc = sdlmvs("--debug", "reconstruct", tmp_path / "nope", "-o", tmp_path / "out")
     assert proc.returncode != 0
     assert "Traceback" in proc.stderr
+
+
+def test_bad_gcp_file_fails_before_any_work(tmp_path):
+    photos = _noise_images(tmp_path / "photos", 3)
+    gcp = tmp_path / "gcp_list.txt"
+    gcp.write_text("EPSG:32615\n1 2 3 4 five a.jpg\n")
+    proc = sdlmvs("sfm", photos, "-o", tmp_path / "ws", "--gcp", gcp)
+    assert_clean_error(proc, "gcp_list.txt:2", "must be numbers")
+    assert not (tmp_path / "ws").exists()
+    proc = sdlmvs("reconstruct", photos, "-o", tmp_path / "out", "--checkpoints", "A,B")
+    assert_clean_error(proc, "checkpoints need a GCP file")
