@@ -439,11 +439,11 @@ def _source_summary(problem: _Problem, p: np.ndarray) -> dict[str, dict]:
     return out
 
 
-def _run(obs, opts, init, active, inl, nadir, datum) -> tuple[Fit, _Problem]:
+def _run(obs, opts, init, active, inl, nadir, datum) -> Fit:
     s0, R0, t0 = init
     prob = _Problem(obs, opts, R0, s0, t0, active, inl, nadir, datum)
     s, R, t, ex, cov, p = prob.solve()
-    return Fit(s, R, t, ex, _source_summary(prob, p), cov[:2, :2]), prob
+    return Fit(s, R, t, ex, _source_summary(prob, p), cov[:2, :2])
 
 
 def _tilt_delta(a: Fit, b: Fit) -> np.ndarray:
@@ -525,19 +525,19 @@ def fit_world_pose(obs: Observations, opts: GeorefOptions = GeorefOptions()) -> 
     init = (s0, R0, t0)
 
     if datum == "gps_v" and not tilt_known:
-        fit, prob = _run(obs, opts, init, core | {"gps_v"}, inl, nadir, datum)
+        fit = _run(obs, opts, init, core | {"gps_v"}, inl, nadir, datum)
         info["gps_v"] = "tilt and height (no other source of the vertical)"
     else:
         # Without GPS altitudes first; they join (tilt included) only if they agree.
-        fit, prob = _run(obs, opts, init, core, inl, nadir, "gcp" if n_gcp else "none")
+        fit = _run(obs, opts, init, core, inl, nadir, "gcp" if n_gcp else "none")
         ok, plane = _plane_consistent(fit, obs) if n >= 6 else (False, {})
         info.update(plane)
         if ok:
             core.add("plane")
-            fit, prob = _run(obs, opts, (fit.scale, fit.R, fit.t), core, inl, nadir, "gcp" if n_gcp else "none")
+            fit = _run(obs, opts, (fit.scale, fit.R, fit.t), core, inl, nadir, "gcp" if n_gcp else "none")
         info["camera_plane_used"] = ok
         if has_v:
-            with_v, prob_v = _run(obs, opts, (fit.scale, fit.R, fit.t), core | {"gps_v"}, inl, nadir, datum)
+            with_v = _run(obs, opts, (fit.scale, fit.R, fit.t), core | {"gps_v"}, inl, nadir, datum)
             d = _tilt_delta(fit, with_v)
             # Hausman: var(d) = cov(without) - cov(with); floored, as both use their own variance factors.
             ev, evec = np.linalg.eigh(fit.tilt_cov - with_v.tilt_cov)
@@ -545,18 +545,18 @@ def fit_world_pose(obs: Observations, opts: GeorefOptions = GeorefOptions()) -> 
             chi2 = float(d @ (evec @ np.diag(1 / ev) @ evec.T) @ d)
             info["gps_v_chi2"] = chi2
             if chi2 < CHI2_2DOF_99:
-                fit, prob = with_v, prob_v
+                fit = with_v
                 info["gps_v"] = "tilt and height"
             else:
                 info["gps_v"] = "height only (its tilt disagrees with the other sources)"
-                fit = _shift_to_gps_altitude(fit, obs, inl)
+                fit = _shift_to_gps_altitude(fit, obs)
                 fit.sources["gps_v"] = with_v.sources["gps_v"]
         elif datum == "none":
             info["gps_v"] = "none: no GPS altitude"
     return fit, info
 
 
-def _shift_to_gps_altitude(fit: Fit, obs: Observations, inl: np.ndarray) -> Fit:
+def _shift_to_gps_altitude(fit: Fit, obs: Observations) -> Fit:
     C = fit.apply(obs.centres)
     ok = np.isfinite(obs.gps[:, 2])
     tz = _robust_mean(obs.gps[ok, 2] - C[ok, 2])
@@ -642,7 +642,7 @@ def level_model(obs: Observations, points: np.ndarray | None, opts: GeorefOption
         nadir = (~has_g) & (np.degrees(np.arccos(np.clip(-(obs.view_dirs @ R0.T)[:, 2], -1, 1))) < opts.nadir_max_deg)
         active = {k for k, ok in (("gimbal", has_g.sum() >= 2), ("nadir", nadir.sum() >= 3)) if ok}
         if active:
-            fit, _ = _run(obs, opts, (1.0, R0, np.zeros(3)), active, np.zeros(len(obs.names), bool), nadir, "none")
+            fit = _run(obs, opts, (1.0, R0, np.zeros(3)), active, np.zeros(len(obs.names), bool), nadir, "none")
             return fit.R, how
         return R0, how
     if points is None or len(points) < 30:
