@@ -36,7 +36,7 @@ def test_registered_camera_centres_within_1m_of_truth_in_utm(flight_sfm):
     assert res.n_registered == len(truth["images"]) and res.unregistered == []
     rec, georef, err = _centre_errors(ws, truth)
     assert max(np.linalg.norm(e) for e in err.values()) < 1.0
-    assert georef["ground_tilt_deg"] < 1.0
+    assert georef["ground_slope_deg"] < 1.0
 
 
 @pytest.mark.slow
@@ -70,7 +70,7 @@ def test_altitude_drift_does_not_tilt_the_model(tmp_path):
     # drift 0..27 m: the model moves up by the median drift but stays level and nadir
     assert np.ptp(vertical) < 1.0
     assert abs(np.median(vertical) - 13.5) < 3.0
-    assert georef["ground_tilt_deg"] < 1.0 and georef["median_off_nadir_deg"] < 3.0
+    assert georef["ground_slope_deg"] < 1.0 and georef["median_off_nadir_deg"] < 3.0
     assert georef["gps_altitude_spread_m"] > 20
 
 
