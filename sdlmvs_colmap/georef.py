@@ -175,7 +175,7 @@ def fit_plane_ransac(points: np.ndarray, threshold: float, trials: int = 500, se
     if best is None or best.sum() < 3:
         raise SdlmvsError("cannot fit a ground plane to the sparse points (degenerate geometry)")
     centre = points[best].mean(0)
-    normal = np.linalg.svd(points[best] - centre)[2][2]
+    normal = np.linalg.svd(points[best] - centre, full_matrices=False)[2][2]  # (n, 3): no n x n U
     return normal, centre, best
 
 
