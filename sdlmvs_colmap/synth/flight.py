@@ -194,8 +194,9 @@ def flight_town(options: FlightOptions) -> Town:
 
 
 def gcp_targets(o: FlightOptions, town: Town) -> np.ndarray:
-    """(n_gcps, 3) centres of the ground targets: a jittered grid over the inner footprint
-    (laid into ``town`` once; a town holding them already is returned its own)."""
+    """(n_gcps, 3) centres of the ground targets: one per cell of a grid over the inner
+    footprint, at a random spot of open ground (as a surveyor lays them: not under a roof or
+    a tree); laid into ``town`` once (a town holding them already returns its own)."""
     if o.n_gcps <= 0:
         return np.zeros((0, 3))
     if town.gcp_centres is not None:
@@ -208,13 +209,18 @@ def gcp_targets(o: FlightOptions, town: Town) -> np.ndarray:
     side = int(np.ceil(np.sqrt(o.n_gcps)))
     cells = [(i, j) for i in range(side) for j in range(side)]
     pick = rng.choice(len(cells), o.n_gcps, replace=False)
-    centres = []
+    spots = []
     for k in sorted(pick):
         i, j = cells[k]
-        u = (np.array([i, j]) + rng.uniform(0.3, 0.7, 2)) / side
-        xy = lo + u * (hi - lo)
-        centres.append(add_target(town, float(xy[0]), float(xy[1])))
-    town.gcp_centres = np.array(centres)
+        for _ in range(50):
+            xy = lo + (np.array([i, j]) + rng.uniform(0.1, 0.9, 2)) / side * (hi - lo)
+            # Open ground: the surface over a 3 m square is the terrain itself.
+            top = town.dsm(xy[0] - 1.5, xy[1] - 1.5, xy[0] + 1.5, xy[1] + 1.5, 0.5)
+            gx, gy = np.meshgrid(xy[0] - 1.25 + 0.5 * np.arange(6), xy[1] - 1.25 + 0.5 * np.arange(6))
+            if np.nanmax(np.abs(top - town.ground_height(gx, gy)[::-1])) < 0.3:
+                break
+        spots.append(xy)
+    town.gcp_centres = np.array([add_target(town, float(x), float(y)) for x, y in spots])
     return town.gcp_centres
 
 
