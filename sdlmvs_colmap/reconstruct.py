@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__, logger
+from .adapt import AdaptOptions, adapt
 from .atomic import sweep_temporaries, write_json
 from .densify import DensifyOptions, densify, resolve_device
 from .dsm import DsmOptions, make_dsm
@@ -57,6 +58,7 @@ class ReconstructOptions:
     weights: str | None = "default"  # None: fixed-seed random init (plumbing tests only)
     force: bool = False
     mesh_method: str = "tsdf"
+    adapt_minutes: float | None = None  # self-supervised adaptation (OUT/adapt/weights.pt) before densify
     sfm: SfmOptions = field(default_factory=SfmOptions)
     fusion: FusionOptions = field(default_factory=FusionOptions)
 
@@ -148,7 +150,7 @@ class _Progress:
                     100 * self.done / self.total)
 
     def finish(self, name: str) -> None:
-        self.done += STAGE_WEIGHTS[name]
+        self.done += STAGE_WEIGHTS.get(name, 0)  # adapt takes its own fixed budget
 
 
 def _file_summary(path: Path) -> str:
@@ -246,8 +248,13 @@ def _run_stages(images: Path, out: Path, opts: ReconstructOptions, device: str, 
     stage(2, "undistort", lambda: undistort(out, UndistortOptions(max_size=opts.max_size, force=opts.force)))
     depth_size = opts.depth_size or (opts.max_size if device == "cuda" else min(opts.max_size, CPU_DEPTH_SIZE))
     logger.info("depth maps at %d px on the long side (%s)", depth_size, device)
+    weights = opts.weights
+    if opts.adapt_minutes:
+        weights = str(out / "adapt" / "weights.pt")
+        stage(2, "adapt", lambda: adapt(out, Path(weights), AdaptOptions(
+            minutes=opts.adapt_minutes, weights=opts.weights, max_size=depth_size, device=device)))
     dens = stage(3, "densify", lambda: densify(out, DensifyOptions(
-        views=opts.views, max_size=depth_size, weights=opts.weights, device=device, force=opts.force)))
+        views=opts.views, max_size=depth_size, weights=weights, device=device, force=opts.force)))
     fus = stage(4, "fuse", lambda: fuse(out, out / "fused.ply", opts.fusion), optional=True)
     mes = stage(5, "mesh", lambda: mesh(out, out / "mesh.ply", MeshOptions(method=opts.mesh_method,
                                                                          fusion=opts.fusion)), optional=True)

@@ -24,6 +24,8 @@ def register(subparsers) -> None:
     p.add_argument("--mesh", choices=("tsdf", "poisson"), default="tsdf", help="meshing method")
     p.add_argument("--fixed-intrinsics", action="store_true",
                    help="sfm keeps the EXIF focal length and zero distortion (a calibrated camera)")
+    p.add_argument("--adapt", type=float, default=None, metavar="MINUTES",
+                   help="fine-tune the network on these photos (self-supervised) for MINUTES before densify")
     add_gcp_arguments(p)
     p.add_argument("--force", action="store_true",
                    help="redo every stage; also allows writing into a folder that holds something else")
@@ -36,7 +38,7 @@ def run(args) -> int:
 
     reconstruct(args.images, args.output, ReconstructOptions(
         views=args.views, max_size=args.max_size, depth_size=args.depth_size, device=args.device, dsm_gsd=args.dsm_gsd,
-        weights=args.weights, force=args.force, mesh_method=args.mesh,
+        weights=args.weights, force=args.force, mesh_method=args.mesh, adapt_minutes=args.adapt,
         sfm=SfmOptions(refine_intrinsics=not args.fixed_intrinsics, gcp_file=args.gcp,
                        georef=georef_options(args))))
     return 0

@@ -1,0 +1,382 @@
+"""Self-supervised adaptation of SDL-MVS to a workspace's own photos (no ground truth).
+
+The network is fine-tuned on random crops of the dense workspace's undistorted images with
+their COLMAP poses, fed as ``densify.infer_depth`` feeds it (each view resized so its long
+side is ``max_size``, K following the resize, sources from the opposite flight line turned
+by 180 degrees), with three losses:
+
+* **photometric** (``w_photometric``): every source is warped into the reference with the
+  predicted depth (``model.warping``); per pixel ``alpha (1 - SSIM) / 2 + (1 - alpha) L1``,
+  and the *minimum* over sources, so a pixel occluded in one source is judged by another
+  (Monodepth2 / self-supervised MVS practice);
+* **multi-view consistency** (``w_consistency``): each step is a batch of two, the
+  reference and its best source each as the reference of its own sample; the depth of one,
+  carried into the other's camera, must match the other's prediction there (relative error,
+  truncated so occlusions cost a constant, not a gradient);
+* **sparse** (``w_sparse``): COLMAP's tie points seen by the reference supervise the depth
+  of every cascade stage (L1 on log depth, weighted like the training loss).
+
+Batch-norm statistics stay frozen (a batch of two crops of one scene would overwrite them);
+only the weights move, with Adam at a small learning rate, for a wall-clock budget. The
+loss on a fixed set of held crops before and after (``adapt.json``) shows whether it helped
+the objective; whether it helped the depth needs ground truth (``bench/adapt.py``).
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from . import logger
+from .atomic import atomic_path, write_json
+from .densify import _read_rgb, _views_from_model, find_dense_workspace, network_size, resolve_device
+from .errors import SdlmvsError
+from .geometry import invert_rigid, project, rotate_180, scale_centre_K
+from .model.network import STAGE_SCALES
+from .model.warping import pixel_grid, ref_to_src, sample
+from .model.warping import project as project_h
+from .model.weights import load_model, weights_checksum
+from .views import ViewOptions, select_views
+
+
+@dataclass
+class AdaptOptions:
+    """Options of :func:`adapt`.
+
+    ``minutes``: wall-clock training budget (the held-crop evaluations come on top);
+    ``max_steps`` stops earlier (tests). ``views``: per sample, reference included.
+    ``crop``: (width, height) of the training crops (multiples of 16, as in training).
+    ``max_size``: long side the images are resized to first: the size densify will use.
+    ``held_crops``: fixed crops the loss is measured on before and after.
+    """
+
+    minutes: float = 10.0
+    weights: str | None = "default"
+    views: int = 3
+    crop: tuple[int, int] = (256, 128)
+    max_size: int = 1600
+    lr: float = 1e-4
+    max_steps: int | None = None
+    w_photometric: float = 1.0
+    w_consistency: float = 0.5
+    w_sparse: float = 0.1
+    ssim_alpha: float = 0.85
+    consistency_cap: float = 0.05  # relative depth error above which a pixel counts as occluded
+    max_point_error_px: float = 2.0  # tie points with a larger reprojection error are not used
+    held_crops: int = 4
+    seed: int = 0
+    device: str = "auto"
+    view_options: ViewOptions = field(default_factory=ViewOptions)
+
+
+@dataclass
+class AdaptResult:
+    weights: Path
+    steps: int
+    minutes: float
+    loss_start: float  # held crops, before
+    loss_end: float  # held crops, after
+    terms_start: dict[str, float]
+    terms_end: dict[str, float]
+
+
+@dataclass
+class _Frame:
+    """One view as the network sees it: image (h, w, 3) uint8, pixel-centre K at h x w, 4x4 T."""
+
+    name: str
+    rgb: np.ndarray
+    K: np.ndarray
+    T: np.ndarray
+
+
+def ssim(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """Per-pixel SSIM (B, C, H, W) of two images (B, C, H, W) in [0, 1], 3 x 3 windows."""
+    c1, c2 = 0.01 ** 2, 0.03 ** 2
+    x, y = F.pad(x, (1, 1, 1, 1), mode="reflect"), F.pad(y, (1, 1, 1, 1), mode="reflect")
+    mx, my = F.avg_pool2d(x, 3, 1), F.avg_pool2d(y, 3, 1)
+    sxx = F.avg_pool2d(x * x, 3, 1) - mx ** 2
+    syy = F.avg_pool2d(y * y, 3, 1) - my ** 2
+    sxy = F.avg_pool2d(x * y, 3, 1) - mx * my
+    return ((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx ** 2 + my ** 2 + c1) * (sxx + syy + c2))
+
+
+def warp_to_ref(src: torch.Tensor, depth: torch.Tensor, H: torch.Tensor):
+    """Source image (B, C, h, w) sampled at the reference pixels' projections.
+
+    depth: (B, H, W) reference depth; H: (B, 4, 4) from ``ref_to_src``. Returns the warped
+    image (B, C, H, W) and a mask (B, H, W) of projections inside the source.
+    """
+    h, w = src.shape[-2:]
+    u, v = pixel_grid(*depth.shape[-2:], depth.device)
+    x, y = project_h(H, u, v, depth)
+    inside = (x >= 0) & (x <= w - 1) & (y >= 0) & (y <= h - 1)
+    return sample(src, x, y), inside
+
+
+def photometric_loss(images: torch.Tensor, depth: torch.Tensor, Hs: list[torch.Tensor],
+                     alpha: float) -> torch.Tensor:
+    """Mean over reference pixels of the per-pixel minimum over sources of
+    ``alpha (1 - SSIM) / 2 + (1 - alpha) |I_ref - I_src->ref|``.
+
+    images: (B, N, 3, H, W), view 0 the reference; depth: (B, H, W); Hs: N - 1 (B, 4, 4).
+    Pixels no source sees are left out.
+    """
+    ref = images[:, 0]
+    errors = []
+    for i, H in enumerate(Hs, start=1):
+        warped, inside = warp_to_ref(images[:, i], depth, H)
+        e = alpha * (1 - ssim(ref, warped)).clamp(0, 2) / 2 + (1 - alpha) * (ref - warped).abs()
+        errors.append(torch.where(inside, e.mean(1), torch.full_like(depth, float("inf"))))
+    best = torch.stack(errors).min(0).values
+    seen = torch.isfinite(best)
+    return best[seen].mean() if seen.any() else depth.sum() * 0
+
+
+def consistency_loss(depth_a: torch.Tensor, depth_b: torch.Tensor, H_ab: torch.Tensor,
+                     cap: float) -> torch.Tensor:
+    """Truncated relative disagreement of two depth maps (B, H, W) of views a and b.
+
+    Points of a (depth ``depth_a``) go to b with ``H_ab`` (B, 4, 4, from ``ref_to_src``);
+    their camera-z there is compared with ``depth_b`` sampled at their projection:
+    ``min(|z - D_b| / z, cap)``, averaged over points landing inside b.
+    """
+    B = H_ab.shape[0]
+    u, v = pixel_grid(*depth_a.shape[-2:], depth_a.device)
+    x, y = project_h(H_ab, u, v, depth_a)
+    Hb = H_ab.view(B, 4, 4, 1, 1)
+    z = depth_a * (Hb[:, 2, 0] * u + Hb[:, 2, 1] * v + Hb[:, 2, 2]) + Hb[:, 2, 3]
+    h, w = depth_b.shape[-2:]
+    d_b = sample(depth_b[:, None], x, y)[:, 0]
+    ok = (x >= 0) & (x <= w - 1) & (y >= 0) & (y <= h - 1) & (z > 0) & (d_b > 0)
+    rel = ((z - d_b).abs() / z.clamp(min=1e-6)).clamp(max=cap)
+    return rel[ok].mean() if ok.any() else depth_a.sum() * 0
+
+
+def sparse_loss(stages: list[dict], points: list[torch.Tensor], weights: tuple[float, ...]) -> torch.Tensor:
+    """sum_k lambda_k mean |log D_k - log z| at the tie points, over sum_k lambda_k.
+
+    points: per batch item (m, 3) of (u, v, z): pixel-centre coordinates at full crop
+    resolution and camera depth. Each stage samples its own map (B, h, w) at (u, v) scaled.
+    """
+    total, count = 0.0, 0
+    for b, pts in enumerate(points):
+        if not len(pts):
+            continue
+        for lam, scale, stage in zip(weights, STAGE_SCALES, stages):
+            d = stage["depth"][b:b + 1]
+            uv = (pts[:, :2] + 0.5) * scale - 0.5  # pixel-centre coordinates at the stage's size
+            pred = sample(d[:, None], uv[None, :, 0], uv[None, :, 1])[0, 0]
+            total = total + lam * (pred.clamp(min=1e-3).log() - pts[:, 2].log()).abs().mean()
+        count += 1
+    if not count:
+        return stages[-1]["depth"].sum() * 0
+    return total / (count * sum(weights))
+
+
+def tie_points(rec, max_error_px: float) -> dict[str, np.ndarray]:
+    """World points (m, 3) each registered image observes, reprojection error <= max_error_px."""
+    out = {}
+    for img_id in rec.reg_image_ids():
+        im = rec.image(img_id)
+        ids = {p.point3D_id for p in im.points2D if p.has_point3D()}
+        pts = [rec.point3D(i) for i in ids]
+        out[im.name] = np.array([p.xyz for p in pts if p.error <= max_error_px]).reshape(-1, 3)
+    return out
+
+
+def orient(frames: list[_Frame]) -> list[_Frame]:
+    """Sources whose image x axis opposes the reference's turned by 180 degrees (as
+    ``densify.infer_depth`` does: the CNN features are not rotation-equivariant)."""
+    out = [frames[0]]
+    for f in frames[1:]:
+        if float(np.dot(f.T[0, :3], frames[0].T[0, :3])) < 0:
+            h, w = f.rgb.shape[:2]
+            K, T = rotate_180(f.K, f.T, w, h)
+            f = _Frame(f.name, np.ascontiguousarray(f.rgb[::-1, ::-1]), K, T)
+        out.append(f)
+    return out
+
+
+def crop_around(frames: list[_Frame], point: np.ndarray, crop: tuple[int, int]) -> list[_Frame]:
+    """Every view cropped to ``crop`` (w, h) around the projection of a world point (3,)
+    (clamped to the image); K's principal point shifts by the window origin."""
+    cw, ch = crop
+    out = []
+    for f in frames:
+        h, w = f.rgb.shape[:2]
+        u, v, z = project(point[None], f.K, f.T)
+        u, v = (u[0], v[0]) if z[0] > 0 else ((w - 1) / 2, (h - 1) / 2)
+        x0 = int(np.clip(round(u - (cw - 1) / 2), 0, w - cw))
+        y0 = int(np.clip(round(v - (ch - 1) / 2), 0, h - ch))
+        K = f.K.copy()
+        K[0, 2] -= x0
+        K[1, 2] -= y0
+        out.append(_Frame(f.name, f.rgb[y0:y0 + ch, x0:x0 + cw], K, f.T))
+    return out
+
+
+class _Scene:
+    """The workspace's views at network scale, their sources, depth ranges and tie points."""
+
+    def __init__(self, dense: Path, opts: AdaptOptions):
+        import pycolmap
+
+        rec = pycolmap.Reconstruction(dense / "sparse")
+        self.dense = dense
+        self.views = _views_from_model(rec)
+        self.selections = select_views(rec, dataclasses.replace(opts.view_options, num_views=opts.views))
+        self.names = sorted(n for n, s in self.selections.items() if s.sources)
+        if not self.names:
+            raise SdlmvsError("no image has a source view with enough parallax; nothing to adapt on")
+        self.points = tie_points(rec, opts.max_point_error_px)
+        self.max_size = opts.max_size
+        sizes = [network_size(v.width, v.height, opts.max_size, 16) for v in self.views.values()]
+        # the crop fits every view; multiples of the network stride
+        self.crop = (min(opts.crop[0], min(s[0] for s in sizes)), min(opts.crop[1], min(s[1] for s in sizes)))
+        self._cache: dict[str, _Frame] = {}
+
+    def frame(self, name: str) -> _Frame:
+        if name not in self._cache:
+            v = self.views[name]
+            w, h = network_size(v.width, v.height, self.max_size, 16)
+            rgb = cv2.resize(_read_rgb(self.dense / "images" / name), (w, h), interpolation=cv2.INTER_AREA)
+            self._cache[name] = _Frame(name, rgb, scale_centre_K(v.K, w / v.width, h / v.height), v.cam_from_world)
+        return self._cache[name]
+
+    def draw(self, rng: np.random.Generator, views: int) -> list[tuple[list[_Frame], tuple[float, float], np.ndarray]]:
+        """Two samples around one random world point: a random reference with its sources, and
+        its best source as the reference of the others. Each: (frames, depth range, (m, 3)
+        tie points as (u, v, z) in the crop)."""
+        ref = self.names[int(rng.integers(len(self.names)))]
+        sel = self.selections[ref]
+        f = self.frame(ref)
+        h, w = f.rgb.shape[:2]
+        mid = (sel.depth_min + sel.depth_max) / 2
+        ray = np.linalg.solve(f.K, [rng.uniform(0, w - 1), rng.uniform(0, h - 1), 1.0]) * mid
+        point = (invert_rigid(f.T) @ np.append(ray, 1.0))[:3]
+        group = [ref] + sel.sources[: views - 1]
+        out = []
+        for order in (group, [group[1], group[0]] + group[2:]):
+            frames = crop_around(orient([self.frame(n) for n in order]), point, self.crop)
+            s = self.selections[order[0]]
+            out.append((frames, (s.depth_min, s.depth_max), self._crop_points(frames[0])))
+        return out
+
+    def _crop_points(self, f: _Frame) -> np.ndarray:
+        """Tie points the reference observes, as (u, v, z) inside its crop."""
+        u, v, z = project(self.points[f.name], f.K, f.T)
+        h, w = f.rgb.shape[:2]
+        keep = (z > 0) & (u >= 0) & (v >= 0) & (u <= w - 1) & (v <= h - 1)
+        return np.stack([u[keep], v[keep], z[keep]], 1)
+
+
+def _batch(samples, device) -> dict:
+    """Network inputs (B = len(samples)) and tie points of the drawn samples."""
+    images = np.stack([np.stack([f.rgb for f in fr]) for fr, _, _ in samples])  # (B, N, h, w, 3)
+    return {
+        "images": torch.from_numpy(images).permute(0, 1, 4, 2, 3).float().div(255.0).to(device),
+        "intrinsics": torch.from_numpy(np.stack([[f.K for f in fr] for fr, _, _ in samples])).float().to(device),
+        "cam_from_world": torch.from_numpy(np.stack([[f.T for f in fr] for fr, _, _ in samples])).float().to(device),
+        "depth_min": torch.tensor([r[0] for _, r, _ in samples], dtype=torch.float32, device=device),
+        "depth_max": torch.tensor([r[1] for _, r, _ in samples], dtype=torch.float32, device=device),
+        "points": [torch.from_numpy(p).float().to(device) for _, _, p in samples],
+    }
+
+
+def adapt_loss(model, batch: dict, opts: AdaptOptions) -> tuple[torch.Tensor, dict[str, float]]:
+    """The weighted self-supervised loss of one batch of two samples (see the module
+    docstring) and its terms."""
+    out = model(batch["images"], batch["intrinsics"], batch["cam_from_world"], batch["depth_min"],
+                batch["depth_max"])
+    K, T, depth = batch["intrinsics"], batch["cam_from_world"], out["depth"]
+    N = K.shape[1]
+    Hs = [ref_to_src(K[:, 0], T[:, 0], K[:, i], T[:, i]) for i in range(1, N)]
+    terms = {"photometric": photometric_loss(batch["images"], depth, Hs, opts.ssim_alpha),
+             "sparse": sparse_loss(out["stages"], batch["points"], model.config.loss_weights)}
+    # sample 1's reference is sample 0's first source: carry each depth map into the other
+    H01 = ref_to_src(K[:1, 0], T[:1, 0], K[1:, 0], T[1:, 0])
+    H10 = ref_to_src(K[1:, 0], T[1:, 0], K[:1, 0], T[:1, 0])
+    terms["consistency"] = (consistency_loss(depth[:1], depth[1:], H01, opts.consistency_cap)
+                            + consistency_loss(depth[1:], depth[:1], H10, opts.consistency_cap)) / 2
+    loss = (opts.w_photometric * terms["photometric"] + opts.w_consistency * terms["consistency"]
+            + opts.w_sparse * terms["sparse"])
+    return loss, {k: float(v.detach()) for k, v in terms.items()}
+
+
+def _freeze_batchnorm(model) -> None:
+    for m in model.modules():
+        if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+            m.eval()
+
+
+@torch.no_grad()
+def _held_loss(model, held: list[dict], opts: AdaptOptions) -> tuple[float, dict[str, float]]:
+    rows = [adapt_loss(model, b, opts) for b in held]
+    return (float(np.mean([float(r[0]) for r in rows])),
+            {k: float(np.mean([r[1][k] for r in rows])) for k in rows[0][1]})
+
+
+def adapt(ws: Path, out: Path, opts: AdaptOptions | None = None) -> AdaptResult:
+    """Fine-tune ``opts.weights`` on the dense workspace at ``ws`` (or ``ws/dense``); write
+    the weights file ``out`` (loadable by ``load_model`` / ``densify --weights``) and
+    ``adapt.json`` beside it. Raises SdlmvsError on a missing workspace or bad options."""
+    o = opts or AdaptOptions()
+    if o.views < 2:
+        raise SdlmvsError(f"adapt needs at least 2 views per sample, got {o.views}")
+    if o.minutes <= 0:
+        raise SdlmvsError(f"--minutes must be positive, got {o.minutes}")
+    if any(c % 16 for c in o.crop):
+        raise SdlmvsError(f"crop {o.crop} must be multiples of 16")
+    t0 = time.monotonic()
+    dense = find_dense_workspace(ws)
+    out = Path(out)
+    device = resolve_device(o.device)
+    scene = _Scene(dense, o)
+    torch.manual_seed(o.seed)
+    model = load_model(o.weights, device=device)
+    held_rng = np.random.default_rng([o.seed, 1])
+    held = [_batch(scene.draw(held_rng, o.views), device) for _ in range(o.held_crops)]
+    model.train()
+    _freeze_batchnorm(model)
+    loss_start, terms_start = _held_loss(model, held, o)
+    logger.info("adapting %s on %d images of %s for %.1f min (%s, crop %dx%d); held loss %.4f",
+                o.weights, len(scene.names), dense, o.minutes, device, *scene.crop, loss_start)
+
+    optimizer = torch.optim.Adam(model.parameters(), lr=o.lr)
+    rng = np.random.default_rng([o.seed, 0])
+    curve, step, t_train = [], 0, time.monotonic()
+    while time.monotonic() - t_train < 60 * o.minutes and (o.max_steps is None or step < o.max_steps):
+        loss, terms = adapt_loss(model, _batch(scene.draw(rng, o.views), device), o)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        step += 1
+        curve.append(float(loss.detach()))
+        logger.debug("adapt step %d: loss %.4f %s", step, curve[-1], terms)
+    loss_end, terms_end = _held_loss(model, held, o)
+    logger.info("adapted for %d steps; held loss %.4f -> %.4f", step, loss_start, loss_end)
+
+    model.eval()
+    base = model.config.to_dict()
+    record = {"weights": None if o.weights is None else str(o.weights), "weights_sha256": weights_checksum(o.weights),
+              "workspace": str(dense), "steps": step, "minutes": (time.monotonic() - t0) / 60,
+              "train_minutes": (time.monotonic() - t_train) / 60, "crop": list(scene.crop),
+              "held_loss": {"start": loss_start, "end": loss_end},
+              "held_terms": {"start": terms_start, "end": terms_end},
+              # first / last tenth of the steps: the noisy per-crop training loss, smoothed
+              "train_loss": {"start": float(np.mean(curve[: max(1, len(curve) // 10)])) if curve else None,
+                             "end": float(np.mean(curve[-max(1, len(curve) // 10):])) if curve else None},
+              "options": {k: v for k, v in dataclasses.asdict(o).items() if k != "view_options"}}
+    with atomic_path(out) as tmp:
+        torch.save({"config": base, "model": {k: v.cpu() for k, v in model.state_dict().items()},
+                    "step": step, "adapt": record}, tmp)
+    write_json(out.parent / "adapt.json", record)
+    return AdaptResult(weights=out, steps=step, minutes=record["minutes"], loss_start=loss_start,
+                       loss_end=loss_end, terms_start=terms_start, terms_end=terms_end)

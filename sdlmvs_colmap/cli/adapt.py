@@ -1,0 +1,33 @@
+"""``sdlmvs adapt WS -o WEIGHTS.pt``: fine-tune SDL-MVS on the workspace's own photos (self-supervised)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+ORDER = 28
+
+
+def register(subparsers) -> None:
+    from ..adapt import AdaptOptions
+
+    d = AdaptOptions()
+    p = subparsers.add_parser("adapt", help="self-supervised fine-tuning on a dense workspace (no ground truth)",
+                              description=__doc__.splitlines()[0])
+    p.add_argument("ws", type=Path, help="workspace (WS/dense is used when present) or a COLMAP dense folder")
+    p.add_argument("-o", "--output", type=Path, required=True,
+                   help="weights file to write (adapt.json goes beside it); use with densify --weights")
+    p.add_argument("--minutes", type=float, default=d.minutes, help="training budget (wall clock)")
+    p.add_argument("--weights", default=d.weights, help="weights to start from: default, baseline or a file")
+    p.add_argument("--views", type=int, default=d.views, help="views per sample, reference included")
+    p.add_argument("--max-size", type=int, default=d.max_size,
+                   help="long side the images are resized to (use densify's --max-size)")
+    p.add_argument("--lr", type=float, default=d.lr, help="Adam learning rate")
+    p.add_argument("--device", default=d.device, help="auto, cpu or cuda")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from ..adapt import AdaptOptions, adapt
+
+    adapt(args.ws, args.output, AdaptOptions(minutes=args.minutes, weights=args.weights, views=args.views,
+                                             max_size=args.max_size, lr=args.lr, device=args.device))
+    return 0
