@@ -6,7 +6,8 @@ side is ``max_size``, K following the resize, sources from the opposite flight l
 by 180 degrees), with three losses:
 
 * **photometric** (``w_photometric``): every source is warped into the reference with the
-  predicted depth (``model.warping``); per pixel ``alpha (1 - SSIM) / 2 + (1 - alpha) L1``,
+  predicted depth (``model.warping``); per pixel ``alpha (1 - SSIM) / 2 + (1 - alpha) L1``
+  of the views divided by their mean colour (exposure and white balance vary),
   and the *minimum* over sources, so a pixel occluded in one source is judged by another
   (Monodepth2 / self-supervised MVS practice);
 * **multi-view consistency** (``w_consistency``): each step is a batch of two, the
@@ -126,8 +127,10 @@ def photometric_loss(images: torch.Tensor, depth: torch.Tensor, Hs: list[torch.T
     ``alpha (1 - SSIM) / 2 + (1 - alpha) |I_ref - I_src->ref|``.
 
     images: (B, N, 3, H, W), view 0 the reference; depth: (B, H, W); Hs: N - 1 (B, 4, 4).
-    Pixels no source sees are left out.
+    Pixels no source sees are left out. Each view is first divided by its mean per channel:
+    photos of one flight differ in exposure and white balance.
     """
+    images = images / images.mean((-2, -1), keepdim=True).clamp(min=1e-3)
     ref = images[:, 0]
     errors = []
     for i, H in enumerate(Hs, start=1):
