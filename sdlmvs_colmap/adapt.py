@@ -72,6 +72,7 @@ class AdaptOptions:
     max_point_error_px: float = 2.0  # tie points with a larger reprojection error are not used
     held_crops: int = 4
     seed: int = 0
+    threads: int | None = None  # torch CPU threads (None: torch's default)
     device: str = "auto"
     view_options: ViewOptions = field(default_factory=ViewOptions)
 
@@ -98,7 +99,7 @@ class _Frame:
 
 
 def ssim(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-    """Per-pixel SSIM (B, C, H, W) of two images (B, C, H, W) in [0, 1], 3 x 3 windows."""
+    """Per-pixel SSIM (B, C, H, W) of two images (B, C, H, W) of unit scale, 3 x 3 windows."""
     c1, c2 = 0.01 ** 2, 0.03 ** 2
     x, y = F.pad(x, (1, 1, 1, 1), mode="reflect"), F.pad(y, (1, 1, 1, 1), mode="reflect")
     mx, my = F.avg_pool2d(x, 3, 1), F.avg_pool2d(y, 3, 1)
@@ -338,6 +339,8 @@ def adapt(ws: Path, out: Path, opts: AdaptOptions | None = None) -> AdaptResult:
     if any(c % 16 for c in o.crop):
         raise SdlmvsError(f"crop {o.crop} must be multiples of 16")
     t0 = time.monotonic()
+    if o.threads:
+        torch.set_num_threads(o.threads)
     dense = find_dense_workspace(ws)
     out = Path(out)
     device = resolve_device(o.device)

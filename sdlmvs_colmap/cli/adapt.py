@@ -21,6 +21,7 @@ def register(subparsers) -> None:
     p.add_argument("--max-size", type=int, default=d.max_size,
                    help="long side the images are resized to (use densify's --max-size)")
     p.add_argument("--lr", type=float, default=d.lr, help="Adam learning rate")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--device", default=d.device, help="auto, cpu or cuda")
     p.set_defaults(func=run)
 
@@ -29,5 +30,6 @@ def run(args) -> int:
     from ..adapt import AdaptOptions, adapt
 
     adapt(args.ws, args.output, AdaptOptions(minutes=args.minutes, weights=args.weights, views=args.views,
-                                             max_size=args.max_size, lr=args.lr, device=args.device))
+                                             max_size=args.max_size, lr=args.lr, threads=args.threads,
+                                             device=args.device))
     return 0
