@@ -100,6 +100,8 @@ def main() -> None:
     ap.add_argument("--points", type=int, default=300, help="tie points drawn per image")
     ap.add_argument("--point-noise", type=float, default=0.05, help="tie point noise (m, per axis)")
     ap.add_argument("--lr", type=float, default=None, help="adapt learning rate (default: AdaptOptions')")
+    ap.add_argument("--w-photometric", type=float, default=None,
+                    help="weight of the photometric loss (default: AdaptOptions'; 0 for the ablation)")
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
 
@@ -131,12 +133,14 @@ def main() -> None:
     results[args.weights] = {**score(ws, by_name), "densify_seconds": time.perf_counter() - t}
     adapted = args.work / "adapt_weights" / "adapted.pt"
     a_opts = AdaptOptions(minutes=args.minutes, weights=args.weights, max_size=640, device="cpu")
-    a_opts = dataclasses.replace(a_opts, lr=args.lr) if args.lr is not None else a_opts
+    changed = {"lr": args.lr, "w_photometric": args.w_photometric}
+    a_opts = dataclasses.replace(a_opts, **{k: v for k, v in changed.items() if v is not None})
     res = adapt(ws, adapted, a_opts)
     t = time.perf_counter()
     densify(ws, dataclasses.replace(dens, weights=str(adapted)))
     results["adapted"] = {**score(ws, by_name), "densify_seconds": time.perf_counter() - t,
                           "adapt": {"steps": res.steps, "minutes": res.minutes, "lr": a_opts.lr,
+                                    "w_photometric": a_opts.w_photometric,
                                     "held_loss": [res.loss_start, res.loss_end],
                                     "held_terms_start": res.terms_start, "held_terms_end": res.terms_end}}
     print(json.dumps(results, indent=2))
