@@ -164,6 +164,8 @@ def reconstruct(images: Path, out: Path, opts: ReconstructOptions | None = None)
     images, out = Path(images), Path(out)
     if opts.views < 2:
         raise SdlmvsError(f"--views must be at least 2, got {opts.views}")
+    if opts.adapt_minutes is not None and opts.adapt_minutes <= 0:
+        raise SdlmvsError(f"--adapt takes a positive number of minutes, got {opts.adapt_minutes}")
     # Everything that can be checked up front is, before any work or any write.
     files = discover_images(images)  # missing path, empty folder, no images: one clear line
     if len(files) < 2:
