@@ -276,6 +276,7 @@ def _finish(images, out, opts, device, sfm_res, dens, fus, mes, dsm, stages, geo
     warnings += [f"no source view with parallax, no depth map: {n}" for n in dens.get("no_sources", [])]
     warnings += [f"depth range borrowed from neighbours: {n}" for n in dens.get("fallback_ranges", [])]
     warnings += [f"{name}: {s['failed']}" for name, s in stages.items() if s.get("failed")]
+    used_weights = str(out / "adapt" / "weights.pt") if opts.adapt_minutes else opts.weights
     if not georef.get("crs"):
         warnings.append(f"not georeferenced ({georef.get('reason', 'no GPS or GCPs')}): products in the "
                         f"{georef.get('frame', 'colmap')} frame, no CRS")
@@ -285,8 +286,8 @@ def _finish(images, out, opts, device, sfm_res, dens, fus, mes, dsm, stages, geo
         "input": str(images.resolve()),
         "output": str(out.resolve()),
         "device": device,
-        "weights": opts.weights,
-        "weights_sha256": weights_checksum(opts.weights),
+        "weights": used_weights,
+        "weights_sha256": weights_checksum(used_weights),
         "options": _jsonable(opts),
         "stages": stages,
         "images": {"total": sfm_res["n_images"], "registered": sfm_res["n_registered"],
