@@ -49,6 +49,8 @@ class DensifyOptions:
     ``min_consistent``: sources that must agree for a pixel to survive the geometric filter
     (capped at the number of sources); agreement = reprojection error below
     ``max_reproj_px`` (depth-map pixels) and relative depth difference below ``max_rel_depth``.
+    ``ray``: run on a Ray cluster, see :mod:`sdlmvs_colmap.distributed` (workspace on a
+    filesystem every node sees).
     """
 
     views: int = 5
@@ -60,6 +62,12 @@ class DensifyOptions:
     max_reproj_px: float = 1.0
     max_rel_depth: float = 0.01
     view_options: ViewOptions = field(default_factory=ViewOptions)
+    # "local" (a Ray instance for this run) or a running cluster's "host:port": the network
+    # and the filter run as Ray work (distributed.py); None runs here, in this process.
+    ray: str | None = None
+    ray_workers: int | None = None  # None: one per ``ray_threads`` CPUs of the cluster
+    # torch threads per worker; maps equal a serial run's made with as many torch threads
+    ray_threads: int = 1
 
 
 @dataclass
@@ -217,6 +225,80 @@ def _paths(stereo: Path, name: str) -> dict[str, Path]:
 
 _PHOTOMETRIC = ("depth_photometric", "normal_photometric", "confidence", "sigma")
 _GEOMETRIC = ("depth_geometric", "normal_geometric")
+_MAP_DIRS = ("depth_maps", "normal_maps", "confidence_maps", "sigma_maps")
+
+
+@dataclass
+class DensifyJob:
+    """Everything one image's work needs, picklable: the same code runs here or on Ray workers.
+
+    The maps go straight into the workspace (atomic writes, the depth map last); the methods
+    return only small summaries, so a worker sends back a few hundred bytes per image.
+    """
+
+    dense: Path
+    views: dict[str, _View]
+    selections: dict[str, ViewSelection]
+    max_size: int
+    device: str
+    weights: str | None
+    model: object | None  # a caller-supplied network; None: load_model(weights) in load()
+    min_consistent: int
+    max_reproj_px: float
+    max_rel_depth: float
+
+    @property
+    def stereo(self) -> Path:
+        return self.dense / "stereo"
+
+    def load(self) -> None:
+        """Load the network once (a filter-only run never needs it)."""
+        if self.model is None:
+            from .model import load_model
+
+            self.model = load_model(self.weights, device=self.device)
+
+    def depth(self, name: str) -> dict:
+        """Network maps of ``name``; returns the input size (w, h) and the seconds taken."""
+        self.load()
+        t = time.perf_counter()
+        sel = self.selections[name]
+        group = [self.views[name]] + [self.views[s] for s in sel.sources]
+        depth, conf, sigma, size = _run_network(self.model, self.device, group, self.dense, self.max_size,
+                                                (sel.depth_min, sel.depth_max))
+        p = _paths(self.stereo, name)
+        # the depth map last: once it exists, the image's other maps do too
+        write_array(p["normal_photometric"], normals_from_depth(depth, _map_K(self.views[name], depth.shape)))
+        write_array(p["confidence"], conf)
+        write_array(p["sigma"], sigma)
+        write_array(p["depth_photometric"], depth)
+        seconds = time.perf_counter() - t
+        logger.debug("densified %s (%dx%d, %d views) in %.1f s", name, *size, len(group), seconds)
+        return {"size": size, "seconds": seconds}
+
+    def filter(self, name: str) -> tuple[float, float]:
+        """Geometric maps of ``name`` from its own and its sources' photometric depth maps;
+        returns the fractions of pixels with a photometric and a geometric depth."""
+        p = _paths(self.stereo, name)
+        depth = read_array(p["depth_photometric"])
+        view = self.views[name]
+        K = _map_K(view, depth.shape)
+        srcs = []
+        for s in self.selections[name].sources:
+            ds = read_array(_paths(self.stereo, s)["depth_photometric"])
+            srcs.append((ds, _map_K(self.views[s], ds.shape), self.views[s].cam_from_world))
+        mask = geometric_filter(depth, K, view.cam_from_world, srcs, self.min_consistent,
+                                self.max_reproj_px, self.max_rel_depth)
+        geo = np.where(mask, depth, 0.0).astype(np.float32)
+        write_array(p["depth_geometric"], geo)
+        write_array(p["normal_geometric"], normals_from_depth(geo, K))
+        return float(np.mean(depth > 0)), float(mask.mean())
+
+    def valid_fractions(self, name: str) -> tuple[float, float]:
+        """As :meth:`filter` returns them, read from the maps already written."""
+        p = _paths(self.stereo, name)
+        return (float(np.mean(read_array(p["depth_photometric"]) > 0)),
+                float(np.mean(read_array(p["depth_geometric"]) > 0)))
 
 
 def _run_network(model, device: str, views: list[_View], dense: Path, max_size: int,
@@ -313,7 +395,7 @@ def densify(ws: Path, opts: DensifyOptions = DensifyOptions(), model=None) -> De
                 # the file's checksum too: retrained "default" weights must not reuse old maps
                 "weights_sha256": weights_checksum(opts.weights) if model is None else None,
                 "views": opts.views, "max_size": opts.max_size}
-    for sub in ("depth_maps", "normal_maps", "confidence_maps", "sigma_maps"):
+    for sub in _MAP_DIRS:
         sweep_temporaries(stereo / sub)  # leftovers of a killed run
     force = opts.force
     previous = stereo / "densify.json"
@@ -330,51 +412,30 @@ def densify(ws: Path, opts: DensifyOptions = DensifyOptions(), model=None) -> De
             force = True
     todo = [n for n in names if force or not all(_paths(stereo, n)[k].exists() for k in _PHOTOMETRIC)]
     reused = [n for n in names if n not in todo]
-    if todo and model is None:
-        from .model import load_model
+    job = DensifyJob(dense=dense, views=views, selections=selections, max_size=opts.max_size,
+                     device=device, weights=opts.weights, model=model, min_consistent=opts.min_consistent,
+                     max_reproj_px=opts.max_reproj_px, max_rel_depth=opts.max_rel_depth)
+    to_filter = [n for n in names if refilter or n in todo or any(s in todo for s in selections[n].sources)
+                 or not all(_paths(stereo, n)[k].exists() for k in _GEOMETRIC)]
+    if opts.ray:
+        from .distributed import RayOptions, run_job
 
-        model = load_model(opts.weights, device=device)
-    input_size: dict[str, tuple[int, int]] = {}
-    net_seconds = []
-    for name in tqdm(todo, desc="densify", unit="img", disable=None):
-        t = time.perf_counter()
-        sel = selections[name]
-        group = [views[name]] + [views[s] for s in sel.sources]
-        depth, conf, sigma, size = _run_network(model, device, group, dense, opts.max_size,
-                                                (sel.depth_min, sel.depth_max))
-        input_size[name] = size
-        p = _paths(stereo, name)
-        # the depth map last: once it exists, the image's other maps do too
-        write_array(p["normal_photometric"], normals_from_depth(depth, _map_K(views[name], depth.shape)))
-        write_array(p["confidence"], conf)
-        write_array(p["sigma"], sigma)
-        write_array(p["depth_photometric"], depth)
-        net_seconds.append(time.perf_counter() - t)
-        logger.debug("densified %s (%dx%d, %d views) in %.1f s", name, *size, len(group), net_seconds[-1])
+        done = run_job(job, [("depth", todo), ("filter", to_filter)],
+                       RayOptions(address=opts.ray, workers=opts.ray_workers, threads=opts.ray_threads))
+        depth_done, filtered = done["depth"], done["filter"]
+        for sub in _MAP_DIRS:
+            sweep_temporaries(stereo / sub)  # what a worker killed mid-write left behind
+    else:
+        depth_done = {name: job.depth(name) for name in tqdm(todo, desc="densify", unit="img", disable=None)}
+        # Maps are read per reference (not all kept in memory), so memory stays flat with many images.
+        filtered = {name: job.filter(name) for name in to_filter}
     if reused:
         logger.info("%d images already densified, skipped (use --force to redo)", len(reused))
-
-    # Maps are read per reference (not all kept in memory), so memory stays flat with many images.
-    valid_photo, valid_geo = [], []
-    for name in names:
-        p = _paths(stereo, name)
-        depth = read_array(p["depth_photometric"])
-        valid_photo.append(float(np.mean(depth > 0)))
-        fresh = refilter or name in todo or any(s in todo for s in selections[name].sources)
-        if not fresh and all(p[k].exists() for k in _GEOMETRIC):
-            valid_geo.append(float(np.mean(read_array(p["depth_geometric"]) > 0)))
-            continue
-        K = _map_K(views[name], depth.shape)
-        srcs = []
-        for s in selections[name].sources:
-            ds = read_array(_paths(stereo, s)["depth_photometric"])
-            srcs.append((ds, _map_K(views[s], ds.shape), views[s].cam_from_world))
-        mask = geometric_filter(depth, K, views[name].cam_from_world, srcs, opts.min_consistent,
-                                opts.max_reproj_px, opts.max_rel_depth)
-        geo = np.where(mask, depth, 0.0).astype(np.float32)
-        write_array(p["depth_geometric"], geo)
-        write_array(p["normal_geometric"], normals_from_depth(geo, K))
-        valid_geo.append(float(mask.mean()))
+    input_size = {n: tuple(depth_done[n]["size"]) for n in todo}
+    net_seconds = [depth_done[n]["seconds"] for n in todo]
+    valid = {n: filtered[n] if n in filtered else job.valid_fractions(n) for n in names}
+    valid_photo = [valid[n][0] for n in names]
+    valid_geo = [valid[n][1] for n in names]
     write_config_files(stereo, selections, names)
 
     fallback = sorted(n for n, s in selections.items() if s.fallback)

@@ -56,6 +56,7 @@ class ReconstructOptions:
     weights: str | None = "default"  # None: fixed-seed random init (plumbing tests only)
     force: bool = False
     mesh_method: str = "tsdf"
+    ray: str | None = None  # densify on Ray: "local" or a cluster address (DensifyOptions.ray)
     sfm: SfmOptions = field(default_factory=SfmOptions)
     fusion: FusionOptions = field(default_factory=FusionOptions)
 
@@ -231,7 +232,8 @@ def _run_stages(images: Path, out: Path, opts: ReconstructOptions, device: str, 
     depth_size = opts.depth_size or (opts.max_size if device == "cuda" else min(opts.max_size, CPU_DEPTH_SIZE))
     logger.info("depth maps at %d px on the long side (%s)", depth_size, device)
     dens = stage(3, "densify", lambda: densify(out, DensifyOptions(
-        views=opts.views, max_size=depth_size, weights=opts.weights, device=device, force=opts.force)))
+        views=opts.views, max_size=depth_size, weights=opts.weights, device=device, force=opts.force,
+        ray=opts.ray)))
     fus = stage(4, "fuse", lambda: fuse(out, out / "fused.ply", opts.fusion))
     mes = stage(5, "mesh", lambda: mesh(out, out / "mesh.ply", MeshOptions(method=opts.mesh_method,
                                                                          fusion=opts.fusion)))

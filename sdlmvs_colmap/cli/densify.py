@@ -18,6 +18,11 @@ def register(subparsers) -> None:
     p.add_argument("--weights", default=d.weights, help="default, baseline or a weights file")
     p.add_argument("--device", default=d.device, help="auto, cpu or cuda")
     p.add_argument("--force", action="store_true", help="recompute images whose outputs exist")
+    p.add_argument("--ray", metavar="ADDRESS|local", default=None,
+                   help="run on Ray: 'local' starts one for this run, 'auto' or HOST:PORT joins a running "
+                        "cluster (`ray start --head`); the workspace must be on storage every node sees")
+    p.add_argument("--ray-workers", type=int, default=None, help="Ray workers (default: one per CPU)")
+    p.add_argument("--ray-threads", type=int, default=d.ray_threads, help="torch threads per Ray worker")
     p.set_defaults(func=run)
 
 
@@ -29,5 +34,6 @@ def run(args) -> int:
     from ..densify import DensifyOptions, densify
 
     densify(args.ws, DensifyOptions(views=args.views, max_size=args.max_size, weights=args.weights,
-                                    device=args.device, force=args.force))
+                                    device=args.device, force=args.force, ray=args.ray,
+                                    ray_workers=args.ray_workers, ray_threads=args.ray_threads))
     return 0

@@ -23,6 +23,8 @@ def register(subparsers) -> None:
     p.add_argument("--mesh", choices=("tsdf", "poisson"), default="tsdf", help="meshing method")
     p.add_argument("--fixed-intrinsics", action="store_true",
                    help="sfm keeps the EXIF focal length and zero distortion (a calibrated camera)")
+    p.add_argument("--ray", metavar="ADDRESS|local", default=None,
+                   help="densify on Ray ('local' or a running cluster's HOST:PORT), see `sdlmvs densify --help`")
     p.add_argument("--force", action="store_true",
                    help="redo every stage; also allows writing into a folder that holds something else")
     p.set_defaults(func=run)
@@ -34,6 +36,6 @@ def run(args) -> int:
 
     reconstruct(args.images, args.output, ReconstructOptions(
         views=args.views, max_size=args.max_size, depth_size=args.depth_size, device=args.device, dsm_gsd=args.dsm_gsd,
-        weights=args.weights, force=args.force, mesh_method=args.mesh,
+        weights=args.weights, force=args.force, mesh_method=args.mesh, ray=args.ray,
         sfm=SfmOptions(refine_intrinsics=not args.fixed_intrinsics)))
     return 0
