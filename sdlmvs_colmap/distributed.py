@@ -20,6 +20,7 @@ from __future__ import annotations
 import os
 import socket
 import sys
+import threading
 import time
 from dataclasses import dataclass
 
@@ -28,6 +29,7 @@ from .errors import SdlmvsError
 
 PIPELINE = 2  # tasks queued per worker, so it never waits for the driver between images
 PROBE_SECONDS = 10.0  # how often a waiting driver checks that the cluster is still there
+CONNECT_SECONDS = 60.0  # to join a running cluster
 
 
 @dataclass
@@ -61,14 +63,19 @@ def _reachable(host: str, port: int, timeout: float = 3.0) -> str | None:
         return e.strerror or type(e).__name__
 
 
-def connect(address: str = "local", num_cpus: int | None = None) -> bool:
+def _is_loopback(host: str) -> bool:
+    return host in ("localhost", "::1") or host.startswith("127.")
+
+
+def connect(address: str = "local", num_cpus: int | None = None, timeout: float = CONNECT_SECONDS) -> bool:
     """Connect this process to Ray (see :class:`RayOptions`); True when it started Ray itself.
 
     A process already connected stays on its cluster. ``num_cpus`` sizes a local instance.
     """
-    if address == "local" and "ray" not in sys.modules:
-        # Ray binds a single-machine instance to the primary interface unless told it is not a
-        # cluster; read when ray is imported.
+    host, port = _host_port(address) if address not in ("local", "auto") else (None, None)
+    if (address == "local" or _is_loopback(host or "")) and "ray" not in sys.modules:
+        # Ray swaps a loopback address for the machine's primary IP (and binds a local instance
+        # there) unless told it is not a cluster; read when ray is imported.
         os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
     import ray
 
@@ -78,16 +85,31 @@ def connect(address: str = "local", num_cpus: int | None = None) -> bool:
     if address == "local":
         ray.init(num_cpus=num_cpus or os.cpu_count(), **kwargs)
         return True
-    if address != "auto":
-        host, port = _host_port(address)
+    if host is not None:
         why = _reachable(host, port)
-        if why:  # ray.init itself would retry for minutes
+        if why:
             raise SdlmvsError(f"cannot reach the Ray cluster at {address} ({why}); start it with "
                               "`ray start --head` there, or use --ray local")
-    try:
-        ray.init(address=address, **kwargs)
-    except (ConnectionError, RuntimeError) as e:
-        raise SdlmvsError(f"cannot connect to the Ray cluster at {address}: {str(e).splitlines()[0]}") from None
+    # ray.init retries a silent or wrong peer for ever: wait for it in a thread, give up in time
+    outcome: list = []
+
+    def init():
+        try:
+            ray.init(address=address, **kwargs)
+            outcome.append(None)
+        except Exception as e:  # handed to the caller's thread
+            outcome.append(e)
+
+    thread = threading.Thread(target=init, daemon=True)
+    thread.start()
+    thread.join(timeout)
+    if not outcome:
+        raise SdlmvsError(f"no Ray cluster answered at {address} within {timeout:.0f} s "
+                          "(is it the head's GCS port, as `ray start --head` printed it?)")
+    if outcome[0] is not None:
+        msg = str(outcome[0]).strip().splitlines()[0] if str(outcome[0]).strip() else type(outcome[0]).__name__
+        raise SdlmvsError(f"cannot connect to the Ray cluster at {address}: {msg} (a cluster with token "
+                          "authentication also needs RAY_AUTH_MODE=token here)")
     return False
 
 
@@ -126,9 +148,9 @@ def start_workers(job, opts: RayOptions, max_needed: int):
     gpus = 1 if str(job.device).startswith("cuda") else 0
     cls = ray.remote(_Worker).options(num_cpus=opts.threads, num_gpus=gpus, max_restarts=opts.max_retries,
                                       max_task_retries=opts.max_retries)
-    job_ref = ray.put(job)  # one copy in the object store, however many workers
     logger.info("densify on Ray: %d workers x %d threads (%d CPUs in the cluster)", n, opts.threads, cpus)
-    return [cls.remote(job_ref, opts.threads) for _ in range(n)]
+    # the job inline (a few kB without a caller's model): a restarted worker gets it again
+    return [cls.remote(job, opts.threads) for _ in range(n)]
 
 
 def run_tasks(actors, method: str, names: list[str], gcs_address: str, bar=None) -> dict:
