@@ -420,9 +420,12 @@ def densify(ws: Path, opts: DensifyOptions = DensifyOptions(), model=None) -> De
     if opts.ray:
         from .distributed import RayOptions, run_job
 
-        done = run_job(job, [("depth", todo), ("filter", to_filter)],
-                       RayOptions(address=opts.ray, workers=opts.ray_workers, threads=opts.ray_threads))
-        depth_done, filtered = done["depth"], done["filter"]
+        tasks = [("depth", n, ()) for n in todo]
+        tasks += [("filter", n, tuple(("depth", s) for s in [n, *selections[n].sources] if s in todo))
+                  for n in to_filter]
+        done = run_job(job, tasks, RayOptions(address=opts.ray, workers=opts.ray_workers,
+                                              threads=opts.ray_threads))
+        depth_done, filtered = done.get("depth", {}), done.get("filter", {})
         for sub in _MAP_DIRS:
             sweep_temporaries(stereo / sub)  # what a worker killed mid-write left behind
     else:

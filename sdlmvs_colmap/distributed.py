@@ -1,8 +1,10 @@
 """Densify on a Ray cluster: one actor per worker loads the network once, then takes images.
 
-``run_job(job, phases, opts)`` calls ``job.<method>(name)`` for every name of every phase
-(densify: "depth" for the network maps, then "filter" for the geometric ones, which needs
-all photometric maps first) on a pool of Ray actors and returns the results per phase.
+``run_job(job, tasks, opts)`` calls ``job.<method>(name)`` for every (method, name, deps) task
+on a pool of Ray actors, each task once its deps are done, and returns the results. densify
+sends "depth" (network maps) for each image and "filter" (geometric maps) for each image
+after the depth of the image and of its sources: filters run while the network still works
+on other images, so the filter's compute and reads hide behind the network's.
 Workers write their maps straight into the workspace, which must therefore lie on a
 filesystem every node mounts at the same path; a task moves only a method name and an image
 name to the worker and a small summary back.
@@ -17,6 +19,7 @@ Ray is imported here only, and only when asked for, so the CLI does not pay for 
 """
 from __future__ import annotations
 
+import collections
 import os
 import socket
 import sys
@@ -153,39 +156,54 @@ def start_workers(job, opts: RayOptions, max_needed: int):
     return [cls.remote(job, opts.threads) for _ in range(n)]
 
 
-def run_tasks(actors, method: str, names: list[str], gcs_address: str, bar=None) -> dict:
-    """``{name: actor.run(method, name)}`` over the pool; dead workers' names go to the others."""
+def run_tasks(actors, tasks: list[tuple[str, str, tuple]], gcs_address: str, bar=None) -> dict:
+    """``{(method, name): actor.run(method, name)}`` for (method, name, deps) ``tasks`` on the pool.
+
+    A task starts once every (method, name) in its ``deps`` has finished (deps outside
+    ``tasks`` count as done). A dead worker's tasks go to the others.
+    """
     import ray
     from ray.exceptions import RayActorError, RayTaskError
 
+    keys = {(m, n) for m, n, _ in tasks}
+    waiting: dict[tuple, set] = {}
+    dependents: dict[tuple, list] = {}
+    ready: collections.deque = collections.deque()
+    for method, name, deps in tasks:
+        unmet = {d for d in deps if d in keys}
+        if unmet:
+            waiting[(method, name)] = unmet
+            for d in unmet:
+                dependents.setdefault(d, []).append((method, name))
+        else:
+            ready.append((method, name))
     results = {}
-    queue = list(reversed(names))
     alive = list(range(len(actors)))
     load = [0] * len(actors)
     inflight = {}
     last_error = ""
-    while queue or inflight:
+    while ready or inflight:
         for i in sorted(alive, key=lambda i: load[i]):
-            while queue and load[i] < PIPELINE:
-                name = queue.pop()
-                inflight[actors[i].run.remote(method, name)] = (i, name)
+            while ready and load[i] < PIPELINE:
+                key = ready.popleft()
+                inflight[actors[i].run.remote(*key)] = (i, key)
                 load[i] += 1
         if not inflight:
             raise SdlmvsError(f"every Ray worker died; last error: {last_error}")
-        ready, _ = ray.wait(list(inflight), num_returns=1, timeout=PROBE_SECONDS)
-        if not ready:
+        done, _ = ray.wait(list(inflight), num_returns=1, timeout=PROBE_SECONDS)
+        if not done:
             if _cluster_gone(gcs_address):
                 raise SdlmvsError(f"the Ray cluster at {gcs_address} went away mid-run; "
                                   "finished images are kept: rerun to resume")
             continue
-        i, name = inflight.pop(ready[0])
+        i, key = inflight.pop(done[0])
         load[i] -= 1
         try:
-            results[name] = ray.get(ready[0])
+            results[key] = ray.get(done[0])
         except RayTaskError as e:  # our own error inside the task: raise it as it is
             raise e.cause from None
         except RayActorError as e:
-            # restarts spent (or its node is gone): the worker's images go to the others
+            # restarts spent (or its node is gone): the worker's tasks go to the others
             if _cluster_gone(gcs_address):
                 raise SdlmvsError(f"the Ray cluster at {gcs_address} went away mid-run; "
                                   "finished images are kept: rerun to resume") from None
@@ -193,20 +211,26 @@ def run_tasks(actors, method: str, names: list[str], gcs_address: str, bar=None)
             if i in alive:
                 alive.remove(i)
                 logger.warning("Ray worker %d is gone (%s); %d left", i, last_error, len(alive))
-            queue.append(name)
+            ready.appendleft(key)
             continue
+        for k in dependents.pop(key, ()):
+            waiting[k].discard(key)
+            if not waiting[k]:
+                del waiting[k]
+                ready.appendleft(k)  # short, and it finishes an image: ahead of the queue
         if bar is not None:
             bar.update(1)
     return results
 
 
-def run_job(job, phases: list[tuple[str, list[str]]], opts: RayOptions = RayOptions()) -> dict[str, dict]:
-    """Run ``job.<method>(name)`` for each (method, names) phase in turn on a Ray worker pool."""
+def run_job(job, tasks: list[tuple[str, str, tuple]], opts: RayOptions = RayOptions()) -> dict[str, dict]:
+    """Run ``job.<method>(name)`` for each (method, name, deps) task on a Ray worker pool, each
+    after its deps; returns ``{method: {name: result}}``."""
     from tqdm import tqdm
 
-    total = sum(len(names) for _, names in phases)
-    if total == 0:
-        return {method: {} for method, _ in phases}
+    out: dict[str, dict] = {m: {} for m, _, _ in tasks}
+    if not tasks:
+        return out
     t0 = time.perf_counter()
     started = connect(opts.address, (opts.workers or 0) * opts.threads or None)
     import ray
@@ -214,13 +238,11 @@ def run_job(job, phases: list[tuple[str, list[str]]], opts: RayOptions = RayOpti
     actors = []
     try:
         gcs = ray.get_runtime_context().gcs_address
-        actors = start_workers(job, opts, max(len(names) for _, names in phases))
-        out = {}
-        with tqdm(total=total, desc="densify", unit="task", disable=None) as bar:
-            for method, names in phases:
-                bar.set_postfix_str(method)
-                out[method] = run_tasks(actors, method, names, gcs, bar)
-        logger.debug("Ray: %d tasks in %.1f s", total, time.perf_counter() - t0)
+        actors = start_workers(job, opts, len(tasks))
+        with tqdm(total=len(tasks), desc="densify", unit="task", disable=None) as bar:
+            for (method, name), res in run_tasks(actors, tasks, gcs, bar).items():
+                out[method][name] = res
+        logger.debug("Ray: %d tasks in %.1f s", len(tasks), time.perf_counter() - t0)
         return out
     finally:
         for a in actors:

@@ -1,0 +1,344 @@
+"""densify on Ray: serial vs a local 2-worker cluster, a killed worker, and a scale-out model.
+
+    nice -n 10 .venv/bin/python bench/scale_out.py --work /tmp/sdlmvs_scale [--images 12]
+
+1. Renders a small synthetic flight (``write_flight``, seed 777) and makes a COLMAP dense
+   workspace of it from the true cameras (sparse points from the true surface), then runs
+   ``densify`` serially (torch's default threads, and 1 thread: the reference maps) and on a
+   local Ray cluster with 2 workers x 1 thread; measures the time, the per-task round trip of
+   Ray, the bytes moved per image (task messages; shared-filesystem reads and writes).
+2. Runs Ray again and SIGKILLs one worker process as soon as the first depth map lands: the
+   run must complete with maps identical to the reference.
+3. Builds a cost model from those figures (per-image network and filter compute, per-task
+   driver cost, worker start, I/O bytes, fusion as the serial merge) and
+4. simulates a 2,000-photo survey on 1, 4, 16 and 64 nodes: wall time, scaling efficiency and
+   the resource that bounds each phase (compute, driver, shared I/O bandwidth, merge).
+Prints JSON.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pickle
+import shutil
+import signal
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+SEED = 777
+
+
+def build_workspace(work: Path, n_images: int, width: int, height: int) -> Path:
+    """``work/ws``: dense workspace of a rendered flight, true cameras, true-surface points."""
+    from sdlmvs_colmap.sfm import reconstruction_from_poses
+    from sdlmvs_colmap.synth import FlightOptions, flight_town, write_flight
+
+    opts = FlightOptions(n_images=n_images, width=width, height=height, seed=SEED)
+    flight = work / f"flight_{n_images}_{width}x{height}"
+    if not (flight / "truth.json").exists():
+        write_flight(flight, opts)
+    truth = json.loads((flight / "truth.json").read_text())
+    ws = work / "ws"
+    if ws.exists():
+        shutil.rmtree(ws)
+    (ws / "dense" / "images").mkdir(parents=True)
+    cams = []
+    for im in truth["images"]:
+        shutil.copy(flight / "images" / im["name"], ws / "dense" / "images" / im["name"])
+        cams.append({k: im[k] for k in ("name", "K", "cam_from_world", "width", "height")})
+    x0, y0, x1, y1 = truth["dsm_bounds_local"]
+    cell = 1.0
+    z = flight_town(opts).dsm(x0, y0, x1, y1, cell)
+    rng = np.random.default_rng(SEED)
+    r, c = rng.integers(0, z.shape[0], 4000), rng.integers(0, z.shape[1], 4000)
+    pts = np.c_[x0 + (c + 0.5) * cell, y1 - (r + 0.5) * cell, z[r, c]]  # north-up rows
+    (ws / "dense" / "sparse").mkdir()
+    reconstruction_from_poses(cams, pts[np.isfinite(pts).all(1)]).write(ws / "dense" / "sparse")
+    return ws
+
+
+def maps(ws: Path) -> dict[str, bytes]:
+    stereo = ws / "dense" / "stereo"
+    return {str(p.relative_to(stereo)): p.read_bytes() for p in sorted(stereo.rglob("*.bin"))}
+
+
+def fresh_copy(src: Path, dst: Path) -> Path:
+    if dst.exists():
+        shutil.rmtree(dst)
+    shutil.copytree(src, dst, ignore=shutil.ignore_patterns("stereo"))
+    return dst
+
+
+class Timed:
+    """Wraps distributed.connect / run_job to split a Ray run into start-up and tasks."""
+
+    def __init__(self):
+        from sdlmvs_colmap import distributed
+
+        self.mod, self.t = distributed, {}
+        self.orig = {n: getattr(distributed, n) for n in ("connect", "start_workers", "run_tasks")}
+        for name, fn in self.orig.items():
+            setattr(distributed, name, self._wrap(name, fn))
+
+    def _wrap(self, name, fn):
+        def inner(*a, **k):
+            t = time.perf_counter()
+            try:
+                return fn(*a, **k)
+            finally:
+                self.t.setdefault(name, []).append(time.perf_counter() - t)
+        return inner
+
+    def restore(self):
+        for name, fn in self.orig.items():
+            setattr(self.mod, name, fn)
+
+
+def densify_run(ws: Path, ray: str | None, opts_kw: dict, threads: int | None = None) -> dict:
+    import torch
+
+    from sdlmvs_colmap.densify import DensifyOptions, densify
+
+    old = torch.get_num_threads()
+    if threads:
+        torch.set_num_threads(threads)
+    timed = Timed() if ray else None
+    t = time.perf_counter()
+    try:
+        res = densify(ws, DensifyOptions(ray=ray, **opts_kw))
+    finally:
+        torch.set_num_threads(old)
+        if timed:
+            timed.restore()
+    out = {"seconds": time.perf_counter() - t, "seconds_per_image_network": res.seconds_per_image,
+           "images": len(res.computed)}
+    if timed:
+        out["phases"] = {k: [round(x, 3) for x in v] for k, v in timed.t.items()}
+    return out
+
+
+def kill_first_worker_when(ws: Path, log: dict) -> threading.Thread:
+    """SIGKILL one Ray worker process once the first photometric depth map exists."""
+    import psutil
+
+    def watch():
+        dm = ws / "dense" / "stereo" / "depth_maps"
+        deadline = time.time() + 300
+        while time.time() < deadline:
+            if dm.is_dir() and any(dm.glob("*.photometric.bin")):
+                for p in psutil.process_iter(["pid", "cmdline"]):
+                    if "ray::_Worker" in " ".join(p.info["cmdline"] or []):
+                        os.kill(p.info["pid"], signal.SIGKILL)
+                        log.update(killed_pid=p.info["pid"], at_maps=len(list(dm.glob("*.photometric.bin"))))
+                        return
+            time.sleep(0.05)
+
+    th = threading.Thread(target=watch, daemon=True)
+    th.start()
+    return th
+
+
+def worker_start(weights: str) -> float:
+    """Seconds from asking for a Ray actor to its network being loaded (process, torch, weights)."""
+    import ray
+
+    @ray.remote(num_cpus=1)
+    class Loader:
+        def load(self, weights):
+            from sdlmvs_colmap.model import load_model
+
+            load_model(weights)
+
+    t = time.perf_counter()
+    a = Loader.remote()
+    ray.get(a.load.remote(weights))
+    seconds = time.perf_counter() - t
+    ray.kill(a)
+    return seconds
+
+
+def task_round_trip(n: int = 200) -> dict:
+    """Driver-side cost of one Ray actor call carrying densify's messages (local cluster)."""
+    import ray
+
+    @ray.remote(num_cpus=1)
+    class Echo:
+        def run(self, method, name):
+            return {"size": (384, 288), "seconds": 1.0}
+
+    a = Echo.remote()
+    ray.get(a.run.remote("depth", "warm"))
+    t = time.perf_counter()
+    for i in range(n):
+        ray.get(a.run.remote("depth", f"IMG_{i:04d}.JPG"))
+    sequential = (time.perf_counter() - t) / n
+    t = time.perf_counter()
+    ray.get([a.run.remote("depth", f"IMG_{i:04d}.JPG") for i in range(n)])
+    pipelined = (time.perf_counter() - t) / n
+    ray.kill(a)
+    return {"round_trip_s": sequential, "driver_s_per_task_pipelined": pipelined}
+
+
+def io_per_image(ws: Path, views: int) -> dict:
+    """Shared-filesystem bytes per image: reads and writes of the network and filter tasks."""
+    dense = ws / "dense"
+    img = np.mean([p.stat().st_size for p in (dense / "images").iterdir()])
+    st = dense / "stereo"
+    per = lambda pat: np.mean([p.stat().st_size for p in st.glob(pat)])  # noqa: E731
+    photometric = (per("depth_maps/*.photometric.bin") + per("normal_maps/*.photometric.bin")
+                   + per("confidence_maps/*.bin") + per("sigma_maps/*.bin"))
+    geometric = per("depth_maps/*.geometric.bin") + per("normal_maps/*.geometric.bin")
+    depth = per("depth_maps/*.photometric.bin")
+    net_read, filt_read = views * img, views * depth  # reference + sources
+    return {"network_read": float(net_read), "network_write": float(photometric),
+            "filter_read": float(filt_read), "filter_write": float(geometric),
+            "total": float(net_read + photometric + filt_read + geometric),
+            "maps_if_sent_back": float(photometric + geometric)}
+
+
+def simulate(m: dict, n_images: int, nodes: list[int], workers_per_node: int, bandwidth: float,
+             pixel_scale: float) -> dict:
+    """Wall time of densify (+ fusion, the serial merge) for ``n_images`` on each node count.
+
+    Each phase runs at the slowest of: compute spread over every worker, the driver handing
+    out one task at a time, the shared filesystem's aggregate bandwidth; plus one task's time
+    as the tail of the last wave, the workers' start (network load) once and the driver's own
+    serial work (sparse model, view selection, records) per image. Fusion runs on
+    one machine after densify. Compute and I/O scale with ``pixel_scale`` (map pixels relative
+    to the measured ones); the driver's per-task cost does not.
+    """
+    rows = []
+    base = None
+    for n in nodes:
+        w = n * workers_per_node
+        phases = {}
+        for phase, t_task, io in (("depth", m["depth_s"], m["io"]["network_read"] + m["io"]["network_write"]),
+                                  ("filter", m["filter_s"], m["io"]["filter_read"] + m["io"]["filter_write"])):
+            t_task *= pixel_scale
+            io *= pixel_scale
+            bounds = {"compute": n_images * t_task / w, "driver": n_images * m["driver_s_per_task"],
+                      "io": n_images * io / bandwidth}
+            limit = max(bounds, key=bounds.get)
+            phases[phase] = {"seconds": bounds[limit] + t_task, "bound": limit,
+                             **{f"{k}_s": round(v, 2) for k, v in bounds.items()}}
+        densify_s = (m["worker_start_s"] + n_images * m["driver_fixed_s_per_image"]
+                     + sum(p["seconds"] for p in phases.values()))
+        merge_s = n_images * m["merge_s_per_image"] * pixel_scale
+        row = {"nodes": n, "workers": w, "densify_s": round(densify_s, 1), "merge_s": round(merge_s, 1),
+               "total_s": round(densify_s + merge_s, 1), "phases": phases}
+        if base is None:
+            base = row
+        row["efficiency_densify"] = round(base["densify_s"] / (n / nodes[0] * densify_s), 3)
+        row["efficiency_with_merge"] = round(base["total_s"] / (n / nodes[0] * row["total_s"]), 3)
+        rows.append(row)
+    return {"rows": rows}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--work", type=Path, required=True)
+    ap.add_argument("--images", type=int, default=12)
+    ap.add_argument("--photo", type=int, nargs=2, default=(640, 480), metavar=("W", "H"))
+    ap.add_argument("--max-size", type=int, default=384, help="densify's network input (long side)")
+    ap.add_argument("--views", type=int, default=3)
+    ap.add_argument("--weights", default="default")
+    ap.add_argument("--survey-images", type=int, default=2000)
+    ap.add_argument("--nodes", type=int, nargs="+", default=[1, 4, 16, 64])
+    ap.add_argument("--workers-per-node", type=int, default=8, help="one per core of a modelled node")
+    ap.add_argument("--bandwidth", type=float, default=1.0e9, help="shared filesystem, bytes/s aggregate")
+    ap.add_argument("--survey-size", type=int, default=800, help="map long side in the survey (CPU default)")
+    args = ap.parse_args()
+    os.environ.setdefault("GLOG_minloglevel", "1")
+    import torch
+
+    from sdlmvs_colmap.distributed import connect
+
+    args.work.mkdir(parents=True, exist_ok=True)
+    src = build_workspace(args.work, args.images, *args.photo)
+    kw = dict(views=args.views, max_size=args.max_size, weights=args.weights, device="cpu")
+    out = {"workspace": {"images": args.images, "photo": list(args.photo), "max_size": args.max_size,
+                         "views": args.views, "weights": args.weights, "cpus": os.cpu_count(),
+                         "torch_threads_default": torch.get_num_threads()}}
+
+    serial = densify_run(fresh_copy(src, args.work / "serial"), None, kw)
+    ref_ws = fresh_copy(src, args.work / "serial1")
+    serial1 = densify_run(ref_ws, None, kw, threads=1)
+    ref = maps(ref_ws)
+
+    t = time.perf_counter()
+    connect("local", num_cpus=2)  # loopback only; reused by both Ray runs, timed on its own
+    ray_start = time.perf_counter() - t
+    ray_ws = fresh_copy(src, args.work / "ray")
+    on_ray = densify_run(ray_ws, "local", kw)
+    got = maps(ray_ws)
+    rt = task_round_trip()
+    start_s = worker_start(args.weights)
+
+    kill_ws = fresh_copy(src, args.work / "kill")
+    log: dict = {}
+    watcher = kill_first_worker_when(kill_ws, log)
+    try:
+        killed = densify_run(kill_ws, "local", kw)
+        killed_ok = maps(kill_ws) == ref
+        error = None
+    except Exception as e:  # reported, not raised: the JSON says what happened
+        killed, killed_ok, error = None, False, f"{type(e).__name__}: {e}"
+    watcher.join(timeout=1)
+    import ray
+
+    ray.shutdown()
+
+    # serial fusion of the reference maps: the merge step that stays on one machine
+    from sdlmvs_colmap.fusion import fuse_points
+
+    t = time.perf_counter()
+    fuse_points(ref_ws)
+    merge = time.perf_counter() - t
+    tasks = on_ray["phases"]["run_tasks"]
+    # the driver's own work (model, view selection, densify.json): what the Ray run spent outside
+    # its tasks; the serial run's compute is the rest of its time
+    driver_fixed = on_ray["seconds"] - sum(tasks) - sum(on_ray["phases"]["start_workers"])
+    serial_compute = serial1["seconds"] - driver_fixed
+    depth_s = on_ray["seconds_per_image_network"]  # as the workers ran it, both cores busy
+    filter_s = max(0.0, (serial_compute - serial1["seconds_per_image_network"] * args.images) / args.images)
+    job_bytes = len(pickle.dumps(("depth", "IMG_0001.JPG"))) + len(pickle.dumps({"size": (384, 288), "seconds": 1.0}))
+    io = io_per_image(ref_ws, args.views)
+    out["serial"] = {"default_threads": serial, "one_thread": serial1}
+    out["ray_2_workers"] = {
+        **on_ray, "ray_start_s": ray_start, "maps_identical_to_one_thread_serial": got == ref,
+        "ratio_to_serial_default_threads": on_ray["seconds"] / serial["seconds"],
+        "ratio_to_serial_one_thread": on_ray["seconds"] / serial1["seconds"],
+        "ratio_incl_ray_start": (on_ray["seconds"] + ray_start) / serial["seconds"],
+        "task_round_trip": rt,
+        # worker-seconds beyond the serial compute and the two workers' start, per task
+        "per_task_overhead_s": (2 * sum(tasks) - 2 * start_s - serial_compute) / (2 * args.images),
+        "worker_start_s": start_s, "driver_fixed_s": driver_fixed,
+        "bytes_per_image": {"task_messages": job_bytes, "shared_fs": io}}
+    out["kill_test"] = {"run": killed, "kill": log, "completed": killed is not None,
+                        "maps_identical": killed_ok, "error": error}
+    model = {"depth_s": depth_s, "filter_s": filter_s,
+             "driver_s_per_task": rt["driver_s_per_task_pipelined"], "worker_start_s": start_s,
+             "driver_fixed_s_per_image": driver_fixed / args.images, "io": io, "merge_s_per_image": merge / args.images,
+             "measured_at_max_size": args.max_size}
+    scale = (args.survey_size / args.max_size) ** 2
+    out["cost_model"] = model
+    sim = simulate(model, args.survey_images, args.nodes, args.workers_per_node, args.bandwidth, scale)
+    rows = sim["rows"]
+    last_ok = max((r["nodes"] for r in rows if r["efficiency_densify"] >= 0.9), default=None)
+    out["survey"] = {"images": args.survey_images, "workers_per_node": args.workers_per_node,
+                     "bandwidth_bytes_s": args.bandwidth, "map_size": args.survey_size,
+                     "pixel_scale": scale, **sim,
+                     "densify_efficiency_ge_0.9_up_to_nodes": last_ok,
+                     "bottlenecks": [f"{r['nodes']} nodes: {p} phase bound by {v['bound']}"
+                                     for r in rows for p, v in r["phases"].items() if v["bound"] != "compute"]
+                     + [f"{r['nodes']} nodes: serial fusion is {100 * r['merge_s'] / r['total_s']:.0f}% of the "
+                        "total" for r in rows if r["merge_s"] > 0.25 * r["total_s"]]}
+    print(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()
