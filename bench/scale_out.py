@@ -12,13 +12,14 @@
 3. Builds a cost model from those figures (per-image network and filter compute, per-task
    driver cost, worker start, I/O bytes, fusion as the serial merge) and
 4. simulates a 2,000-photo survey on 1, 4, 16 and 64 nodes: wall time, scaling efficiency and
-   the resource that bounds each phase (compute, driver, shared I/O bandwidth, merge).
+   what bounds it (compute, driver, shared I/O bandwidth, fixed costs, the serial merge).
 Prints JSON.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import pickle
 import shutil
@@ -74,7 +75,7 @@ def fresh_copy(src: Path, dst: Path) -> Path:
 
 
 class Timed:
-    """Wraps distributed.connect / run_job to split a Ray run into start-up and tasks."""
+    """Wraps distributed.connect / start_workers / run_tasks to split a Ray run into its parts."""
 
     def __init__(self):
         from sdlmvs_colmap import distributed
@@ -204,37 +205,32 @@ def simulate(m: dict, n_images: int, nodes: list[int], workers_per_node: int, ba
              pixel_scale: float) -> dict:
     """Wall time of densify (+ fusion, the serial merge) for ``n_images`` on each node count.
 
-    Each phase runs at the slowest of: compute spread over every worker, the driver handing
-    out one task at a time, the shared filesystem's aggregate bandwidth; plus one task's time
-    as the tail of the last wave, the workers' start (network load) once and the driver's own
-    serial work (sparse model, view selection, records) per image. Fusion runs on
-    one machine after densify. Compute and I/O scale with ``pixel_scale`` (map pixels relative
-    to the measured ones); the driver's per-task cost does not.
+    The filter of an image runs as soon as its depth maps exist, so both tasks share one pool:
+    densify takes the slowest of the workers' compute (whole waves of depth + filter tasks),
+    the driver handing out tasks one at a time, and the shared filesystem's aggregate
+    bandwidth; plus the workers' start (network load) once, the driver's own serial work per
+    image (sparse model, view selection, records) and the last filter as the tail. Fusion then
+    runs on one machine. Compute and I/O scale with ``pixel_scale`` (map pixels relative to the
+    measured ones); the driver's per-task cost does not.
     """
+    t_d, t_f = m["depth_s"] * pixel_scale, m["filter_s"] * pixel_scale
+    io = m["io"]["total"] * pixel_scale
     rows = []
-    base = None
     for n in nodes:
         w = n * workers_per_node
-        phases = {}
-        for phase, t_task, io in (("depth", m["depth_s"], m["io"]["network_read"] + m["io"]["network_write"]),
-                                  ("filter", m["filter_s"], m["io"]["filter_read"] + m["io"]["filter_write"])):
-            t_task *= pixel_scale
-            io *= pixel_scale
-            bounds = {"compute": n_images * t_task / w, "driver": n_images * m["driver_s_per_task"],
-                      "io": n_images * io / bandwidth}
-            limit = max(bounds, key=bounds.get)
-            phases[phase] = {"seconds": bounds[limit] + t_task, "bound": limit,
-                             **{f"{k}_s": round(v, 2) for k, v in bounds.items()}}
-        densify_s = (m["worker_start_s"] + n_images * m["driver_fixed_s_per_image"]
-                     + sum(p["seconds"] for p in phases.values()))
+        bounds = {"compute": math.ceil(n_images / w) * (t_d + t_f),
+                  "driver": 2 * n_images * m["driver_s_per_task"], "io": n_images * io / bandwidth}
+        limit = max(bounds, key=bounds.get)
+        fixed = m["worker_start_s"] + n_images * m["driver_fixed_s_per_image"] + t_f
+        densify_s = bounds[limit] + fixed
         merge_s = n_images * m["merge_s_per_image"] * pixel_scale
-        row = {"nodes": n, "workers": w, "densify_s": round(densify_s, 1), "merge_s": round(merge_s, 1),
-               "total_s": round(densify_s + merge_s, 1), "phases": phases}
-        if base is None:
-            base = row
-        row["efficiency_densify"] = round(base["densify_s"] / (n / nodes[0] * densify_s), 3)
-        row["efficiency_with_merge"] = round(base["total_s"] / (n / nodes[0] * row["total_s"]), 3)
-        rows.append(row)
+        rows.append({"nodes": n, "workers": w, "densify_s": round(densify_s, 1), "bound": limit,
+                     **{f"{k}_s": round(v, 1) for k, v in bounds.items()}, "fixed_s": round(fixed, 1),
+                     "merge_s": round(merge_s, 1), "total_s": round(densify_s + merge_s, 1)})
+    for r in rows:
+        k = r["nodes"] / rows[0]["nodes"]
+        r["efficiency_densify"] = round(rows[0]["densify_s"] / (k * r["densify_s"]), 3)
+        r["efficiency_with_merge"] = round(rows[0]["total_s"] / (k * r["total_s"]), 3)
     return {"rows": rows}
 
 
@@ -298,10 +294,10 @@ def main() -> None:
     t = time.perf_counter()
     fuse_points(ref_ws)
     merge = time.perf_counter() - t
-    tasks = on_ray["phases"]["run_tasks"]
+    tasks = on_ray["phases"]["run_tasks"][0]
     # the driver's own work (model, view selection, densify.json): what the Ray run spent outside
     # its tasks; the serial run's compute is the rest of its time
-    driver_fixed = on_ray["seconds"] - sum(tasks) - sum(on_ray["phases"]["start_workers"])
+    driver_fixed = on_ray["seconds"] - tasks - sum(on_ray["phases"]["start_workers"])
     serial_compute = serial1["seconds"] - driver_fixed
     depth_s = on_ray["seconds_per_image_network"]  # as the workers ran it, both cores busy
     filter_s = max(0.0, (serial_compute - serial1["seconds_per_image_network"] * args.images) / args.images)
@@ -314,8 +310,10 @@ def main() -> None:
         "ratio_to_serial_one_thread": on_ray["seconds"] / serial1["seconds"],
         "ratio_incl_ray_start": (on_ray["seconds"] + ray_start) / serial["seconds"],
         "task_round_trip": rt,
-        # worker-seconds beyond the serial compute and the two workers' start, per task
-        "per_task_overhead_s": (2 * sum(tasks) - 2 * start_s - serial_compute) / (2 * args.images),
+        # Ray's own cost per task (driver + round trip), and what two workers on two shared
+        # cores spent per task beyond the one-thread serial compute (their start excluded)
+        "per_task_overhead_s": rt["round_trip_s"],
+        "worker_seconds_beyond_serial_per_task": (2 * tasks - 2 * start_s - serial_compute) / (2 * args.images),
         "worker_start_s": start_s, "driver_fixed_s": driver_fixed,
         "bytes_per_image": {"task_messages": job_bytes, "shared_fs": io}}
     out["kill_test"] = {"run": killed, "kill": log, "completed": killed is not None,
@@ -333,8 +331,11 @@ def main() -> None:
                      "bandwidth_bytes_s": args.bandwidth, "map_size": args.survey_size,
                      "pixel_scale": scale, **sim,
                      "densify_efficiency_ge_0.9_up_to_nodes": last_ok,
-                     "bottlenecks": [f"{r['nodes']} nodes: {p} phase bound by {v['bound']}"
-                                     for r in rows for p, v in r["phases"].items() if v["bound"] != "compute"]
+                     "bottlenecks": [f"{r['nodes']} nodes: densify bound by {r['bound']}"
+                                     for r in rows if r["bound"] != "compute"]
+                     + [f"{r['nodes']} nodes: fixed costs (worker start, driver) are "
+                        f"{100 * r['fixed_s'] / r['densify_s']:.0f}% of densify" for r in rows
+                        if r["fixed_s"] > 0.1 * r["densify_s"]]
                      + [f"{r['nodes']} nodes: serial fusion is {100 * r['merge_s'] / r['total_s']:.0f}% of the "
                         "total" for r in rows if r["merge_s"] > 0.25 * r["total_s"]]}
     print(json.dumps(out, indent=1))
