@@ -131,9 +131,6 @@ class _Worker:
     def run(self, method: str, name: str):
         return getattr(self.job, method)(name)
 
-    def pid(self) -> int:
-        return os.getpid()
-
 
 def _cluster_gone(gcs_address: str) -> bool:
     return _reachable(*_host_port(gcs_address)) is not None
@@ -163,7 +160,7 @@ def run_tasks(actors, tasks: list[tuple[str, str, tuple]], gcs_address: str, bar
     ``tasks`` count as done). A dead worker's tasks go to the others.
     """
     import ray
-    from ray.exceptions import RayActorError, RayTaskError
+    from ray.exceptions import ActorUnavailableError, RayActorError, RayTaskError
 
     keys = {(m, n) for m, n, _ in tasks}
     waiting: dict[tuple, set] = {}
@@ -202,7 +199,13 @@ def run_tasks(actors, tasks: list[tuple[str, str, tuple]], gcs_address: str, bar
             results[key] = ray.get(done[0])
         except RayTaskError as e:  # our own error inside the task: raise it as it is
             raise e.cause from None
+        except ActorUnavailableError:  # restarting: it will take work again
+            ready.appendleft(key)
+            continue
         except RayActorError as e:
+            if e.actor_init_failed:  # every worker would fail alike: say why, once
+                ours = [ln.split("SdlmvsError: ", 1)[1] for ln in str(e).splitlines() if "SdlmvsError: " in ln]
+                raise SdlmvsError(ours[-1] if ours else f"a Ray worker failed to start: {e}") from None
             # restarts spent (or its node is gone): the worker's tasks go to the others
             if _cluster_gone(gcs_address):
                 raise SdlmvsError(f"the Ray cluster at {gcs_address} went away mid-run; "

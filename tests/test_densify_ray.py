@@ -106,3 +106,13 @@ def test_bad_ray_addresses_are_one_line_errors(tmp_path):
     lines = proc.stderr.strip().splitlines()
     assert lines[-1].startswith("sdlmvs: error: cannot reach the Ray cluster at 127.0.0.1:9 (")
     assert "Traceback" not in proc.stderr
+
+
+def test_a_workspace_the_workers_cannot_see_is_one_clear_error(tmp_path, local_ray):
+    from sdlmvs_colmap.densify import DensifyJob
+    from sdlmvs_colmap.distributed import RayOptions, run_job
+
+    job = DensifyJob(dense=tmp_path / "elsewhere", views={}, selections={}, max_size=64, device="cpu",
+                     weights=None, model=None, min_consistent=2, max_reproj_px=1.0, max_rel_depth=0.01)
+    with pytest.raises(SdlmvsError, match=r"elsewhere is not visible on Ray node .*: the workspace must be"):
+        run_job(job, [("filter", "img_00.png", ())], RayOptions(max_retries=0))
