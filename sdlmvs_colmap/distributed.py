@@ -140,12 +140,17 @@ def start_workers(job, opts: RayOptions, max_needed: int):
     """Actor handles of a pool sized by ``opts`` and the cluster (at most ``max_needed``)."""
     import ray
 
-    cpus = int(ray.cluster_resources().get("CPU", 0))
-    n = min(opts.workers or max(1, cpus // opts.threads), max(1, cpus // opts.threads), max_needed)
-    if opts.workers and n < opts.workers:
-        logger.warning("the Ray cluster has %d CPUs: %d workers of %d threads instead of %d",
-                       cpus, n, opts.threads, opts.workers)
-    gpus = 1 if str(job.device).startswith("cuda") else 0
+    res = ray.cluster_resources()
+    cpus, gpus = int(res.get("CPU", 0)), (1 if str(job.device).startswith("cuda") else 0)
+    fit = max(1, cpus // opts.threads)
+    if gpus:  # one GPU per worker; a worker that can never be placed would wait for ever
+        fit = min(fit, int(res.get("GPU", 0)))
+        if fit == 0:
+            raise SdlmvsError(f"--device {job.device} but the Ray cluster has no GPU; use --device cpu")
+    if opts.workers and opts.workers > fit:
+        logger.warning("the Ray cluster has room for %d workers of %d threads, not %d", fit, opts.threads,
+                       opts.workers)
+    n = min(opts.workers or fit, fit, max_needed)
     cls = ray.remote(_Worker).options(num_cpus=opts.threads, num_gpus=gpus, max_restarts=opts.max_retries,
                                       max_task_retries=opts.max_retries)
     logger.info("densify on Ray: %d workers x %d threads (%d CPUs in the cluster)", n, opts.threads, cpus)
