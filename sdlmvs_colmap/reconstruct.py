@@ -59,6 +59,7 @@ class ReconstructOptions:
     force: bool = False
     mesh_method: str = "tsdf"
     adapt_minutes: float | None = None  # self-supervised adaptation (OUT/adapt/weights.pt) before densify
+    ray: str | None = None  # densify on Ray: "local" or a cluster address (DensifyOptions.ray)
     sfm: SfmOptions = field(default_factory=SfmOptions)
     fusion: FusionOptions = field(default_factory=FusionOptions)
 
@@ -256,7 +257,8 @@ def _run_stages(images: Path, out: Path, opts: ReconstructOptions, device: str, 
         stage(2, "adapt", lambda: adapt(out, Path(weights), AdaptOptions(
             minutes=opts.adapt_minutes, weights=opts.weights, max_size=depth_size, device=device)))
     dens = stage(3, "densify", lambda: densify(out, DensifyOptions(
-        views=opts.views, max_size=depth_size, weights=weights, device=device, force=opts.force)))
+        views=opts.views, max_size=depth_size, weights=weights, device=device, force=opts.force,
+        ray=opts.ray)))
     fus = stage(4, "fuse", lambda: fuse(out, out / "fused.ply", opts.fusion), optional=True)
     mes = stage(5, "mesh", lambda: mesh(out, out / "mesh.ply", MeshOptions(method=opts.mesh_method,
                                                                          fusion=opts.fusion)), optional=True)
