@@ -202,7 +202,7 @@ def _rot(theta):
     return np.array([[c, -s], [s, c]])
 
 
-def _footprint(rng, shape: str, o: SceneOptions) -> np.ndarray:
+def _footprint(rng, shape: str) -> np.ndarray:
     """Local (N, 2) counter-clockwise footprint polygon, centred near the origin."""
     if shape == "L":
         a, b = rng.uniform(14, 32, 2)
@@ -320,7 +320,7 @@ def make_scene(seed: int, options: SceneOptions | None = None) -> Scene:
     while area < target and tries < 6000:
         tries += 1
         shape = shapes[int(rng.choice(5, p=probs))]
-        poly = _footprint(rng, shape, o)
+        poly = _footprint(rng, shape)
         theta = rng.uniform(0, 2 * np.pi)
         centre = rng.uniform(-half + 20, half - 20, 2)
         world = poly @ _rot(theta).T + centre

@@ -19,8 +19,6 @@ from ..texture import remap_points
 # Tile ids of a scene's tile set (TileSet.tiles index).
 (PHOTO_GREEN, PHOTO_GREY, PHOTO_FOLIAGE, GRAVEL, SOIL, BRICK, METAL, GLASS, ASPHALT,
  SHINGLE) = range(10)
-TILE_NAMES = ("photo_green", "photo_grey", "photo_foliage", "gravel", "soil", "brick",
-              "metal", "glass", "asphalt", "shingle")
 
 _LUMA = np.array([0.2126, 0.7152, 0.0722], np.float32)
 _TILE = 512  # procedural tiles; photo tiles are twice as large (a 36 m period at 3.5 cm)
