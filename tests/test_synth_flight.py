@@ -184,3 +184,14 @@ def test_flight_town_rebuilds_the_rendered_town(tiny_flight):
     x0, y0, x1, y1 = truth["dsm_bounds_local"]
     ours = town.dsm(x0, y0, x1, y1, 0.25).astype(np.float64) + truth["offset"][2]
     assert np.allclose(gt, ours, atol=1e-3)
+
+
+def test_family_b_flight(tmp_path):
+    """The held-out family renders whole flights too (photo textures, clouds, specular roofs)."""
+    truth = write_flight(tmp_path, FlightOptions(n_images=3, width=160, height=120, seed=2, family="B",
+                                                 oblique=True))
+    assert len(truth["images"]) == 3 and (tmp_path / "dsm_gt.tif").exists()
+    import rasterio
+
+    with rasterio.open(tmp_path / "dsm_gt.tif") as ds:
+        assert np.isfinite(ds.read(1, masked=True).compressed()).all()

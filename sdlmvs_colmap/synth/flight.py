@@ -78,6 +78,7 @@ class FlightOptions:
     make: str = "SDLMVS"
     model: str = "SynthCam S1"
     seed: int = 0
+    family: str = "A"                   # "B": the held-out synth.family_b scenes (test flights only)
     town: TownOptions | None = None     # None: default town sized to cover the flight
     render: RenderOptions = field(default_factory=RenderOptions)
 
@@ -188,7 +189,16 @@ def flight_town(options: FlightOptions) -> Town:
                                 slope_deg=o.terrain_slope_deg, slope_azimuth_deg=o.terrain_slope_azimuth_deg)
         if o.terrain_relief is not None:
             town_opts.terrain_relief = o.terrain_relief
-    town = make_town(int(np.random.SeedSequence([int(o.seed), 0x70]).generate_state(1)[0]), town_opts)
+    seed = int(np.random.SeedSequence([int(o.seed), 0x70]).generate_state(1)[0])
+    if o.family == "B":
+        from .family_b import SceneOptions, make_scene
+
+        if o.n_gcps:
+            raise SdlmvsError("GCP targets are laid in family A towns only")
+        return make_scene(seed, SceneOptions(size=town_opts.size))
+    if o.family != "A":
+        raise SdlmvsError(f"unknown scene family {o.family!r}; choose A or B")
+    town = make_town(seed, town_opts)
     gcp_targets(o, town)
     return town
 
@@ -348,7 +358,13 @@ def write_flight(out_dir: str | os.PathLike, options: FlightOptions | None = Non
     names = [f"IMG_{i + 1:04d}.JPG" for i in range(len(cams))]
     for i, (T, name, (meta, tags)) in enumerate(zip(cams, names, metas)):
         view_seed = int(np.random.SeedSequence([int(o.seed), i, 0x1A6]).generate_state(1)[0])
-        rgb, _ = render_view(town, K, T, o.width, o.height, o.render, view_seed)
+        if o.family == "B":
+            from . import family_b
+
+            rgb, _ = family_b.render_view(town, K, T, o.width, o.height, None, view_seed,
+                                          time_s=SECONDS_PER_PHOTO * i)
+        else:
+            rgb, _ = render_view(town, K, T, o.width, o.height, o.render, view_seed)
         c = T_centre(T)
         utm = c + np.array(offset, float)
         lon, lat = to_geo.transform(utm[0], utm[1])
