@@ -498,7 +498,10 @@ def fit_world_pose(obs: Observations, opts: GeorefOptions = GeorefOptions()) -> 
                 use_gps = False
     if not use_gps:
         if n_gcp < 3:
-            raise SdlmvsError(info.get("gps_rejected", "no usable GPS") + (
+            why = ("no GPS in the photos" if not has_h.any() else
+                   f"GPS for only {int(has_h.sum())} registered images" if "gps_rejected" not in info else
+                   info["gps_rejected"])
+            raise SdlmvsError(why + (
                 f" and only {n_gcp} GCPs (3 needed)" if n_gcp else ""))
         s0, R0, t0 = similarity_3d(obs.gcp_model, obs.gcp_world)
         inl[:] = False

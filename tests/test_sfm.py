@@ -90,12 +90,16 @@ def test_undistort_then_densify_with_the_network(sfm_ws):
         assert n.shape == d.shape + (3,)
 
 
-def test_no_gps_keeps_the_colmap_frame(tmp_path):
+def test_no_gps_gives_a_local_levelled_frame(tmp_path):
     images = _small_copies(tmp_path / "photos", keep_gps=False, width=800)
     res = run_sfm(images, tmp_path / "ws", SfmOptions(max_image_size=800, max_num_features=3000))
     assert res.n_registered == 4
     georef = json.loads((tmp_path / "ws" / "georef.json").read_text())
-    assert georef["crs"] is None and georef["reason"] == "no EXIF GPS"
+    assert georef["crs"] is None and georef["frame"] == "local-levelled"
+    assert georef["reason"] == "no GPS in the photos"
+    rec = pycolmap.Reconstruction(tmp_path / "ws" / "sparse")
+    views = np.array([im.viewing_direction() for im in rec.images.values()])
+    assert np.degrees(np.arccos(-np.median(views[:, 2]))) < 5.0  # the nadir photos look down
 
 
 @pytest.mark.slow
