@@ -53,6 +53,11 @@ class TrainOptions:
     min_views: int | None = None
     scale_range: tuple[float, float] | None = None
     colmap_range_prob: float = 0.0
+    randomize: float = 0.0           # per-view effect probability of model/augment.py (0 = off)
+    # autocast: "auto" = bf16 where the hardware has it (CPU AMX/AVX-512-BF16, CUDA), else fp32;
+    # "fp16" = CUDA AMP with a gradient scaler
+    precision: str = "auto"
+    cache_mb: float = 2000.0         # decoded training images kept in memory (model/data.py)
 
 
 def cascade_loss(outputs: dict, depth_gt: torch.Tensor, depth_min: torch.Tensor, depth_max: torch.Tensor,
@@ -76,6 +81,44 @@ def cascade_loss(outputs: dict, depth_gt: torch.Tensor, depth_min: torch.Tensor,
         total = total + w * l1
         per_stage.append(float(l1.detach()))
     return total, per_stage
+
+
+PRECISIONS = ("auto", "fp32", "bf16", "fp16")
+
+
+def resolve_precision(precision: str, device: torch.device) -> str:
+    """The autocast mode actually used: ``fp32``, ``bf16`` or ``fp16`` (see TrainOptions)."""
+    if precision not in PRECISIONS:
+        raise SdlmvsError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+    if precision == "auto":
+        if device.type == "cuda":
+            return "bf16" if torch.cuda.is_bf16_supported() else "fp16"
+        fast = torch.cpu._is_amx_tile_supported() or torch.cpu._is_avx512_bf16_supported()
+        return "bf16" if device.type == "cpu" and fast else "fp32"
+    if precision == "fp16" and device.type != "cuda":
+        raise SdlmvsError("precision fp16 needs a CUDA device (use bf16 on the CPU)")
+    return precision
+
+
+def autocast(device: torch.device, precision: str):
+    """Autocast context of a resolved precision (a no-op context for fp32)."""
+    dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(precision, torch.float32)
+    return torch.autocast(device.type, dtype=dtype, enabled=precision != "fp32")
+
+
+def train_step(model: SDLMVS, optimizer, scaler, batch: dict, device: torch.device, precision: str):
+    """One optimiser step on a batch; returns (loss, per-stage L1). The network runs under
+    :func:`autocast`, the loss in float32 (the depths leave the network in float32)."""
+    with autocast(device, precision):
+        out = model(batch["images"], batch["intrinsics"], batch["cam_from_world"], batch["depth_min"],
+                    batch["depth_max"])
+    loss, per_stage = cascade_loss(out, batch["depth"], batch["depth_min"], batch["depth_max"],
+                                   model.config.loss_weights)
+    optimizer.zero_grad(set_to_none=True)
+    scaler.scale(loss).backward()
+    scaler.step(optimizer)
+    scaler.update()
+    return loss, per_stage
 
 
 def _roots(data) -> list[Path]:
@@ -109,7 +152,8 @@ def _batch(item: dict) -> dict:
 
 @torch.no_grad()
 def validate(model: SDLMVS, dataset: WhuDataset, count: int, device) -> dict:
-    """Mean MAE (metres, errors < 100 intervals) and <0.6 m accuracy of the final depth."""
+    """Mean MAE (metres, errors < 100 intervals) and <0.6 m accuracy of the final depth, in
+    float32 whatever the training precision (so histories of runs compare)."""
     from .evaluate import depth_metrics
 
     model.eval()
@@ -164,6 +208,7 @@ def train(data: str | os.PathLike | list, out_dir: str | os.PathLike, options: T
         raise SdlmvsError("--device cuda requested but CUDA is not available")
     if device.type == "cpu":
         reuse_freed_buffers()
+    precision = resolve_precision(o.precision, device)
     last = out_dir / "last.pt"
     start = last if last.exists() else (Path(o.init) if o.init else None)
     ckpt = read_checkpoint(start) if start else None
@@ -178,7 +223,7 @@ def train(data: str | os.PathLike | list, out_dir: str | os.PathLike, options: T
     torch.manual_seed(config.seed)
     model = SDLMVS(config).to(device)
     optimizer = torch.optim.Adam(model.parameters(), lr=o.lr, betas=(0.9, 0.999))
-    scaler = torch.amp.GradScaler("cuda", enabled=device.type == "cuda")
+    scaler = torch.amp.GradScaler(device.type, enabled=precision == "fp16")
     step, history = 0, []
     if ckpt is not None:
         model.load_state_dict(ckpt["model"])
@@ -196,13 +241,13 @@ def train(data: str | os.PathLike | list, out_dir: str | os.PathLike, options: T
     train_set = WhuDataset(roots[0], DataOptions(
         o.views, tuple(o.crop), True, True, o.seed, min_views=o.min_views,
         scale_range=tuple(o.scale_range) if o.scale_range else None,
-        colmap_range_prob=o.colmap_range_prob), train_samples)
+        colmap_range_prob=o.colmap_range_prob, randomize=o.randomize, cache_mb=o.cache_mb), train_samples)
     # validation stays at the WHU setting (fewest views, camera-file ranges) so runs compare
     val_set = WhuDataset(roots[0], DataOptions(o.min_views or o.views, tuple(o.val_crop), False, False, o.seed),
                          val_samples) if val_samples else None
-    logger.info("training on %d samples (%d held out), %s views, crop %s, device %s",
+    logger.info("training on %d samples (%d held out), %s views, crop %s, device %s, %s, randomize %g",
                 len(train_set), len(val_samples),
-                f"{o.min_views}-{o.views}" if o.min_views else o.views, o.crop, device)
+                f"{o.min_views}-{o.views}" if o.min_views else o.views, o.crop, device, precision, o.randomize)
 
     def save():
         payload = {"config": config.to_dict(), "model": model.state_dict(),
@@ -223,13 +268,7 @@ def train(data: str | os.PathLike | list, out_dir: str | os.PathLike, options: T
             order = np.random.default_rng([o.seed, epoch]).permutation(n)
             train_set.set_epoch(epoch)
             b = _to(_batch(train_set[int(order[pos])]), device)
-            with torch.autocast(device.type, enabled=device.type == "cuda"):
-                out = model(b["images"], b["intrinsics"], b["cam_from_world"], b["depth_min"], b["depth_max"])
-            loss, per_stage = cascade_loss(out, b["depth"], b["depth_min"], b["depth_max"], config.loss_weights)
-            optimizer.zero_grad(set_to_none=True)
-            scaler.scale(loss).backward()
-            scaler.step(optimizer)
-            scaler.update()
+            loss, per_stage = train_step(model, optimizer, scaler, b, device, precision)
             step += 1
             bar.update(1)
             bar.set_postfix(loss=f"{loss.item():.3f}", l1=f"{per_stage[-1]:.3f}")

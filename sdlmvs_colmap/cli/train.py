@@ -52,6 +52,12 @@ def register(subparsers) -> None:
                    help="random resize of each sample before cropping, e.g. 0.5,1")
     p.add_argument("--colmap-range-prob", type=float, default=None,
                    help="probability of a COLMAP-style (widened sparse-percentile) depth range")
+    p.add_argument("--randomize", type=float, default=None,
+                   help="probability of each per-view radiometric/optical effect (shadows, glints, blur, "
+                        "noise, JPEG, vignetting, white balance); 0 = off")
+    p.add_argument("--precision", choices=("auto", "fp32", "bf16", "fp16"), default=None,
+                   help="autocast: auto = bf16 on CPUs with AMX/AVX-512-BF16 and on CUDA, else fp32")
+    p.add_argument("--cache-mb", type=float, default=None, help="decoded training images kept in memory (MB)")
     p.set_defaults(func=run)
 
 
@@ -64,7 +70,8 @@ def run(args) -> int:
     given = dict(views=args.views, steps=args.steps, lr=args.lr, crop=args.crop, val_every=args.val_every,
                  val_scenes=args.val_scenes, val_crop=args.val_crop, checkpoint_every_s=args.checkpoint_every, seed=args.seed, threads=args.threads,
                  device=args.device, init=args.init, min_views=args.min_views,
-                 scale_range=args.scale_range, colmap_range_prob=args.colmap_range_prob)
+                 scale_range=args.scale_range, colmap_range_prob=args.colmap_range_prob,
+                 randomize=args.randomize, precision=args.precision, cache_mb=args.cache_mb)
     options = TrainOptions(**{k: v for k, v in given.items() if v is not None})
     last = train(args.data, args.out, options, config, data_format=args.format)
     print(last)

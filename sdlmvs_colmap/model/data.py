@@ -12,6 +12,9 @@ Three augmentations close the gap between WHU-style training sets and drone flig
   built the way :mod:`sdlmvs_colmap.views` builds it from COLMAP's sparse points (1st-99th
   percentile of the reference depth, widened by random factors up to x0.75 / x1.25)
   instead of the camera file's tight WHU range.
+
+A fourth, ``randomize``, draws per-view radiometric and optical effects (shadows, glints,
+blur, noise, JPEG, vignetting, white balance; :mod:`sdlmvs_colmap.model.augment`).
 """
 from __future__ import annotations
 
@@ -26,6 +29,7 @@ import torch
 from ..errors import SdlmvsError
 from ..geometry import scale_centre_K
 from ..io import whu
+from .augment import randomize_views
 
 
 @dataclass
@@ -35,7 +39,10 @@ class DataOptions:
     views: views per item (the first of each sample's views); with ``min_views`` a random
     count in [min_views, views]. scale_range: (lo, hi) random resize factor, or None.
     colmap_range_prob / colmap_widen: see the module docstring; the widening factors are
-    drawn from [colmap_widen[0], 1] for the near end and [1, colmap_widen[1]] for the far end."""
+    drawn from [colmap_widen[0], 1] for the near end and [1, colmap_widen[1]] for the far end.
+    randomize: probability of each per-view effect of :func:`~.augment.randomize_views`
+    (0 = off), applied after the jitter. cache_mb: decoded files kept in memory (PNG
+    decoding is most of an item's cost); first come, first kept."""
 
     views: int = 3
     crop: tuple[int, int] | None = None
@@ -46,6 +53,8 @@ class DataOptions:
     scale_range: tuple[float, float] | None = None
     colmap_range_prob: float = 0.0
     colmap_widen: tuple[float, float] = (0.75, 1.25)
+    randomize: float = 0.0
+    cache_mb: float = 0.0    # keep decoded images and depths in memory up to this size
 
 
 class WhuDataset(torch.utils.data.Dataset):
@@ -66,6 +75,8 @@ class WhuDataset(torch.utils.data.Dataset):
         if not self.samples:
             raise SdlmvsError(f"{self.root}: no samples with {self.options.views} views")
         self.epoch = 0
+        self._cache: dict[Path, np.ndarray] = {}
+        self._cache_bytes = 0
 
     def __len__(self) -> int:
         return len(self.samples)
@@ -82,8 +93,8 @@ class WhuDataset(torch.utils.data.Dataset):
         if o.min_views is not None and o.min_views < n:
             n = int(rng.integers(o.min_views, n + 1))
         cams = [whu.read_camera(p) for p in s.cams[:n]]
-        images = [whu.read_image(p) for p in s.images[:n]]
-        depth = whu.read_depth(s.depth)
+        images = [self._read(whu.read_image, p) for p in s.images[:n]]
+        depth = self._read(whu.read_depth, s.depth)
         ref = cams[0]
         Ks = [c.K.copy() for c in cams]
         depth_min, depth_max = ref.depth_min, ref.depth_max
@@ -128,16 +139,31 @@ class WhuDataset(torch.utils.data.Dataset):
             contrast = rng.uniform(0.8, 1.2, (n, 1, 1, 1))
             mean = stack.mean(axis=(1, 2, 3), keepdims=True)
             stack = np.clip(((stack - mean) * contrast + mean) * gain, 0, 1).astype(np.float32)
+        if o.randomize > 0:
+            # its own stream, so switching it on leaves the crops and jitter of a seed unchanged
+            stack = randomize_views(stack, np.random.default_rng([o.seed, self.epoch, index, 0xA06]), o.randomize)
         return {
             "images": torch.from_numpy(np.ascontiguousarray(stack.transpose(0, 3, 1, 2))),
             "intrinsics": torch.from_numpy(np.stack(Ks).astype(np.float32)),
             "cam_from_world": torch.from_numpy(np.stack([c.cam_from_world for c in cams]).astype(np.float32)),
-            "depth": torch.from_numpy(np.ascontiguousarray(depth, dtype=np.float32)),
+            "depth": torch.from_numpy(np.array(depth, dtype=np.float32)),  # a copy: cached arrays are read-only
             "depth_min": torch.tensor(depth_min, dtype=torch.float32),
             "depth_max": torch.tensor(depth_max, dtype=torch.float32),
             "depth_interval": torch.tensor(ref.depth_interval, dtype=torch.float32),
             "name": f"{s.scene}/{s.name}",
         }
+
+
+    def _read(self, reader, path) -> np.ndarray:
+        """``reader(path)``, from the cache when it holds it (callers never write to the array)."""
+        arr = self._cache.get(path)
+        if arr is None:
+            arr = reader(path)
+            if self._cache_bytes + arr.nbytes <= self.options.cache_mb * 2 ** 20:
+                arr.setflags(write=False)
+                self._cache[path] = arr
+                self._cache_bytes += arr.nbytes
+        return arr
 
 
 def colmap_like_range(depth: np.ndarray, rng: np.random.Generator, widen: tuple[float, float],

@@ -48,12 +48,21 @@ class _OneDnnConv3d(torch.autograd.Function):
         return gx, gw, gb, None
 
 
+def cpu_autocast_bf16() -> bool:
+    """True inside ``torch.autocast("cpu", dtype=torch.bfloat16)``."""
+    return torch.is_autocast_enabled("cpu") and torch.get_autocast_dtype("cpu") == torch.bfloat16
+
+
 class Conv3d(nn.Conv3d):
     """Cubic stride-1 ``nn.Conv3d`` that runs on oneDNN for float32 CPU tensors (forward and
-    backward, see :class:`_OneDnnConv3d`); other devices and dtypes use PyTorch's kernels."""
+    backward, see :class:`_OneDnnConv3d`). bfloat16 (CPU autocast) and other devices use
+    PyTorch's kernels: for bf16 they are oneDNN already, forward and backward, and 2-4x
+    faster than the float32 path above (the weight gradient as a forward convolution with a
+    volume-sized kernel is slow in bf16)."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if x.device.type == "cpu" and x.dtype == torch.float32 and torch.backends.mkldnn.is_available():
+        if (x.device.type == "cpu" and x.dtype == torch.float32 and not cpu_autocast_bf16()
+                and torch.backends.mkldnn.is_available()):
             return _OneDnnConv3d.apply(x.contiguous(), self.weight, self.bias, self.padding[0])
         return super().forward(x)
 

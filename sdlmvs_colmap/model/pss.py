@@ -115,18 +115,50 @@ class PSS(nn.Module):
             return sample(src, x, y), raw[:, k]
         P = self.points
         off = self.max_offset_px * torch.tanh(raw[:, k:k + 2 * P]).view(B, P, 2, h, w)
-        weights = torch.softmax(raw[:, k + 2 * P:k + 3 * P], 1)[:, :, None, None]  # (B, P, 1, 1, h, w)
+        weights = torch.softmax(raw[:, k + 2 * P:k + 3 * P], 1)  # (B, P, h, w)
         # points as a leading axis: (B, P, D, h, w) coordinates, one grid_sample for all of them
         vol = sample(src, x[:, None] + off[:, :, 0, None], y[:, None] + off[:, :, 1, None])  # (B, C, P, D, h, w)
-        out = vol[:, :, 0] * weights[:, 0]
-        for p in range(1, P):
-            out = out.addcmul_(vol[:, :, p], weights[:, p])
-        return out, raw[:, k + 3 * P]
+        return _PointMix.apply(vol, weights), raw[:, k + 3 * P]
+
+
+class _PointMix(torch.autograd.Function):
+    """``sum_p vol[:, :, p] * weights[:, p]``: vol (B, C, P, D, h, w), weights (B, P, h, w) ->
+    (B, C, D, h, w). Hand-written backward: autograd's broadcast product and reduction
+    (or per-point slices, each with a zero-filled full-size gradient) cost twice as much."""
+
+    @staticmethod
+    def forward(ctx, vol, weights):
+        ctx.save_for_backward(vol, weights)
+        w = weights[:, :, None, None]  # (B, P, 1, 1, h, w)
+        out = vol[:, :, 0] * w[:, 0]
+        for p in range(1, vol.shape[2]):
+            out = out.addcmul_(vol[:, :, p], w[:, p])
+        return out
+
+    @staticmethod
+    def backward(ctx, grad):
+        vol, weights = ctx.saved_tensors
+        B, C, P, D, h, w = vol.shape
+        g_vol = g_w = None
+        if ctx.needs_input_grad[0]:
+            g_vol = torch.stack([grad * weights[:, p, None, None] for p in range(P)], 2)
+        if ctx.needs_input_grad[1]:
+            g_w = torch.stack([(grad * vol[:, :, p]).view(B, C * D, h, w).sum(1) for p in range(P)], 1)
+        return g_vol, g_w
 
 
 def _variance(first: torch.Tensor, ys, n: int) -> torch.Tensor:
     """Variance over ``n`` feature volumes: ``first`` (B, C, D or 1, h, w) and the (B, C, D, h, w)
-    volumes of the iterable ``ys``, accumulated in place (no stacked copy)."""
+    volumes of the iterable ``ys``. Without autograd the sums are accumulated in place (no
+    stacked copy, one volume alive at a time); with it, :class:`_Variance` gives the gradient
+    in one pass per view instead of autograd's chain of products."""
+    if torch.is_grad_enabled():
+        return _Variance.apply(first, *ys)
+    return _accumulate(first, ys, n)[0]
+
+
+def _accumulate(first: torch.Tensor, ys, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(variance, mean) of ``first`` and ``ys``, accumulated in place."""
     total = sq = None
     for y in ys:
         if total is None:
@@ -134,4 +166,26 @@ def _variance(first: torch.Tensor, ys, n: int) -> torch.Tensor:
         else:
             total, sq = total.add_(y), sq.addcmul_(y, y)
     mean = total.div_(n)
-    return sq.addcmul_(first, first).div_(n).addcmul_(mean, mean, value=-1)
+    return sq.addcmul_(first, first).div_(n).addcmul_(mean, mean, value=-1), mean
+
+
+class _Variance(torch.autograd.Function):
+    """``var = mean_i x_i^2 - mean^2`` over ``(first, *ys)``; ``d var / d x_i = 2 (x_i - mean) / n``
+    (summed over the broadcast plane axis for a one-plane ``first``)."""
+
+    @staticmethod
+    def forward(ctx, first, *ys):
+        var, ctx.mean = _accumulate(first, ys, len(ys) + 1)
+        ctx.save_for_backward(first, *ys)
+        return var
+
+    @staticmethod
+    def backward(ctx, grad):
+        first, *ys = ctx.saved_tensors
+        g = grad * (2.0 / (len(ys) + 1))
+        neg_gm = g.mul(ctx.mean).neg_()
+        grads = [torch.addcmul(neg_gm, x, g) if ctx.needs_input_grad[i] else None
+                 for i, x in enumerate([first, *ys])]
+        if grads[0] is not None and first.shape != grad.shape:
+            grads[0] = grads[0].sum(2, keepdim=True)
+        return tuple(grads)

@@ -1,0 +1,88 @@
+"""Per-view domain randomisation of training images (our addition; the paper trains on WHU).
+
+Real flights differ from the synthetic towns in radiometry and optics, and differently in
+every photo: auto exposure and white balance, clouds and cast shadows that move between
+shots, sun glints on roofs, cars and water, motion blur, sensor noise, JPEG compression and
+lens vignetting. :func:`randomize_views` draws each effect independently per view with
+probability ``p``, so the views of one sample disagree the way real photos do and the
+network must match structure, not brightness. Geometry (depth, cameras) is untouched.
+
+Deterministic: every draw comes from the caller's ``numpy.random.Generator``.
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+
+def randomize_views(stack: np.ndarray, rng: np.random.Generator, p: float) -> np.ndarray:
+    """Randomised copy of ``stack`` (N, H, W, 3) float32 RGB in [0, 1]; ``p`` in [0, 1] is the
+    probability of each effect per view (0 returns the input unchanged)."""
+    if p <= 0:
+        return stack
+    out = np.empty_like(stack)
+    for i, img in enumerate(stack):
+        out[i] = _randomize(img, rng, p)
+    return out
+
+
+def _randomize(img: np.ndarray, rng: np.random.Generator, p: float) -> np.ndarray:
+    h, w = img.shape[:2]
+    img = img.copy()
+    if rng.random() < p:  # white balance and a tone curve (another camera's processing)
+        img = img * rng.uniform(0.85, 1.15, 3).astype(np.float32)
+        img = np.clip(img, 0, 1) ** np.float32(rng.uniform(0.8, 1.25))
+    if rng.random() < p:  # a cloud or cast shadow that is not where the other views have it
+        img *= 1 - np.float32(rng.uniform(0.3, 0.7)) * _blob_mask(rng, h, w)[..., None]
+    if rng.random() < p:  # specular glints: small saturated spots in this view only
+        img += _glints(rng, h, w)[..., None]
+    if rng.random() < p:  # vignetting with an off-centre optical axis
+        cx, cy = rng.uniform(0.3, 0.7) * w, rng.uniform(0.3, 0.7) * h
+        yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+        r2 = ((xx - cx) ** 2 + (yy - cy) ** 2) / np.float32(max(w, h) ** 2 / 2)
+        img *= (1 - np.float32(rng.uniform(0.1, 0.4)) * r2)[..., None]
+    if rng.random() < p:  # defocus or motion blur
+        img = _blur(img, rng)
+    if rng.random() < p:  # read + shot noise
+        sigma = np.sqrt(rng.uniform(0.002, 0.02) ** 2 + rng.uniform(0, 0.0008) * np.clip(img, 0, 1))
+        img = img + (sigma * rng.standard_normal(img.shape)).astype(np.float32)
+    img = np.clip(img, 0, 1)
+    if rng.random() < p:  # JPEG re-compression (block artefacts, chroma subsampling)
+        q = int(rng.integers(35, 91))
+        ok, buf = cv2.imencode(".jpg", np.rint(img * 255).astype(np.uint8), [cv2.IMWRITE_JPEG_QUALITY, q])
+        img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED).astype(np.float32) / 255.0
+    return img.astype(np.float32, copy=False)
+
+
+def _blob_mask(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
+    """Soft-edged random blobs (H, W) in [0, 1], covering a random 10-50 % of the view."""
+    grid = rng.random((max(2, h // 32), max(2, w // 32))).astype(np.float32)
+    noise = cv2.resize(grid, (w, h), interpolation=cv2.INTER_CUBIC)
+    threshold = np.quantile(noise, rng.uniform(0.5, 0.9))
+    soft = rng.uniform(0.02, 0.1)
+    return np.clip((noise - threshold) / soft, 0, 1)
+
+
+def _glints(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
+    """A few Gaussian highlights (H, W), peak 0.3-0.9, radius 1-6 px."""
+    out = np.zeros((h, w), np.float32)
+    for _ in range(int(rng.integers(1, 6))):
+        x, y = rng.integers(0, w), rng.integers(0, h)
+        r = rng.uniform(1.0, 6.0)
+        k = int(3 * r) + 1
+        y0, y1, x0, x1 = max(0, y - k), min(h, y + k + 1), max(0, x - k), min(w, x + k + 1)
+        yy, xx = np.mgrid[y0:y1, x0:x1]
+        out[y0:y1, x0:x1] += rng.uniform(0.3, 0.9) * np.exp(-((xx - x) ** 2 + (yy - y) ** 2) / (2 * r * r))
+    return out
+
+
+def _blur(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Gaussian defocus (sigma 0.4-1.2 px) or a linear motion blur of 2-5 px."""
+    if rng.random() < 0.5:
+        return cv2.GaussianBlur(img, (0, 0), float(rng.uniform(0.4, 1.2)))
+    length = int(rng.integers(2, 6))
+    kernel = np.zeros((2 * length + 1, 2 * length + 1), np.float32)
+    angle = rng.uniform(0, np.pi)
+    for t in np.linspace(-length / 2, length / 2, 2 * length + 1):
+        kernel[int(round(length + t * np.sin(angle))), int(round(length + t * np.cos(angle)))] = 1
+    return cv2.filter2D(img, -1, kernel / kernel.sum(), borderType=cv2.BORDER_REFLECT)

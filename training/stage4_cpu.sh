@@ -1,0 +1,40 @@
+#!/usr/bin/env bash
+# Stage 4 on the CPU: both networks, the same recipe, alternating in chunks of CHUNK steps
+# in one process at a time (one core). Resumes from training/NAME/last.pt (the stage-3
+# checkpoints at step 3000 on the first run), so rerunning this script continues the run.
+#   nice -n 10 bash training/stage4_cpu.sh [END_STEP] [CHUNK]     (data: training/make_data.py)
+# Stop cleanly with `kill -TERM <pid of this script>`: the running chunk saves last.pt.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+END=${1:-20000}
+CHUNK=${2:-500}
+LR=${LR:-2e-4}
+PY=${PY:-.venv/bin/python}
+DATA="data/whu_train data/whu_flight data/whu_fine data/whu_tall"
+AUG="--views 5 --min-views 3 --scale-range 0.5,1 --colmap-range-prob 0.5 --randomize 0.25"
+declare -A FLAGS=(
+  [default]="--pss both --pss-stages 1,2 --pss-points 2 --dhd-range on --interval clid"
+  [baseline]="--pss off --dhd-range off --interval uniform"
+)
+child=0
+trap '[ "$child" -gt 0 ] && kill -TERM "$child" && wait "$child"; exit 143' TERM INT
+step_of() {  # the step stored in a checkpoint (3000 = stage 3's end)
+  "$PY" -c "import torch,sys; print(torch.load(sys.argv[1], map_location='cpu', weights_only=True)['step'])" "$1"
+}
+while :; do
+  done_all=1
+  for name in default baseline; do
+    step=$(step_of "training/$name/last.pt")
+    [ "$step" -ge "$END" ] && continue
+    done_all=0
+    target=$(( (step / CHUNK + 1) * CHUNK ))
+    [ "$target" -gt "$END" ] && target=$END
+    # shellcheck disable=SC2086
+    "$PY" -m sdlmvs_colmap train --data $DATA --format whu $AUG ${FLAGS[$name]} --steps "$target" \
+      --lr "$LR" --crop 256x128 --threads 1 --precision auto --out "training/$name" &
+    child=$!
+    wait "$child"
+    child=0
+  done
+  [ "$done_all" -eq 1 ] && break
+done
