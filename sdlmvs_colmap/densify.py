@@ -49,6 +49,8 @@ class DensifyOptions:
     ``min_consistent``: sources that must agree for a pixel to survive the geometric filter
     (capped at the number of sources); agreement = reprojection error below
     ``max_reproj_px`` (depth-map pixels) and relative depth difference below ``max_rel_depth``.
+    ``precision``: "fp32", or "bf16" to run the network under bfloat16 autocast (depths
+    within millimetres of fp32, ``tests/test_bf16.py``; only slightly faster on the CPU).
     """
 
     views: int = 5
@@ -59,6 +61,7 @@ class DensifyOptions:
     min_consistent: int = 2
     max_reproj_px: float = 1.0
     max_rel_depth: float = 0.01
+    precision: str = "fp32"
     view_options: ViewOptions = field(default_factory=ViewOptions)
 
 
@@ -220,7 +223,7 @@ _GEOMETRIC = ("depth_geometric", "normal_geometric")
 
 
 def _run_network(model, device: str, views: list[_View], dense: Path, max_size: int,
-                 depth_range: tuple[float, float]):
+                 depth_range: tuple[float, float], precision: str = "fp32"):
     """One network call: returns depth, confidence, sigma (h, w) and the input size (w, h)."""
     ref = views[0]
     size = network_size(ref.width, ref.height, max_size, model.stride)
@@ -231,19 +234,20 @@ def _run_network(model, device: str, views: list[_View], dense: Path, max_size: 
             raise SdlmvsError(f"{v.name}: image is {rgb.shape[1]}x{rgb.shape[0]}, model says {v.width}x{v.height}")
         rgbs.append(rgb)
     depth, conf, sigma = infer_depth(model, device, rgbs, [v.K for v in views],
-                                     [v.cam_from_world for v in views], size, depth_range)
+                                     [v.cam_from_world for v in views], size, depth_range, precision)
     return depth, conf, sigma, size
 
 
 def infer_depth(model, device: str, rgbs: list[np.ndarray], Ks: list[np.ndarray], Ts: list[np.ndarray],
-                size: tuple[int, int], depth_range: tuple[float, float]):
+                size: tuple[int, int], depth_range: tuple[float, float], precision: str = "fp32"):
     """Depth, confidence and sigma maps (h, w) of the reference ``rgbs[0]``.
 
     rgbs: (H_i, W_i, 3) uint8 RGB per view (reference first); Ks: pixel-centre K at each
     image's own size; Ts: 4x4 cam_from_world; size: network input (w, h), multiples of the
     stride; depth_range: (min, max) reference z in metres. Sources whose image x axis points
     against the reference's are turned by 180 degrees first; every view is resized to
-    ``size`` and its K follows its own resize factors. Invalid depths are 0.
+    ``size`` and its K follows its own resize factors. Invalid depths are 0. precision:
+    "fp32" or "bf16" (autocast; the outputs are float32 either way).
     """
     import torch
 
@@ -262,7 +266,10 @@ def infer_depth(model, device: str, rgbs: list[np.ndarray], Ks: list[np.ndarray]
     cfw = torch.from_numpy(np.stack(Ts)).float()[None]
     dmin = torch.tensor([depth_range[0]], dtype=torch.float32)
     dmax = torch.tensor([depth_range[1]], dtype=torch.float32)
-    with torch.inference_mode():
+    if precision not in ("fp32", "bf16"):
+        raise SdlmvsError(f"precision must be fp32 or bf16, got {precision!r}")
+    with torch.inference_mode(), torch.autocast(torch.device(device).type, dtype=torch.bfloat16,
+                                                enabled=precision == "bf16"):
         out = model(images.to(device), intr.to(device), cfw.to(device), dmin.to(device), dmax.to(device))
     depth = out["depth"][0].float().cpu().numpy()
     conf = out["confidence"][0].float().cpu().numpy()
@@ -313,6 +320,8 @@ def densify(ws: Path, opts: DensifyOptions = DensifyOptions(), model=None) -> De
                 # the file's checksum too: retrained "default" weights must not reuse old maps
                 "weights_sha256": weights_checksum(opts.weights) if model is None else None,
                 "views": opts.views, "max_size": opts.max_size}
+    if opts.precision != "fp32":  # only then: fp32 workspaces of earlier versions stay valid
+        settings["precision"] = opts.precision
     for sub in ("depth_maps", "normal_maps", "confidence_maps", "sigma_maps"):
         sweep_temporaries(stereo / sub)  # leftovers of a killed run
     force = opts.force
@@ -341,7 +350,7 @@ def densify(ws: Path, opts: DensifyOptions = DensifyOptions(), model=None) -> De
         sel = selections[name]
         group = [views[name]] + [views[s] for s in sel.sources]
         depth, conf, sigma, size = _run_network(model, device, group, dense, opts.max_size,
-                                                (sel.depth_min, sel.depth_max))
+                                                (sel.depth_min, sel.depth_max), opts.precision)
         input_size[name] = size
         p = _paths(stereo, name)
         # the depth map last: once it exists, the image's other maps do too

@@ -58,6 +58,8 @@ class TrainOptions:
     # "fp16" = CUDA AMP with a gradient scaler
     precision: str = "auto"
     cache_mb: float = 2000.0         # decoded training images kept in memory (model/data.py)
+    workers: int = 0                 # DataLoader processes preparing items (0: in the training loop)
+    time_limit_s: float | None = None  # stop and save after this many seconds (a GPU lease)
 
 
 def cascade_loss(outputs: dict, depth_gt: torch.Tensor, depth_min: torch.Tensor, depth_max: torch.Tensor,
@@ -168,6 +170,31 @@ def validate(model: SDLMVS, dataset: WhuDataset, count: int, device) -> dict:
     return {k: float(np.mean([r[k] for r in rows])) for k in ("mae", "acc_0.6m")}
 
 
+class _StepItems(torch.utils.data.Dataset):
+    """The item of training step ``s``: position ``s % n`` of a permutation seeded by the epoch
+    ``s // n`` (``n = len(dataset)``), so a resumed run, or one with DataLoader workers (each
+    sets the epoch of its own copy of the dataset), sees the same items in the same order."""
+
+    def __init__(self, dataset: WhuDataset, seed: int):
+        self.dataset, self.seed = dataset, seed
+
+    def __getitem__(self, step: int) -> dict:
+        epoch, pos = divmod(step, len(self.dataset))
+        order = np.random.default_rng([self.seed, epoch]).permutation(len(self.dataset))
+        self.dataset.set_epoch(epoch)
+        return self.dataset[int(order[pos])]
+
+
+def _step_items(dataset: WhuDataset, seed: int, start: int, stop: int, workers: int):
+    """Iterator over the items of steps ``start..stop-1``."""
+    items = _StepItems(dataset, seed)
+    if not workers:
+        return (items[s] for s in range(start, stop))
+    loader = torch.utils.data.DataLoader(items, batch_size=None, sampler=range(start, stop),
+                                         num_workers=workers, prefetch_factor=4)
+    return iter(loader)
+
+
 def _term_as_interrupt():
     """SIGTERM (``kill``, a batch scheduler) saves and stops like Ctrl-C; background jobs of a
     non-interactive shell ignore SIGINT, so this is the way to stop them cleanly. Returns a
@@ -258,16 +285,13 @@ def train(data: str | os.PathLike | list, out_dir: str | os.PathLike, options: T
         write_json(out_dir / "history.json", history)
 
     model.train()
-    n = len(train_set)
-    last_save = time.monotonic()
+    started = last_save = time.monotonic()
+    items = _step_items(train_set, o.seed, step, o.steps, o.workers)
     bar = tqdm(total=o.steps, initial=step, desc=out_dir.name, unit="step", dynamic_ncols=True)
     restore = _term_as_interrupt()
     try:
         while step < o.steps:
-            epoch, pos = divmod(step, n)
-            order = np.random.default_rng([o.seed, epoch]).permutation(n)
-            train_set.set_epoch(epoch)
-            b = _to(_batch(train_set[int(order[pos])]), device)
+            b = _to(_batch(next(items)), device)
             loss, per_stage = train_step(model, optimizer, scaler, b, device, precision)
             step += 1
             bar.update(1)
@@ -282,6 +306,10 @@ def train(data: str | os.PathLike | list, out_dir: str | os.PathLike, options: T
             if time.monotonic() - last_save > o.checkpoint_every_s or step == o.steps:
                 save()
                 last_save = time.monotonic()
+            if o.time_limit_s is not None and time.monotonic() - started > o.time_limit_s:
+                save()
+                logger.info("time limit of %.0f s reached at step %d; checkpoint saved", o.time_limit_s, step)
+                break
     except KeyboardInterrupt:
         save()  # Ctrl-C keeps every finished step: the rerun resumes here
         logger.info("interrupted at step %d; checkpoint saved to %s", step, last)

@@ -87,3 +87,40 @@ def test_jitter_and_crops_are_deterministic(tiny_whu):
     c = WhuDataset(tiny_whu, opts)
     c.set_epoch(1)
     assert not (c[0]["images"] == a["images"]).all()
+
+
+def test_randomize_is_deterministic_per_view_and_leaves_geometry(tiny_whu):
+    base = DataOptions(views=5, crop=(128, 64), random_crop=True, jitter=True, seed=1)
+    rand = DataOptions(**{**base.__dict__, "randomize": 1.0})
+    plain, a, b = WhuDataset(tiny_whu, base)[0], WhuDataset(tiny_whu, rand)[0], WhuDataset(tiny_whu, rand)[0]
+    assert (a["images"] == b["images"]).all()
+    for key in ("intrinsics", "cam_from_world", "depth", "depth_min", "depth_max"):
+        assert (a[key] == plain[key]).all()  # crops, scale and range draws are unchanged
+    img = a["images"].numpy()
+    assert img.dtype == np.float32 and img.min() >= 0 and img.max() <= 1
+    change = np.abs(img - plain["images"].numpy()).mean(axis=(1, 2, 3))
+    assert (change > 0.005).all()  # every view is altered with p = 1 ...
+    assert len(np.unique(np.round(change, 4))) == len(change)  # ... and each differently
+
+
+def test_randomize_effects_stay_in_range():
+    from sdlmvs_colmap.model.augment import randomize_views
+
+    rng = np.random.default_rng(0)
+    stack = rng.random((3, 64, 96, 3), dtype=np.float32)
+    assert randomize_views(stack, rng, 0.0) is stack
+    for p in (0.3, 1.0):
+        out = randomize_views(stack, np.random.default_rng(1), p)
+        assert out.shape == stack.shape and out.dtype == np.float32
+        assert np.isfinite(out).all() and out.min() >= 0 and out.max() <= 1
+
+
+def test_decoded_cache_returns_the_same_items(tiny_whu):
+    opts = DataOptions(views=3, crop=(128, 64), random_crop=True, jitter=True, seed=2)
+    cached = WhuDataset(tiny_whu, DataOptions(**{**opts.__dict__, "cache_mb": 100.0}))
+    plain = WhuDataset(tiny_whu, opts)
+    for _ in range(2):  # the second pass reads from the cache
+        for i in range(len(plain)):
+            assert (cached[i]["images"] == plain[i]["images"]).all()
+            assert (cached[i]["depth"] == plain[i]["depth"]).all()
+    assert cached._cache and not plain._cache

@@ -109,3 +109,23 @@ def test_sigterm_saves_the_checkpoint(tiny_whu, tmp_path):
     assert proc.returncode == 130, err[-500:]
     step = read_checkpoint(run / "last.pt")["step"]
     assert step >= 3
+
+
+def test_dataloader_workers_give_the_sequential_items(tiny_whu):
+    from sdlmvs_colmap.train import _step_items
+
+    ds = WhuDataset(tiny_whu, DataOptions(views=3, crop=(64, 32), random_crop=True, jitter=True, randomize=0.5))
+    n = len(ds)
+    seq = [it["name"] for it in _step_items(ds, 0, n - 2, n + 3, 0)]
+    par = list(_step_items(ds, 0, n - 2, n + 3, 2))  # crosses an epoch boundary
+    assert [it["name"] for it in par] == seq
+    ref = list(_step_items(ds, 0, n - 2, n + 3, 0))
+    assert all((a["images"] == b["images"]).all() for a, b in zip(par, ref))
+
+
+def test_time_limit_stops_and_saves(tiny_whu, tmp_path):
+    cfg = SDLMVSConfig(planes=(8, 8, 4), pss="off", dhd_range=False, interval="uniform")
+    opts = TrainOptions(views=3, steps=1000, crop=(64, 32), val_every=1000, val_scenes=1, val_samples=1,
+                        snapshot_every=0, threads=1, time_limit_s=0.0, precision="fp32")
+    last = train(tiny_whu, tmp_path / "run", opts, cfg)
+    assert read_checkpoint(last)["step"] == 1

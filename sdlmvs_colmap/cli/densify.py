@@ -18,6 +18,8 @@ def register(subparsers) -> None:
     p.add_argument("--weights", default=d.weights, help="default, baseline or a weights file")
     p.add_argument("--device", default=d.device, help="auto, cpu or cuda")
     p.add_argument("--force", action="store_true", help="recompute images whose outputs exist")
+    p.add_argument("--precision", choices=("fp32", "bf16"), default=d.precision,
+                   help="network arithmetic (bf16: bfloat16 autocast)")
     p.set_defaults(func=run)
 
 
@@ -29,5 +31,5 @@ def run(args) -> int:
     from ..densify import DensifyOptions, densify
 
     densify(args.ws, DensifyOptions(views=args.views, max_size=args.max_size, weights=args.weights,
-                                    device=args.device, force=args.force))
+                                    device=args.device, force=args.force, precision=args.precision))
     return 0

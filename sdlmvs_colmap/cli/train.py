@@ -58,6 +58,8 @@ def register(subparsers) -> None:
     p.add_argument("--precision", choices=("auto", "fp32", "bf16", "fp16"), default=None,
                    help="autocast: auto = bf16 on CPUs with AMX/AVX-512-BF16 and on CUDA, else fp32")
     p.add_argument("--cache-mb", type=float, default=None, help="decoded training images kept in memory (MB)")
+    p.add_argument("--workers", type=int, default=None, help="DataLoader processes preparing items (GPU runs)")
+    p.add_argument("--time-limit", type=float, default=None, help="stop and save after this many seconds")
     p.set_defaults(func=run)
 
 
@@ -71,7 +73,8 @@ def run(args) -> int:
                  val_scenes=args.val_scenes, val_crop=args.val_crop, checkpoint_every_s=args.checkpoint_every, seed=args.seed, threads=args.threads,
                  device=args.device, init=args.init, min_views=args.min_views,
                  scale_range=args.scale_range, colmap_range_prob=args.colmap_range_prob,
-                 randomize=args.randomize, precision=args.precision, cache_mb=args.cache_mb)
+                 randomize=args.randomize, precision=args.precision, cache_mb=args.cache_mb,
+                 workers=args.workers, time_limit_s=args.time_limit)
     options = TrainOptions(**{k: v for k, v in given.items() if v is not None})
     last = train(args.data, args.out, options, config, data_format=args.format)
     print(last)
