@@ -1,0 +1,32 @@
+#!/usr/bin/env bash
+# Pack Open3D (the synthetic renderer's ray caster) for the GPU machine, which lacks it:
+# .whl/open3d.tar.xz (git-ignored; name .whl in the device run's carry), to unpack into a folder on PYTHONPATH (training/gpu.sh does).
+# The wheel's 95 MB are over the 64 MiB that travels, so only what the renderer imports
+# is kept (no GUI resources, examples, Jupyter extensions or ML ops), xz-compressed, and
+# draw_plotly (which imports dash and plotly at import time) is replaced by a stub.
+#   bash training/gpu_wheels.sh        (needs pip access; run once, here)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PY:-.venv/bin/python}
+VERSION=${VERSION:-0.19.0}   # the newest open3d-cpu with a cp312 wheel
+tmp=$(mktemp -d)
+trap 'rm -rf "$tmp"' EXIT
+"$PY" -m pip download --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
+  --platform manylinux_2_31_x86_64 --platform manylinux_2_28_x86_64 --platform manylinux_2_17_x86_64 \
+  -d "$tmp" "open3d-cpu==$VERSION"
+"$PY" -c "import sys, zipfile; zipfile.ZipFile(sys.argv[1]).extractall(sys.argv[2])" "$tmp"/open3d_cpu-*.whl "$tmp/site"
+o3d="$tmp/site/open3d"
+rm -rf "$o3d/resources" "$o3d/examples" "$o3d/labextension" "$o3d/nbextension" "$o3d/cpu/open3d_torch_ops.so"
+cat > "$o3d/visualization/draw_plotly.py" <<'EOF'
+"""Stub: plotly/dash are not installed on the training machine."""
+
+
+def draw_plotly(*args, **kwargs):
+    raise ImportError("draw_plotly needs plotly and dash")
+
+
+draw_plotly_server = draw_plotly
+EOF
+mkdir -p .whl
+tar -C "$tmp/site" -cf - open3d | xz -9 -T2 > .whl/open3d.tar.xz
+ls -la .whl/open3d.tar.xz
