@@ -117,3 +117,16 @@ def test_reduce_pss_keeps_the_output_when_dropped_points_carry_no_weight():
     assert not any(k.startswith("pss.2.") for k in state3) and cfg3.pss_stages == (1, 2)
     with pytest.raises(Exception):
         reduce_pss(state3, cfg3, points=4, stages=(1, 2))
+
+
+def test_hand_written_backwards_match_autograd():
+    """The variance, point-mix and view-mix functions have their own backward passes (speed)."""
+    from sdlmvs_colmap.model.pss import _PointMix, _Variance, _ViewMix
+
+    torch.manual_seed(3)
+    d = dict(dtype=torch.double, requires_grad=True)
+    ys = [torch.randn(1, 2, 4, 5, 6, **d) for _ in range(2)]
+    for first in (torch.randn(1, 2, 1, 5, 6, **d), torch.randn(1, 2, 4, 5, 6, **d)):
+        assert torch.autograd.gradcheck(_Variance.apply, (first, *ys))
+    assert torch.autograd.gradcheck(_PointMix.apply, (torch.randn(1, 2, 3, 4, 5, 6, **d), torch.rand(1, 3, 5, 6, **d)))
+    assert torch.autograd.gradcheck(_ViewMix.apply, (torch.rand(1, 3, 5, 6, **d), torch.randn(1, 2, 5, 6, **d), *ys))

@@ -6,7 +6,7 @@
 # There:        device run: command "bash training/gpu.sh", carry [".whl"], timeout_s 600
 # Dry run here: GPU_DRY=1 OUT=/tmp/gpu_out bash training/gpu.sh   (CPU, tiny settings)
 #
-# 1. Open3D from .whl/open3d.tar.xz when python lacks it.
+# 1. Open3D from .whl/ (training/gpu_wheels.sh) when python lacks it.
 # 2. training/make_data.py: sets A-D with all cores (B-D scaled by DATA_SCALE).
 # 3. both nets at once, each from training/NAME/last.pt (the committed checkpoint) into
 #    runs/gpu/NAME: STEPS1 steps at LR1, then STEPS2 at LR2, DataLoader workers, bf16
@@ -36,7 +36,8 @@ left() { echo $(( BUDGET - ($(date +%s) - START) )); }
 
 if ! "$PY" -c "import open3d" 2>/dev/null; then
   mkdir -p /tmp/site
-  xz -dc .whl/open3d.tar.xz | tar -C /tmp/site -xf -
+  tar -C /tmp/site -xzf .whl/open3d.tar.gz
+  xz -dc .whl/open3d_pybind.so.xz > /tmp/site/open3d/cpu/pybind.cpython-312-x86_64-linux-gnu.so
   export PYTHONPATH="/tmp/site${PYTHONPATH:+:$PYTHONPATH}"
 fi
 "$PY" -c "import open3d, torch; print('open3d', open3d.__version__, 'torch', torch.__version__, 'cuda', torch.cuda.is_available())"

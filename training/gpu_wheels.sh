@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Pack Open3D (the synthetic renderer's ray caster) for the GPU machine, which lacks it:
-# .whl/open3d.tar.xz (git-ignored; name .whl in the device run's carry), to unpack into a folder on PYTHONPATH (training/gpu.sh does).
+# .whl/open3d.tar.gz + .whl/open3d_pybind.so.xz (git-ignored; name .whl in the device
+# run's carry), which training/gpu.sh unpacks into a folder on PYTHONPATH.
 # The wheel's 95 MB are over the 64 MiB that travels, so only what the renderer imports
 # is kept (no GUI resources, examples, Jupyter extensions or ML ops), xz-compressed, and
 # draw_plotly (which imports dash and plotly at import time) is replaced by a stub.
@@ -28,5 +29,7 @@ def draw_plotly(*args, **kwargs):
 draw_plotly_server = draw_plotly
 EOF
 mkdir -p .whl
-tar -C "$tmp/site" -cf - open3d | xz -9 -T2 > .whl/open3d.tar.xz
-ls -la .whl/open3d.tar.xz
+so=open3d/cpu/pybind.cpython-312-x86_64-linux-gnu.so  # 220 MB of the 225: xz, the rest gzip
+tar -C "$tmp/site" --exclude "$so" -czf .whl/open3d.tar.gz open3d
+xz -9 -T2 -c "$tmp/site/$so" > .whl/open3d_pybind.so.xz
+ls -la .whl

@@ -88,10 +88,7 @@ class PSS(nn.Module):
             y, logit = self.sample_source(ref, src, H, hyps, centre)
             ys.append(y)
             logits.append(logit)
-        w = torch.softmax(torch.stack(logits, 1), 1)[:, :, None, None]  # (B, N, 1, 1, h, w)
-        fused = ys[0] * w[:, 1] + ref[:, :, None] * w[:, 0]
-        for i, y in enumerate(ys[1:], start=2):
-            fused = fused.addcmul_(y, w[:, i])
+        fused = _ViewMix.apply(torch.softmax(torch.stack(logits, 1), 1), ref, *ys)
         return _variance(fused, ys, n_views)
 
     def sample_source(self, ref: torch.Tensor, src: torch.Tensor, H: torch.Tensor, hyps: torch.Tensor,
@@ -145,6 +142,36 @@ class _PointMix(torch.autograd.Function):
         if ctx.needs_input_grad[1]:
             g_w = torch.stack([(grad * vol[:, :, p]).view(B, C * D, h, w).sum(1) for p in range(P)], 1)
         return g_vol, g_w
+
+
+class _ViewMix(torch.autograd.Function):
+    """``F^_1 = w_1 F_1 + sum_i w_i Y_i``: weights (B, N, h, w), ref ``F_1`` (B, C, h, w), the
+    same at every plane, and N-1 volumes ``Y_i`` (B, C, D, h, w) -> (B, C, D, h, w). Like
+    :class:`_PointMix`, the backward reduces over contiguous axes instead of broadcasting."""
+
+    @staticmethod
+    def forward(ctx, weights, ref, *ys):
+        ctx.save_for_backward(weights, ref, *ys)
+        w = weights[:, :, None, None]  # (B, N, 1, 1, h, w)
+        out = (ys[0] * w[:, 1]).addcmul_(ref[:, :, None], w[:, 0])
+        for i, y in enumerate(ys[1:], start=2):
+            out = out.addcmul_(y, w[:, i])
+        return out
+
+    @staticmethod
+    def backward(ctx, grad):
+        weights, ref, *ys = ctx.saved_tensors
+        B, C, D, h, w = grad.shape
+        plane_sum = grad.sum(2)  # (B, C, h, w): ref enters every plane
+        g_w = g_ref = None
+        if ctx.needs_input_grad[0]:
+            g_w = torch.stack([(plane_sum * ref).sum(1)]
+                              + [(grad * y).view(B, C * D, h, w).sum(1) for y in ys], 1)
+        if ctx.needs_input_grad[1]:
+            g_ref = plane_sum * weights[:, 0, None]
+        g_ys = [grad * weights[:, i, None, None] if ctx.needs_input_grad[i + 1] else None
+                for i in range(1, len(ys) + 1)]
+        return (g_w, g_ref, *g_ys)
 
 
 def _variance(first: torch.Tensor, ys, n: int) -> torch.Tensor:
