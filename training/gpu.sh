@@ -67,11 +67,15 @@ train() {  # NAME TOTAL_STEPS LR TIME_LIMIT
     --format whu --views 5 --min-views 3 --scale-range 0.5,1 --colmap-range-prob 0.5 --randomize 0.25 \
     ${FLAGS[$1]} --crop 256x128 --threads 2 --device "$DEVICE" --precision auto --workers "$WORKERS" \
     --steps "$2" --lr "$3" --time-limit "$4" --checkpoint-every 60 --val-crop "$VAL_CROP" \
-    --init "training/$1/last.pt" \
+    --init "runs/gpu/$1.init.pt" \
     --out "runs/gpu/$1" >> "$OUT/$1.log" 2>&1
 }
 declare -A BASE
-for name in default baseline; do BASE[$name]=$(step_of "training/$name/last.pt"); done
+mkdir -p runs/gpu
+for name in default baseline; do  # a fixed copy: the start does not move if training/ does
+  cp "training/$name/last.pt" "runs/gpu/$name.init.pt"
+  BASE[$name]=$(step_of "runs/gpu/$name.init.pt")
+done
 # phase 1 gets 80 % of the time left, less 40 s for phase 2's start and the copy-out
 T1=$(( ($(left) - 40) * 4 / 5 ))
 phase() {  # STEPS LR TIME_LIMIT: both nets side by side; a failed net is reported, not fatal
