@@ -35,6 +35,9 @@ export PYTHONUNBUFFERED=1
 left() { echo $(( BUDGET - ($(date +%s) - START) )); }
 
 if ! "$PY" -c "import open3d" 2>/dev/null; then
+  # the system libraries Open3D links (X11, GL, udev, gomp), unpacked beside, not into /
+  for deb in .whl/*.deb; do dpkg -x "$deb" /tmp/gl; done
+  export LD_LIBRARY_PATH="/tmp/gl/usr/lib/x86_64-linux-gnu:/tmp/gl/lib/x86_64-linux-gnu${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
   mkdir -p /tmp/site
   tar -C /tmp/site -xzf .whl/open3d.tar.gz
   xz -dc .whl/open3d_pybind.so.xz > /tmp/site/open3d/cpu/pybind.cpython-312-x86_64-linux-gnu.so
