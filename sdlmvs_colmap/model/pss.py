@@ -137,8 +137,10 @@ class _PointMix(torch.autograd.Function):
         vol, weights = ctx.saved_tensors
         B, C, P, D, h, w = vol.shape
         g_vol = g_w = None
-        if ctx.needs_input_grad[0]:
-            g_vol = torch.stack([grad * weights[:, p, None, None] for p in range(P)], 2)
+        if ctx.needs_input_grad[0]:  # written in place: a stack would copy the volume once more
+            g_vol = grad.new_empty(vol.shape)
+            for p in range(P):
+                torch.mul(grad, weights[:, p, None, None], out=g_vol[:, :, p])
         if ctx.needs_input_grad[1]:
             g_w = torch.stack([(grad * vol[:, :, p]).view(B, C * D, h, w).sum(1) for p in range(P)], 1)
         return g_vol, g_w
