@@ -5,7 +5,8 @@ augmentations plus ``--randomize``) on a small synthetic WHU set written to a te
 folder (or ``--data``). fp32 and bf16 steps alternate on the same samples, so load from
 other processes hits both alike; per precision the median wall and CPU (process) seconds
 per step are reported, plus the data loading time per item, steps per hour (wall step +
-data) and the top operators of one profiled step (self CPU time).
+data, and from CPU times: what an otherwise idle core gives) and the top operators of one
+profiled step (self CPU time; one step, so noisy on a loaded machine).
 
     nice -n 10 .venv/bin/python bench/train_speed.py [--weights default baseline] [--steps 8]
 """
@@ -42,10 +43,11 @@ def bench_model(weights: str, data: Path, args) -> dict:
     dataset = WhuDataset(data, DataOptions(args.views, tuple(args.crop), True, True, 0, min_views=args.min_views,
                                            scale_range=(0.5, 1.0), colmap_range_prob=0.5,
                                            randomize=args.randomize))
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     items = [_batch(dataset[i % len(dataset)]) for i in range(args.steps + args.warmup)]
     data_s = (time.perf_counter() - t) / len(items)
-    result = {"data_s_per_item": round(data_s, 4)}
+    data_cpu = (time.process_time() - c) / len(items)
+    result = {"data_s_per_item": round(data_s, 4), "data_cpu_s_per_item": round(data_cpu, 4)}
     models, optims = {}, {}
     scaler = torch.amp.GradScaler("cpu", enabled=False)
     for precision in args.precisions:
@@ -65,6 +67,7 @@ def bench_model(weights: str, data: Path, args) -> dict:
             train_step(models[precision], optims[precision], scaler, items[0], device, precision)
         result[precision] = {"s_per_step_wall": round(float(wall), 3), "s_per_step_cpu": round(float(cpu), 3),
                              "steps_per_hour": round(3600 / (float(wall) + data_s)),
+                             "steps_per_hour_cpu": round(3600 / (float(cpu) + data_cpu)),
                              "top_ops": top_ops(prof, 1, args.top)}
     if {"fp32", "bf16"} <= set(args.precisions):
         result["bf16_speedup_wall"] = round(result["fp32"]["s_per_step_wall"] / result["bf16"]["s_per_step_wall"], 2)
