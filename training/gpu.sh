@@ -11,8 +11,10 @@
 # 3. both nets at once, each from training/NAME/last.pt (the committed checkpoint) into
 #    runs/gpu/NAME: STEPS1 steps at LR1, then STEPS2 at LR2, DataLoader workers, bf16
 #    autocast; --time-limit keeps each phase inside the lease (then it saves and stops).
-# 4. $OUT/NAME/{last.pt,history.json} and $OUT/NAME.log come back; copy them to training/NAME/ to continue
-#    there, and export only after the benches (bench/ablation.py, bench/flight_depth.py).
+# 4. $OUT/NAME/{last.pt,history.json} and $OUT/NAME.log come back; copy them to
+#    training/NAME/ to continue there; export only after the benches (bench/ablation.py,
+#    bench/flight_depth.py). The GPU's step rate is a guess: the time limits cut a phase
+#    short on a slow machine, and a fast one ends early (raise STEPS1/STEPS2).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 START=$(date +%s)
