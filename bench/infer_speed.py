@@ -3,7 +3,8 @@
     nice -n 10 .venv/bin/python bench/infer_speed.py [--weights default] [--views 3 5] [--repeats 3]
 
 Each (device, views) case runs in a fresh subprocess so its peak RSS (ru_maxrss) is its own.
-CPU cases use ``--threads`` torch threads (2); CUDA cases (AMP) run when CUDA is available.
+CPU cases use ``--threads`` torch threads (2) and ``--precision`` (fp32, or bf16 autocast as
+``densify --precision bf16``); CUDA cases (AMP) run when CUDA is available.
 Speed depends only on the architecture: ``--weights none`` times a random-init network with
 the paper's layout (PSS at every stage, 4 points), slower than the shipped ``default``
 (stages 1-2, 2 points). Prints one JSON object.
@@ -16,7 +17,8 @@ import subprocess
 import sys
 
 
-def _case(weights: str, views: int, device: str, repeats: int, width: int, height: int, threads: int) -> dict:
+def _case(weights: str, views: int, device: str, repeats: int, width: int, height: int, threads: int,
+          precision: str) -> dict:
     import resource
     import time
 
@@ -34,19 +36,23 @@ def _case(weights: str, views: int, device: str, repeats: int, width: int, heigh
     T[0, :, 0, 3] = -torch.arange(views, dtype=torch.float32) * 20.0
     images = torch.rand(1, views, 3, height, width, generator=g)
     args = [t.to(device) for t in (images, K.contiguous(), T, torch.tensor([125.0]), torch.tensor([155.0]))]
-    times = []
-    with torch.inference_mode(), torch.autocast(device, enabled=device == "cuda"):
+    times, cpu_times = [], []
+    amp = (torch.autocast("cuda") if device == "cuda"
+           else torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"))
+    with torch.inference_mode(), amp:
         for i in range(repeats + 1):  # the first run warms up oneDNN / cuDNN
             if device == "cuda":
                 torch.cuda.synchronize()
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             model(*args)
             if device == "cuda":
                 torch.cuda.synchronize()
             if i:
                 times.append(time.perf_counter() - t0)
-    out = {"device": device, "views": views, "seconds_per_view": min(times),
-           "seconds_median": sorted(times)[len(times) // 2],
+                cpu_times.append(time.process_time() - c0)
+    out = {"device": device, "views": views, "precision": "amp" if device == "cuda" else precision,
+           "seconds_per_view": min(times), "seconds_median": sorted(times)[len(times) // 2],
+           "cpu_seconds_per_view": min(cpu_times),  # process time: robust to other jobs' load
            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
     if device == "cuda":
         out["peak_cuda_mb"] = torch.cuda.max_memory_allocated() / 2**20
@@ -60,11 +66,13 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--size", default="768x384")
     ap.add_argument("--threads", type=int, default=2, help="CPU torch threads")
+    ap.add_argument("--precision", choices=("fp32", "bf16"), default="fp32", help="CPU autocast (densify --precision)")
     ap.add_argument("--case", nargs=2, metavar=("DEVICE", "VIEWS"), help=argparse.SUPPRESS)
     a = ap.parse_args()
     width, height = (int(v) for v in a.size.split("x"))
     if a.case:
-        print(json.dumps(_case(a.weights, int(a.case[1]), a.case[0], a.repeats, width, height, a.threads)))
+        print(json.dumps(_case(a.weights, int(a.case[1]), a.case[0], a.repeats, width, height, a.threads,
+                               a.precision)))
         return
     import torch
 
@@ -73,7 +81,8 @@ def main() -> None:
     for device in devices:
         for views in a.views:
             cmd = [sys.executable, __file__, "--weights", a.weights, "--repeats", str(a.repeats),
-                   "--size", a.size, "--threads", str(a.threads), "--case", device, str(views)]
+                   "--size", a.size, "--threads", str(a.threads), "--precision", a.precision,
+                   "--case", device, str(views)]
             proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
             if proc.returncode:
                 sys.exit(f"infer_speed: case {device}/{views} failed: {proc.stderr.strip().splitlines()[-1]}")
