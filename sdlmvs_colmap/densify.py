@@ -51,6 +51,8 @@ class DensifyOptions:
     ``max_reproj_px`` (depth-map pixels) and relative depth difference below ``max_rel_depth``.
     ``ray``: run on a Ray cluster, see :mod:`sdlmvs_colmap.distributed` (workspace on a
     filesystem every node sees).
+    ``precision``: "fp32", or "bf16" to run the network under bfloat16 autocast (depths
+    within millimetres of fp32, ``tests/test_bf16.py``; only slightly faster on the CPU).
     """
 
     views: int = 5
@@ -61,6 +63,7 @@ class DensifyOptions:
     min_consistent: int = 2
     max_reproj_px: float = 1.0
     max_rel_depth: float = 0.01
+    precision: str = "fp32"
     view_options: ViewOptions = field(default_factory=ViewOptions)
     # "local" (a Ray instance for this run) or a running cluster's "host:port": the network
     # and the filter run as Ray work (distributed.py); None runs here, in this process.
@@ -246,6 +249,7 @@ class DensifyJob:
     min_consistent: int
     max_reproj_px: float
     max_rel_depth: float
+    precision: str = "fp32"
 
     @property
     def stereo(self) -> Path:
@@ -265,7 +269,7 @@ class DensifyJob:
         sel = self.selections[name]
         group = [self.views[name]] + [self.views[s] for s in sel.sources]
         depth, conf, sigma, size = _run_network(self.model, self.device, group, self.dense, self.max_size,
-                                                (sel.depth_min, sel.depth_max))
+                                                (sel.depth_min, sel.depth_max), self.precision)
         p = _paths(self.stereo, name)
         # the depth map last: once it exists, the image's other maps do too
         write_array(p["normal_photometric"], normals_from_depth(depth, _map_K(self.views[name], depth.shape)))
@@ -302,7 +306,7 @@ class DensifyJob:
 
 
 def _run_network(model, device: str, views: list[_View], dense: Path, max_size: int,
-                 depth_range: tuple[float, float]):
+                 depth_range: tuple[float, float], precision: str = "fp32"):
     """One network call: returns depth, confidence, sigma (h, w) and the input size (w, h)."""
     ref = views[0]
     size = network_size(ref.width, ref.height, max_size, model.stride)
@@ -313,19 +317,20 @@ def _run_network(model, device: str, views: list[_View], dense: Path, max_size: 
             raise SdlmvsError(f"{v.name}: image is {rgb.shape[1]}x{rgb.shape[0]}, model says {v.width}x{v.height}")
         rgbs.append(rgb)
     depth, conf, sigma = infer_depth(model, device, rgbs, [v.K for v in views],
-                                     [v.cam_from_world for v in views], size, depth_range)
+                                     [v.cam_from_world for v in views], size, depth_range, precision)
     return depth, conf, sigma, size
 
 
 def infer_depth(model, device: str, rgbs: list[np.ndarray], Ks: list[np.ndarray], Ts: list[np.ndarray],
-                size: tuple[int, int], depth_range: tuple[float, float]):
+                size: tuple[int, int], depth_range: tuple[float, float], precision: str = "fp32"):
     """Depth, confidence and sigma maps (h, w) of the reference ``rgbs[0]``.
 
     rgbs: (H_i, W_i, 3) uint8 RGB per view (reference first); Ks: pixel-centre K at each
     image's own size; Ts: 4x4 cam_from_world; size: network input (w, h), multiples of the
     stride; depth_range: (min, max) reference z in metres. Sources whose image x axis points
     against the reference's are turned by 180 degrees first; every view is resized to
-    ``size`` and its K follows its own resize factors. Invalid depths are 0.
+    ``size`` and its K follows its own resize factors. Invalid depths are 0. precision:
+    "fp32" or "bf16" (autocast; the outputs are float32 either way).
     """
     import torch
 
@@ -344,7 +349,10 @@ def infer_depth(model, device: str, rgbs: list[np.ndarray], Ks: list[np.ndarray]
     cfw = torch.from_numpy(np.stack(Ts)).float()[None]
     dmin = torch.tensor([depth_range[0]], dtype=torch.float32)
     dmax = torch.tensor([depth_range[1]], dtype=torch.float32)
-    with torch.inference_mode():
+    if precision not in ("fp32", "bf16"):
+        raise SdlmvsError(f"precision must be fp32 or bf16, got {precision!r}")
+    with torch.inference_mode(), torch.autocast(torch.device(device).type, dtype=torch.bfloat16,
+                                                enabled=precision == "bf16"):
         out = model(images.to(device), intr.to(device), cfw.to(device), dmin.to(device), dmax.to(device))
     depth = out["depth"][0].float().cpu().numpy()
     conf = out["confidence"][0].float().cpu().numpy()
@@ -395,6 +403,8 @@ def densify(ws: Path, opts: DensifyOptions = DensifyOptions(), model=None) -> De
                 # the file's checksum too: retrained "default" weights must not reuse old maps
                 "weights_sha256": weights_checksum(opts.weights) if model is None else None,
                 "views": opts.views, "max_size": opts.max_size}
+    if opts.precision != "fp32":  # only then: fp32 workspaces of earlier versions stay valid
+        settings["precision"] = opts.precision
     for sub in _MAP_DIRS:
         sweep_temporaries(stereo / sub)  # leftovers of a killed run
     force = opts.force
@@ -414,7 +424,7 @@ def densify(ws: Path, opts: DensifyOptions = DensifyOptions(), model=None) -> De
     reused = [n for n in names if n not in todo]
     job = DensifyJob(dense=dense, views=views, selections=selections, max_size=opts.max_size,
                      device=device, weights=opts.weights, model=model, min_consistent=opts.min_consistent,
-                     max_reproj_px=opts.max_reproj_px, max_rel_depth=opts.max_rel_depth)
+                     max_reproj_px=opts.max_reproj_px, max_rel_depth=opts.max_rel_depth, precision=opts.precision)
     to_filter = [n for n in names if refilter or n in todo or any(s in todo for s in selections[n].sources)
                  or not all(_paths(stereo, n)[k].exists() for k in _GEOMETRIC)]
     if opts.ray:

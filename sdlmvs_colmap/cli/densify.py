@@ -23,6 +23,8 @@ def register(subparsers) -> None:
                         "cluster (`ray start --head`); the workspace must be on storage every node sees")
     p.add_argument("--ray-workers", type=int, default=None, help="Ray workers (default: one per CPU)")
     p.add_argument("--ray-threads", type=int, default=d.ray_threads, help="torch threads per Ray worker")
+    p.add_argument("--precision", choices=("fp32", "bf16"), default=d.precision,
+                   help="network arithmetic (bf16: bfloat16 autocast)")
     p.set_defaults(func=run)
 
 
@@ -34,6 +36,6 @@ def run(args) -> int:
     from ..densify import DensifyOptions, densify
 
     densify(args.ws, DensifyOptions(views=args.views, max_size=args.max_size, weights=args.weights,
-                                    device=args.device, force=args.force, ray=args.ray,
-                                    ray_workers=args.ray_workers, ray_threads=args.ray_threads))
+                                    device=args.device, force=args.force, precision=args.precision,
+                                    ray=args.ray, ray_workers=args.ray_workers, ray_threads=args.ray_threads))
     return 0
