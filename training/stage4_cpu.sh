@@ -8,7 +8,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 END=${1:-20000}
 CHUNK=${2:-500}
-LR=${LR:-2e-4}
+LR=${LR:-1e-4}   # the run so far: 2e-4 to steps 4000 / 3659 (default / baseline), then 1e-4
 PY=${PY:-.venv/bin/python}
 DATA="data/whu_train data/whu_flight data/whu_fine data/whu_tall"
 AUG="--views 5 --min-views 3 --scale-range 0.5,1 --colmap-range-prob 0.5 --randomize 0.25"
