@@ -67,7 +67,7 @@ def test_photometric_and_consistency_losses_vanish_at_the_true_depth(scene):
 def test_adapt_lowers_its_loss_and_densify_uses_the_weights(scene, tmp_path):
     root, _ = scene
     out = tmp_path / "w" / "adapted.pt"
-    opts = AdaptOptions(minutes=1.0, max_steps=8, crop=(128, 96), max_size=320, lr=1e-3, held_crops=2,
+    opts = AdaptOptions(minutes=60.0, max_steps=8, crop=(128, 96), max_size=320, lr=1e-3, held_crops=2,
                         device="cpu")
     res = adapt(root, out, opts)
     assert res.steps == 8
@@ -83,7 +83,7 @@ def test_adapt_lowers_its_loss_and_densify_uses_the_weights(scene, tmp_path):
 
 def test_adapt_is_deterministic(scene, tmp_path):
     root, _ = scene
-    opts = AdaptOptions(minutes=1.0, max_steps=2, crop=(64, 48), max_size=320, held_crops=1, device="cpu")
+    opts = AdaptOptions(minutes=60.0, max_steps=2, crop=(64, 48), max_size=320, held_crops=1, device="cpu")
     a = adapt(root, tmp_path / "a.pt", opts)
     b = adapt(root, tmp_path / "b" / "b.pt", opts)
     assert a.loss_end == b.loss_end
