@@ -38,6 +38,14 @@ def register(subparsers) -> None:
     f.add_argument("--gps-sigma-h", type=float, default=0.8, help="EXIF horizontal noise, m")
     f.add_argument("--gps-sigma-v", type=float, default=1.5, help="EXIF altitude noise, m")
     f.add_argument("--alt-drift", type=float, default=0.0, help="EXIF altitude drift per image, m")
+    f.add_argument("--alt-walk", type=float, default=0.0, help="EXIF altitude random walk per image (std), m")
+    f.add_argument("--gps", default="consumer", metavar="consumer|rtk|none", help="GPS error model (rtk: 2/3 cm + RTK tags)")
+    f.add_argument("--xmp", action="store_true", help="write DJI XMP: gimbal attitude, RelativeAltitude, RTK flags")
+    f.add_argument("--slope", type=float, default=0.0, metavar="DEG", help="planar terrain slope")
+    f.add_argument("--relief", type=float, default=None, metavar="M", help="terrain undulation (peak to peak)")
+    f.add_argument("--mission", default="constant", metavar="constant|terrain-following", help="constant altitude or terrain following")
+    f.add_argument("--gcps", type=int, default=0, metavar="N", help="lay N ground targets, write gcp_list.txt")
+    f.add_argument("--family", choices=("A", "B"), default="A", help="B: the held-out scene family (test only)")
     f.add_argument("--lat", type=float, default=47.37, help="origin latitude (default 47.37)")
     f.add_argument("--lon", type=float, default=8.54, help="origin longitude (default 8.54)")
     f.add_argument("--seed", type=int, default=0)
@@ -63,6 +71,9 @@ def run(args) -> int:
     opts = FlightOptions(n_images=args.n_images, width=args.width, height=args.height,
                          altitude_agl=args.altitude, oblique=args.oblique, oblique_deg=args.oblique_deg,
                          gps_sigma_h=args.gps_sigma_h, gps_sigma_v=args.gps_sigma_v,
-                         alt_drift=args.alt_drift, origin_lat=args.lat, origin_lon=args.lon, seed=args.seed)
+                         alt_drift=args.alt_drift, alt_walk=args.alt_walk, gps=args.gps, xmp=args.xmp,
+                         terrain_slope_deg=args.slope, terrain_relief=args.relief, mission=args.mission,
+                         n_gcps=args.gcps, family=args.family, origin_lat=args.lat, origin_lon=args.lon,
+                         seed=args.seed)
     write_flight(args.out, opts)
     return 0

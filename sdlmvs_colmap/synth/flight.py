@@ -162,6 +162,8 @@ def _cameras(o: FlightOptions, town: Town | None = None):
     plan, which sizes the town)."""
     if o.mission not in MISSIONS:
         raise SdlmvsError(f"unknown mission {o.mission!r}; choose one of {', '.join(MISSIONS)}")
+    if o.gps not in GPS_MODELS:
+        raise SdlmvsError(f"unknown GPS model {o.gps!r}; choose one of {', '.join(GPS_MODELS)}")
     K = pinhole_K(focal_pixels(o), o.width, o.height)
     rng = np.random.default_rng(np.random.SeedSequence([int(o.seed), 0xF117]))
     cams = []
@@ -245,8 +247,6 @@ def capture_metadata(o: FlightOptions, cams: list[np.ndarray], rng: np.random.Ge
 
     from ..images import CaptureMeta, GpsFix
 
-    if o.gps not in GPS_MODELS:
-        raise SdlmvsError(f"unknown GPS model {o.gps!r}; choose one of {', '.join(GPS_MODELS)}")
     to_geo = pyproj.Transformer.from_crs(f"EPSG:{epsg}", "EPSG:4326", always_xy=True)
     rtk = o.gps == "rtk"
     sh, sv = (0.02, 0.03) if rtk else (o.gps_sigma_h, o.gps_sigma_v)
