@@ -209,32 +209,34 @@ def _add_building(mb, rng, x0, y0, x1, y1, zb, ze, gable, roof_rgb, facade_rgb):
         mb.add(v, t, ROOF_GABLE, roof_rgb, (-1, 0), tile)
 
 
-def _icosphere():
-    """Unit icosphere with one subdivision: (42, 3) vertices, (80, 3) outward triangles."""
+def icosphere(subdiv: int = 1):
+    """Unit icosphere: (V, 3) vertices, (F, 3) outward triangles; 1 subdivision: 42 / 80."""
     p = (1 + 5 ** 0.5) / 2
-    v = [(-1, p, 0), (1, p, 0), (-1, -p, 0), (1, -p, 0), (0, -1, p), (0, 1, p), (0, -1, -p),
-         (0, 1, -p), (p, 0, -1), (p, 0, 1), (-p, 0, -1), (-p, 0, 1)]
-    f = [(0, 11, 5), (0, 5, 1), (0, 1, 7), (0, 7, 10), (0, 10, 11), (1, 5, 9), (5, 11, 4),
-         (11, 10, 2), (10, 7, 6), (7, 1, 8), (3, 9, 4), (3, 4, 2), (3, 2, 6), (3, 6, 8),
-         (3, 8, 9), (4, 9, 5), (2, 4, 11), (6, 2, 10), (8, 6, 7), (9, 8, 1)]
-    v = [np.array(x, float) / np.linalg.norm(x) for x in v]
-    cache, faces = {}, []
+    v = [np.array(x, float) / np.linalg.norm(x) for x in
+         [(-1, p, 0), (1, p, 0), (-1, -p, 0), (1, -p, 0), (0, -1, p), (0, 1, p), (0, -1, -p), (0, 1, -p),
+          (p, 0, -1), (p, 0, 1), (-p, 0, -1), (-p, 0, 1)]]
+    f = [(0, 11, 5), (0, 5, 1), (0, 1, 7), (0, 7, 10), (0, 10, 11), (1, 5, 9), (5, 11, 4), (11, 10, 2),
+         (10, 7, 6), (7, 1, 8), (3, 9, 4), (3, 4, 2), (3, 2, 6), (3, 6, 8), (3, 8, 9), (4, 9, 5), (2, 4, 11),
+         (6, 2, 10), (8, 6, 7), (9, 8, 1)]
+    for _ in range(subdiv):
+        cache, nf = {}, []
 
-    def mid(i, j):
-        key = (min(i, j), max(i, j))
-        if key not in cache:
-            m = v[i] + v[j]
-            v.append(m / np.linalg.norm(m))
-            cache[key] = len(v) - 1
-        return cache[key]
+        def mid(i, j):
+            key = (min(i, j), max(i, j))
+            if key not in cache:
+                m = v[i] + v[j]
+                v.append(m / np.linalg.norm(m))
+                cache[key] = len(v) - 1
+            return cache[key]
 
-    for a, b, c in f:
-        ab, bc, ca = mid(a, b), mid(b, c), mid(c, a)
-        faces += [(a, ab, ca), (b, bc, ab), (c, ca, bc), (ab, bc, ca)]
-    return np.array(v), np.array(faces)
+        for a, b, c in f:
+            ab, bc, ca = mid(a, b), mid(b, c), mid(c, a)
+            nf += [(a, ab, ca), (b, bc, ab), (c, ca, bc), (ab, bc, ca)]
+        f = nf
+    return np.array(v), np.array(f)
 
 
-_SPHERE_V, _SPHERE_F = _icosphere()
+_SPHERE_V, _SPHERE_F = icosphere(1)
 
 
 def _smooth_noise(rng, shape, scale_px):

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..town import icosphere
 from . import textures as tx
 
 # Per-triangle material ids (shading classes).
@@ -154,34 +155,7 @@ class _Mesh:
                 per_tri(8, np.float32, 2))
 
 
-def _sphere(subdiv: int = 2):
-    """Unit icosphere: (V, 3) vertices, (F, 3) triangles."""
-    p = (1 + 5 ** 0.5) / 2
-    v = [np.array(x, float) / np.linalg.norm(x) for x in
-         [(-1, p, 0), (1, p, 0), (-1, -p, 0), (1, -p, 0), (0, -1, p), (0, 1, p), (0, -1, -p), (0, 1, -p),
-          (p, 0, -1), (p, 0, 1), (-p, 0, -1), (-p, 0, 1)]]
-    f = [(0, 11, 5), (0, 5, 1), (0, 1, 7), (0, 7, 10), (0, 10, 11), (1, 5, 9), (5, 11, 4), (11, 10, 2),
-         (10, 7, 6), (7, 1, 8), (3, 9, 4), (3, 4, 2), (3, 2, 6), (3, 6, 8), (3, 8, 9), (4, 9, 5), (2, 4, 11),
-         (6, 2, 10), (8, 6, 7), (9, 8, 1)]
-    for _ in range(subdiv):
-        cache, nf = {}, []
-
-        def mid(i, j):
-            key = (min(i, j), max(i, j))
-            if key not in cache:
-                m = v[i] + v[j]
-                v.append(m / np.linalg.norm(m))
-                cache[key] = len(v) - 1
-            return cache[key]
-
-        for a, b, c in f:
-            ab, bc, ca = mid(a, b), mid(b, c), mid(c, a)
-            nf += [(a, ab, ca), (b, bc, ab), (c, ca, bc), (ab, bc, ca)]
-        f = nf
-    return np.array(v), np.array(f)
-
-
-_SPHERE = _sphere(2)
+_SPHERE = icosphere(2)  # a mesh primitive, not scene statistics: shared with family A
 
 
 def _cone(segments: int = 14):
