@@ -1,12 +1,18 @@
 """``sdlmvs reconstruct`` end to end on a synthetic flight: per-stage seconds, peak RSS, DSM accuracy.
 
     nice -n 5 .venv/bin/python bench/end_to_end.py [--images 20] [--size 1600x1200] [--seed 4242] [--work DIR]
+        [--family B --oblique --gps rtk]      # the held-out hard flight of issue #12
 
 Generates the flight (seed disjoint from training, kept in --work for reruns), runs
 reconstruct in a subprocess (so peak RSS is the run's own), scores ``dsm.tif`` against the
 generator's ground truth with eval-dsm over the inner footprint, and the fused cloud point
-by point against the same truth (``cloud_vs_truth``), and prints one JSON object.
-Target (issue #6): 20 images at 1600x1200 in <= 8 minutes on 2 CPU cores.
+by point against the same truth (``cloud_vs_truth``) and as the yardstick's unfilled DSM, a
+90th-percentile grid of the cloud on the truth's cells (``grid90_vs_truth``), and prints one
+JSON object. ``--family B`` renders the held-out scenes (photo textures, cloud shadows,
+specular roofs), ``--oblique`` tilts the photos in turn forward/right/back/left, ``--gps rtk``
+gives centimetre camera positions, so the SfM is aligned to the true cameras.
+Targets: issue #6, 20 images at 1600x1200 in <= 8 minutes on 2 CPU cores; issue #12, the
+40-photo oblique family-B flight with grid90 completeness@1 m >= 95 %, median <= 0.05 m.
 """
 from __future__ import annotations
 
@@ -33,6 +39,10 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=None)
     ap.add_argument("--buffer", type=float, default=2.0, help="m trimmed off the inner footprint for eval-dsm")
     ap.add_argument("--min-cover", type=int, default=3, help="inner footprint: GT cells seen by this many images")
+    ap.add_argument("--family", choices=("A", "B"), default="A")
+    ap.add_argument("--oblique", action="store_true", help="photos tilted 30 deg in turn (an oblique survey)")
+    ap.add_argument("--gps", choices=("consumer", "rtk"), default="consumer")
+    ap.add_argument("--adapt", type=float, default=None, help="reconstruct --adapt MINUTES")
     ap.add_argument("--reuse", action="store_true", help="score an existing run in --work instead of rerunning")
     args = ap.parse_args()
     width, height = (int(v) for v in args.size.lower().split("x"))
@@ -42,12 +52,14 @@ def main() -> None:
     if not (flight / "truth.json").exists():
         from sdlmvs_colmap.synth import FlightOptions, write_flight
 
-        write_flight(flight, FlightOptions(n_images=args.images, width=width, height=height, seed=args.seed))
+        write_flight(flight, FlightOptions(n_images=args.images, width=width, height=height, seed=args.seed,
+                                           family=args.family, oblique=args.oblique, gps=args.gps))
     wall = peak_rss_mb = None
     if not (args.reuse and (out / "report.json").exists()):
         t0 = time.perf_counter()
         cmd = [sys.executable, "-m", "sdlmvs_colmap", "-q", "reconstruct", str(flight / "images"), "-o", str(out),
                "--views", str(args.views), "--max-size", str(args.max_size), "--weights", args.weights, "--force"]
+        cmd += ["--adapt", str(args.adapt)] if args.adapt else []
         proc = subprocess.run(cmd, capture_output=True, text=True)
         wall = time.perf_counter() - t0
         if proc.returncode != 0:
@@ -56,7 +68,7 @@ def main() -> None:
 
     from dsm_accuracy import inner_footprint_mask  # bench/ sibling: cells seen by >= min_cover images
 
-    from sdlmvs_colmap.eval_dsm import EvalOptions, cloud_vs_dsm, eval_dsm
+    from sdlmvs_colmap.eval_dsm import EvalOptions, cloud_grid_vs_dsm, cloud_vs_dsm, eval_dsm
     from sdlmvs_colmap.fusion import read_ply
     from sdlmvs_colmap.georef import read_georef
 
@@ -66,14 +78,17 @@ def main() -> None:
     dsm_eval = eval_dsm(out / "dsm.tif", flight / "dsm_gt.tif", EvalOptions(mask=mask, buffer_m=args.buffer))
     cloud = read_ply(out / "fused.ply").xyz + np.array(read_georef(out / "georef.json").offset, float)
     cloud_eval = cloud_vs_dsm(cloud, flight / "dsm_gt.tif", mask=mask)
+    grid_eval = cloud_grid_vs_dsm(cloud, flight / "dsm_gt.tif", mask=mask)
     print(json.dumps({
-        "images": args.images, "size": [width, height], "max_size": args.max_size, "views": args.views,
+        "flight": {"family": args.family, "oblique": args.oblique, "gps": args.gps, "seed": args.seed},
+        "adapt_minutes": args.adapt, "images": args.images, "size": [width, height], "max_size": args.max_size, "views": args.views,
         "weights": args.weights, "weights_sha256": report["weights_sha256"],
         "seconds_total": None if wall is None else round(wall, 1),
         "seconds_per_stage": {k: round(v["seconds"], 1) for k, v in report["stages"].items()},
         "peak_rss_mb": peak_rss_mb,
         "registered": report["images"]["registered"], "points": report["points"],
         "dsm": report["dsm"], "dsm_vs_truth": dsm_eval, "cloud_vs_truth": cloud_eval,
+        "grid90_vs_truth": grid_eval,
         "target_seconds": 480, "work": str(work),
     }, indent=2))
 

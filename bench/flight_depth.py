@@ -12,6 +12,9 @@ accuracy on flight geometry from SfM and fusion. Per weights it prints, over pix
 true depth inside the range: MAE, median and the fraction within 0.6 m (``raw``), and the
 same after the multi-view geometric filter of ``densify`` (``filtered``, with the kept
 fraction) — what fusion and the DSM get to work with.
+
+``--volume-mb 0 32 16`` repeats each run with the network's cost volumes built in bands of
+that many MiB (0: whole maps) and reports, per budget, |depth - whole-map depth| (``vs_whole``).
 """
 from __future__ import annotations
 
@@ -34,6 +37,8 @@ def depth_errors(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray) -> dict:
 
 
 def main() -> None:
+    from sdlmvs_colmap.densify import DensifyOptions, geometric_filter, infer_depth
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--work", type=Path, required=True)
     ap.add_argument("--weights", nargs="+", default=["default", "baseline"])
@@ -43,12 +48,13 @@ def main() -> None:
                     help="network input, multiples of 16")
     ap.add_argument("--widen", type=float, nargs=2, default=(0.75, 1.25))
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--volume-mb", type=float, nargs="+", default=[DensifyOptions.volume_mb or 0],
+                    help="band budgets of the network (0: whole maps)")
     args = ap.parse_args()
 
     import cv2
     import torch
 
-    from sdlmvs_colmap.densify import DensifyOptions, geometric_filter, infer_depth
     from sdlmvs_colmap.geometry import scale_centre_K
     from sdlmvs_colmap.model.weights import load_model
     from sdlmvs_colmap.synth import FlightOptions, RenderOptions, flight_town, render_view, write_flight
@@ -73,7 +79,9 @@ def main() -> None:
     dens = DensifyOptions()
     results = {"flight": {"images": len(cams), "photo_size": [800, 600], "network_size": [w, h],
                           "views": args.views, "widen": list(args.widen), "seed": SEED}}
-    for name in args.weights:
+    runs = [(name, vmb) for name in args.weights for vmb in args.volume_mb]
+    whole = {}
+    for name, vmb in runs:
         model = load_model(name)
         preds, ranges, t0 = [], [], time.perf_counter()
         for i in range(len(cams)):
@@ -82,7 +90,7 @@ def main() -> None:
             p1, p99 = np.percentile(gt[gt > 0], (1, 99))
             rng = (p1 * args.widen[0], p99 * args.widen[1])
             depth, _, _ = infer_depth(model, "cpu", [rgbs[j] for j in order], [cams[j][0] for j in order],
-                                      [cams[j][1] for j in order], (w, h), rng)
+                                      [cams[j][1] for j in order], (w, h), rng, volume_mb=vmb or None)
             preds.append((depth, order))
             ranges.append(rng)
         seconds = (time.perf_counter() - t0) / len(cams)
@@ -101,9 +109,17 @@ def main() -> None:
                                 np.concatenate([r[1].ravel() for r in rows]),
                                 np.concatenate([r[2].ravel() for r in rows]))
 
-        results[name] = {"raw": pooled(raw), "filtered": {**pooled(filt), "kept": float(np.mean(kept))},
-                         "range_ratio": float(np.mean([b / a for a, b in ranges])),
-                         "seconds_per_image": seconds}
+        key = name if len(args.volume_mb) == 1 else f"{name}@{vmb:g}MB"
+        results[key] = {"volume_mb": vmb or None, "raw": pooled(raw),
+                        "filtered": {**pooled(filt), "kept": float(np.mean(kept))},
+                        "range_ratio": float(np.mean([b / a for a, b in ranges])),
+                        "seconds_per_image": seconds}
+        if not vmb:
+            whole[name] = [d for d, _ in preds]
+        elif name in whole:
+            diff = np.concatenate([np.abs(d - d0).ravel() for (d, _), d0 in zip(preds, whole[name])])
+            results[key]["vs_whole"] = {"median_m": float(np.median(diff)), "p99_m": float(np.percentile(diff, 99)),
+                                        "max_m": float(diff.max()), "over_1cm": float((diff > 0.01).mean())}
     print(json.dumps(results, indent=2))
 
 

@@ -4,10 +4,12 @@
 
 Every measurement runs in its own subprocess, so a peak is that run's alone. densify: a
 synthetic nadir workspace of ``--views`` 1600 x 1200 photos (random texture, as
-``densify_speed.py``) densified at each ``--sizes`` long side on the CPU, with glibc's buffer
-reuse on (the default) and off (``SDLMVS_MALLOC_TUNING=0``). reconstruct: a 12-photo 640 x 480
-synthetic flight; a sampler thread records the largest RSS seen while each stage runs.
-Prints JSON (MB = 2**20 bytes).
+``densify_speed.py``) densified at each ``--sizes`` long side on the CPU with the default
+band budget (``DensifyOptions.volume_mb``), with glibc's buffer reuse on (the default) and
+off (``SDLMVS_MALLOC_TUNING=0``), and at ``--whole-sizes`` also with whole-map cost volumes
+(``--volume-mb 0``, the behaviour before bands). reconstruct: a ``--photos`` synthetic flight
+(default 20 photos of 1600 x 1200, reconstruct's defaults: 800-px depth maps on a CPU); a
+sampler thread records the largest RSS seen while each stage runs. Prints JSON (MB = 2**20 bytes).
 """
 from __future__ import annotations
 
@@ -31,7 +33,7 @@ def peak_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-def densify_one(size: int, views: int, weights: str) -> dict:
+def densify_one(size: int, views: int, weights: str, volume_mb: float | None) -> dict:
     from densify_speed import build_workspace
 
     from sdlmvs_colmap.densify import DensifyOptions, densify
@@ -40,10 +42,12 @@ def densify_one(size: int, views: int, weights: str) -> dict:
         build_workspace(Path(tmp), 1600, 1200, views)
         before = peak_mb()
         t = time.perf_counter()
-        res = densify(Path(tmp), DensifyOptions(views=views, max_size=size, weights=weights, device="cpu"))
+        res = densify(Path(tmp), DensifyOptions(views=views, max_size=size, weights=weights, device="cpu",
+                                                volume_mb=volume_mb))
     return {"stage": "densify", "max_size": size, "views": views, "images": views,
             "network_input": sorted(set(map(tuple, res.input_size.values()))),
-            "seconds": time.perf_counter() - t, "peak_rss_mb": peak_mb(), "peak_before_mb": before,
+            "volume_mb": volume_mb, "seconds": time.perf_counter() - t, "peak_rss_mb": peak_mb(),
+            "peak_before_mb": before,
             "malloc_tuning": os.environ.get("SDLMVS_MALLOC_TUNING", "1") != "0"}
 
 
@@ -69,22 +73,22 @@ class StagePeaks(logging.Handler):
             time.sleep(0.05)
 
 
-def reconstruct_one(work: Path, weights: str) -> dict:
+def reconstruct_one(work: Path, weights: str, photos: int, width: int, height: int) -> dict:
     from sdlmvs_colmap import logger
     from sdlmvs_colmap.reconstruct import ReconstructOptions, reconstruct
     from sdlmvs_colmap.synth import FlightOptions, write_flight
 
-    flight = work / "flight_12"
+    flight = work / f"flight_{photos}_{width}x{height}"
     if not (flight / "images").is_dir():
-        write_flight(flight, FlightOptions(n_images=12, width=640, height=480, seed=0))
+        write_flight(flight, FlightOptions(n_images=photos, width=width, height=height, seed=0))
     sampler = StagePeaks()
     logger.addHandler(sampler)
     logger.setLevel(logging.INFO)
     t = time.perf_counter()
-    reconstruct(flight / "images", work / "reconstruct", ReconstructOptions(max_size=640, weights=weights,
-                                                                           device="cpu", force=True))
+    reconstruct(flight / "images", work / "reconstruct", ReconstructOptions(weights=weights, device="cpu",
+                                                                           force=True))
     sampler.stop = True
-    return {"stage": "reconstruct", "images": 12, "photo": [640, 480], "seconds": time.perf_counter() - t,
+    return {"stage": "reconstruct", "images": photos, "photo": [width, height], "seconds": time.perf_counter() - t,
             "peak_rss_mb_per_stage": {k: round(v, 1) for k, v in sampler.peaks.items()},
             "peak_rss_mb": peak_mb()}
 
@@ -102,6 +106,10 @@ def main() -> None:
     ap.add_argument("--work", type=Path, required=True)
     ap.add_argument("--sizes", type=int, nargs="+", default=[800, 1600])
     ap.add_argument("--views", type=int, default=5)
+    ap.add_argument("--whole-sizes", type=int, nargs="*", default=[800],
+                    help="sizes also measured with whole-map cost volumes")
+    ap.add_argument("--photos", type=int, default=20, help="photos of the reconstruct flight")
+    ap.add_argument("--photo-size", type=int, nargs=2, default=(1600, 1200), metavar=("W", "H"))
     ap.add_argument("--weights", default="default")
     ap.add_argument("--skip-reconstruct", action="store_true")
     ap.add_argument("--one", nargs="+", help=argparse.SUPPRESS)  # internal: one measurement here
@@ -109,16 +117,22 @@ def main() -> None:
     os.environ.setdefault("GLOG_minloglevel", "1")
     if args.one:
         kind, *rest = args.one
-        res = densify_one(int(rest[0]), args.views, args.weights) if kind == "densify" else \
-            reconstruct_one(args.work, args.weights)
+        res = densify_one(int(rest[0]), args.views, args.weights, float(rest[1]) or None) if kind == "densify" \
+            else reconstruct_one(args.work, args.weights, args.photos, *args.photo_size)
         print(json.dumps(res))
         return
     args.work.mkdir(parents=True, exist_ok=True)
-    common = ["--work", str(args.work), "--views", str(args.views), "--weights", args.weights]
+    from sdlmvs_colmap.densify import DensifyOptions
+
+    common = ["--work", str(args.work), "--views", str(args.views), "--weights", args.weights,
+              "--photos", str(args.photos), "--photo-size", *map(str, args.photo_size)]
     out = {"densify": [], "reconstruct": None}
+    bands = str(DensifyOptions.volume_mb or 0)
     for size in args.sizes:
-        for tuning in ("1", "0"):
-            out["densify"].append(child([*common, "--one", "densify", str(size)], {"SDLMVS_MALLOC_TUNING": tuning}))
+        runs = [(bands, "1"), (bands, "0")] + ([("0", "1")] if size in args.whole_sizes else [])
+        for volume, tuning in runs:
+            out["densify"].append(child([*common, "--one", "densify", str(size), volume],
+                                        {"SDLMVS_MALLOC_TUNING": tuning}))
     if not args.skip_reconstruct:
         out["reconstruct"] = child([*common, "--one", "reconstruct"])
     print(json.dumps(out, indent=1))

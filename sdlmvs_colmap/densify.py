@@ -53,6 +53,9 @@ class DensifyOptions:
     filesystem every node sees).
     ``precision``: "fp32", or "bf16" to run the network under bfloat16 autocast (depths
     within millimetres of fp32, ``tests/test_bf16.py``; only slightly faster on the CPU).
+    ``volume_mb``: the memory bound of one network call: each stage's cost volume is built
+    in horizontal bands of at most this many MiB (``SDLMVS.forward``); peak memory grows
+    with it, not with ``max_size``. None: whole maps (the most memory, no band overlap).
     """
 
     views: int = 5
@@ -64,6 +67,7 @@ class DensifyOptions:
     max_reproj_px: float = 1.0
     max_rel_depth: float = 0.01
     precision: str = "fp32"
+    volume_mb: float | None = 32.0
     view_options: ViewOptions = field(default_factory=ViewOptions)
     # "local" (a Ray instance for this run) or a running cluster's "host:port": the network
     # and the filter run as Ray work (distributed.py); None runs here, in this process.
@@ -250,6 +254,7 @@ class DensifyJob:
     max_reproj_px: float
     max_rel_depth: float
     precision: str = "fp32"
+    volume_mb: float | None = None
 
     @property
     def stereo(self) -> Path:
@@ -269,7 +274,7 @@ class DensifyJob:
         sel = self.selections[name]
         group = [self.views[name]] + [self.views[s] for s in sel.sources]
         depth, conf, sigma, size = _run_network(self.model, self.device, group, self.dense, self.max_size,
-                                                (sel.depth_min, sel.depth_max), self.precision)
+                                                (sel.depth_min, sel.depth_max), self.precision, self.volume_mb)
         p = _paths(self.stereo, name)
         # the depth map last: once it exists, the image's other maps do too
         write_array(p["normal_photometric"], normals_from_depth(depth, _map_K(self.views[name], depth.shape)))
@@ -306,7 +311,7 @@ class DensifyJob:
 
 
 def _run_network(model, device: str, views: list[_View], dense: Path, max_size: int,
-                 depth_range: tuple[float, float], precision: str = "fp32"):
+                 depth_range: tuple[float, float], precision: str = "fp32", volume_mb: float | None = None):
     """One network call: returns depth, confidence, sigma (h, w) and the input size (w, h)."""
     ref = views[0]
     size = network_size(ref.width, ref.height, max_size, model.stride)
@@ -317,12 +322,13 @@ def _run_network(model, device: str, views: list[_View], dense: Path, max_size: 
             raise SdlmvsError(f"{v.name}: image is {rgb.shape[1]}x{rgb.shape[0]}, model says {v.width}x{v.height}")
         rgbs.append(rgb)
     depth, conf, sigma = infer_depth(model, device, rgbs, [v.K for v in views],
-                                     [v.cam_from_world for v in views], size, depth_range, precision)
+                                     [v.cam_from_world for v in views], size, depth_range, precision, volume_mb)
     return depth, conf, sigma, size
 
 
 def infer_depth(model, device: str, rgbs: list[np.ndarray], Ks: list[np.ndarray], Ts: list[np.ndarray],
-                size: tuple[int, int], depth_range: tuple[float, float], precision: str = "fp32"):
+                size: tuple[int, int], depth_range: tuple[float, float], precision: str = "fp32",
+                volume_mb: float | None = None):
     """Depth, confidence and sigma maps (h, w) of the reference ``rgbs[0]``.
 
     rgbs: (H_i, W_i, 3) uint8 RGB per view (reference first); Ks: pixel-centre K at each
@@ -330,7 +336,8 @@ def infer_depth(model, device: str, rgbs: list[np.ndarray], Ks: list[np.ndarray]
     stride; depth_range: (min, max) reference z in metres. Sources whose image x axis points
     against the reference's are turned by 180 degrees first; every view is resized to
     ``size`` and its K follows its own resize factors. Invalid depths are 0. precision:
-    "fp32" or "bf16" (autocast; the outputs are float32 either way).
+    "fp32" or "bf16" (autocast; the outputs are float32 either way). volume_mb: the
+    network's band budget (``SDLMVS.forward``).
     """
     import torch
 
@@ -353,7 +360,8 @@ def infer_depth(model, device: str, rgbs: list[np.ndarray], Ks: list[np.ndarray]
         raise SdlmvsError(f"precision must be fp32 or bf16, got {precision!r}")
     with torch.inference_mode(), torch.autocast(torch.device(device).type, dtype=torch.bfloat16,
                                                 enabled=precision == "bf16"):
-        out = model(images.to(device), intr.to(device), cfw.to(device), dmin.to(device), dmax.to(device))
+        out = model(images.to(device), intr.to(device), cfw.to(device), dmin.to(device), dmax.to(device),
+                    volume_mb=volume_mb)
     depth = out["depth"][0].float().cpu().numpy()
     conf = out["confidence"][0].float().cpu().numpy()
     sigma = out["sigma"][0].float().cpu().numpy()
@@ -424,7 +432,8 @@ def densify(ws: Path, opts: DensifyOptions = DensifyOptions(), model=None) -> De
     reused = [n for n in names if n not in todo]
     job = DensifyJob(dense=dense, views=views, selections=selections, max_size=opts.max_size,
                      device=device, weights=opts.weights, model=model, min_consistent=opts.min_consistent,
-                     max_reproj_px=opts.max_reproj_px, max_rel_depth=opts.max_rel_depth, precision=opts.precision)
+                     max_reproj_px=opts.max_reproj_px, max_rel_depth=opts.max_rel_depth, precision=opts.precision,
+                     volume_mb=opts.volume_mb)
     to_filter = [n for n in names if refilter or n in todo or any(s in todo for s in selections[n].sources)
                  or not all(_paths(stereo, n)[k].exists() for k in _GEOMETRIC)]
     if opts.ray:

@@ -50,7 +50,7 @@ class OracleModel(torch.nn.Module):
         self.depth_fn = depth_fn
         self.calls = []
 
-    def forward(self, images, intrinsics, cam_from_world, depth_min, depth_max):
+    def forward(self, images, intrinsics, cam_from_world, depth_min, depth_max, volume_mb=None):
         B, N, _, H, W = images.shape
         self.calls.append((N, H, W, float(depth_min[0]), float(depth_max[0])))
         K = intrinsics[0, 0].double().numpy()
@@ -254,7 +254,7 @@ def test_sources_from_the_opposite_flight_line_are_turned_to_the_reference_headi
     seen = {}
 
     class Spy(torch.nn.Module):
-        def forward(self, images, intrinsics, cam_from_world, dmin, dmax):
+        def forward(self, images, intrinsics, cam_from_world, dmin, dmax, volume_mb=None):
             seen.update(images=images, K=intrinsics, T=cam_from_world)
             z = torch.full((1, H, W), 40.0)
             return {"depth": z, "confidence": z * 0, "sigma": z * 0}

@@ -73,11 +73,11 @@ class KillOnce(OracleModel):
         super().__init__(plane_raycast)
         self.marker = marker
 
-    def forward(self, *args):
+    def forward(self, *args, **kwargs):
         if not self.marker.exists():
             self.marker.write_text(str(os.getpid()))
             os.kill(os.getpid(), signal.SIGKILL)  # as a crashed or preempted node would
-        return super().forward(*args)
+        return super().forward(*args, **kwargs)
 
 
 def test_a_worker_killed_mid_run_is_retried_and_the_maps_are_unchanged(tmp_path, local_ray):

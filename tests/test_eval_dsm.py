@@ -9,7 +9,7 @@ import rasterio
 from rasterio.transform import from_origin
 
 from sdlmvs_colmap.errors import SdlmvsError
-from sdlmvs_colmap.eval_dsm import EvalOptions, cloud_vs_dsm, eval_dsm
+from sdlmvs_colmap.eval_dsm import EvalOptions, cloud_grid_vs_dsm, cloud_vs_dsm, eval_dsm
 
 X0, Y1 = 500000.0, 5000100.0
 
@@ -124,3 +124,26 @@ def test_cloud_vs_dsm_point_by_point(tmp_path):
     r = cloud_vs_dsm(pts, gt, mask=_write(tmp_path / "m.tif", mask))
     assert r["n_on_dsm"] == int((e < X0 + 30).sum())
     assert cloud_vs_dsm(off_raster, gt) == {"n_points": 1, "n_on_dsm": 0}
+
+
+def test_cloud_grid_is_unfilled_and_takes_the_90th_percentile(tmp_path):
+    h = _scene(n=20)  # 20 x 20 cells of 1 m, ground at 100 m (no box in this corner)
+    gt = _write(tmp_path / "gt.tif", h)
+    rng = np.random.default_rng(0)
+    cols, rows = np.meshgrid(np.arange(20), np.arange(10))  # points over the north half only
+    xy = np.column_stack([X0 + cols.ravel() + 0.5, Y1 - rows.ravel() - 0.5])
+    # per cell 10 points: nine on the truth, one 0.4 m above; the 90th percentile interpolates
+    # between the highest true point and it: 100 + 0.1 * 0.4 = 100.04
+    pts = [np.column_stack([xy, np.full(len(xy), 100.0 + dz)]) for dz in [0.0] * 9 + [0.4]]
+    r = cloud_grid_vs_dsm(np.vstack(pts), gt)
+    assert r["n_region"] == 400 and r["n_compared"] == 200
+    assert r["completeness_1m"] == pytest.approx(0.5)  # empty cells are not filled
+    assert r["median_abs_dz"] == pytest.approx(0.04, abs=1e-6)
+    # ten more points at 103 m in 5 cells: their medians are 1.7 m off, no longer complete
+    far = np.column_stack([xy[:5], np.full(5, 103.0)])
+    assert cloud_grid_vs_dsm(np.vstack([*pts, *[far] * 10]), gt, percentile=50.0)["completeness_1m"] == \
+        pytest.approx(195 / 400)
+    mask = np.zeros((20, 20), np.uint8)
+    mask[:10] = 1
+    assert cloud_grid_vs_dsm(np.vstack(pts), gt, mask=_write(tmp_path / "m.tif", mask))["completeness_1m"] == 1.0
+    assert cloud_grid_vs_dsm(np.zeros((0, 3)), gt)["completeness_1m"] == 0.0

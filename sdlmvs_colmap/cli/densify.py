@@ -25,6 +25,9 @@ def register(subparsers) -> None:
     p.add_argument("--ray-threads", type=int, default=d.ray_threads, help="torch threads per Ray worker")
     p.add_argument("--precision", choices=("fp32", "bf16"), default=d.precision,
                    help="network arithmetic (bf16: bfloat16 autocast)")
+    p.add_argument("--volume-mb", type=float, default=d.volume_mb,
+                   help="memory bound: cost volumes are built in bands of at most this many MiB "
+                        "(0: whole maps, the most memory)")
     p.set_defaults(func=run)
 
 
@@ -37,5 +40,6 @@ def run(args) -> int:
 
     densify(args.ws, DensifyOptions(views=args.views, max_size=args.max_size, weights=args.weights,
                                     device=args.device, force=args.force, precision=args.precision,
-                                    ray=args.ray, ray_workers=args.ray_workers, ray_threads=args.ray_threads))
+                                    volume_mb=args.volume_mb or None, ray=args.ray, ray_workers=args.ray_workers,
+                                    ray_threads=args.ray_threads))
     return 0

@@ -14,6 +14,9 @@ from .pss import PSS
 from .warping import ref_to_src
 
 STAGE_SCALES = (0.25, 0.5, 1.0)
+# Context rows added above and below each band of a banded forward pass (multiple of 4, the
+# 3D U-Net's pooling): the U-Net's receptive field is about +-15 rows, the PSS head's +-2.
+BAND_HALO = 16
 
 
 def scale_intrinsics(K: torch.Tensor, s: float) -> torch.Tensor:
@@ -37,16 +40,50 @@ def photometric_confidence(prob: torch.Tensor) -> torch.Tensor:
     return mass4.gather(1, idx[:, None])[:, 0].clamp(0, 1)
 
 
+def band_rows(channels: int, planes: int, width: int, volume_mb: float | None) -> int | None:
+    """Rows per band so that one (channels, planes, rows, width) float32 feature volume stays
+    within ``volume_mb`` MiB: a multiple of 4, at least 4; None for no budget."""
+    if volume_mb is None:
+        return None
+    rows = int(volume_mb * 2**20 / (4 * channels * planes * width))
+    return max(4, rows // 4 * 4)
+
+
+def bands(h: int, rows: int | None, halo: int = BAND_HALO):
+    """Row ranges ``(start, stop, core_start, core_stop)`` covering ``[0, h)``: cores of ``rows``
+    rows, each read with ``halo`` rows of context on both sides (clipped to the map). With h,
+    rows and halo multiples of 4 every band is too, and its pooling cells are the whole map's."""
+    if rows is None or rows >= h:
+        yield 0, h, 0, h
+        return
+    for c0 in range(0, h, rows):
+        c1 = min(h, c0 + rows)
+        yield max(0, c0 - halo), min(h, c1 + halo), c0, c1
+
+
+def shift_rows(H: torch.Tensor, rows: int) -> torch.Tensor:
+    """``H`` (B, 4, 4) of :func:`ref_to_src` for a crop whose row 0 is row ``rows`` of the map:
+    ``(u d, (v + rows) d, d, 1) = S (u d, v d, d, 1)`` with ``S[1, 2] = rows``."""
+    S = torch.eye(4, dtype=H.dtype, device=H.device)
+    S[1, 2] = rows
+    return H @ S
+
+
 class SDLMVS(nn.Module):
     """Three-stage SDL-MVS network.
 
-    ``forward(images, intrinsics, cam_from_world, depth_min, depth_max)``:
+    ``forward(images, intrinsics, cam_from_world, depth_min, depth_max, volume_mb=None)``:
 
     * images: (B, N, 3, H, W) RGB in [0, 1]; view 0 is the reference, N >= 2;
       H and W multiples of :attr:`stride`.
     * intrinsics: (B, N, 3, 3) pixel-centre K at H x W; cam_from_world: (B, N, 4, 4),
       OpenCV axes, world -> camera.
     * depth_min, depth_max: (B,) metres, the reference camera's z range.
+    * volume_mb: inference memory bound. Each stage builds, regularises and reduces its cost
+      volume in horizontal bands whose (C, D, rows, w) feature volume is at most this many
+      MiB (plus :data:`BAND_HALO` context rows on each side, so a band sees what the whole
+      map would; the outputs differ from one pass by millimetres, ``tests/test_model.py``).
+      In eval mode the feature pyramid also runs one view at a time. None: one band.
 
     Returns ``{"depth", "confidence", "sigma"}`` each (B, H, W) (metres, [0, 1], metres)
     and ``"stages"``: per stage ``{"depth", "confidence", "sigma", "hypotheses"}`` with
@@ -69,10 +106,15 @@ class SDLMVS(nn.Module):
         self.dhd = DHD(config)
 
     def forward(self, images: torch.Tensor, intrinsics: torch.Tensor, cam_from_world: torch.Tensor,
-                depth_min: torch.Tensor, depth_max: torch.Tensor) -> dict:
+                depth_min: torch.Tensor, depth_max: torch.Tensor, volume_mb: float | None = None) -> dict:
         self._check_inputs(images, intrinsics, cam_from_world, depth_min, depth_max)
         B, N, _, H, W = images.shape
-        feats = self.features(images.flatten(0, 1))
+        if self.training:  # batch norm statistics over all views at once
+            feats = self.features(images.flatten(0, 1))
+        else:  # the same outputs, with one view's full-resolution activations alive at a time
+            per_view = [self.features(images[:, i]) for i in range(N)]
+            feats = [torch.stack([f[k] for f in per_view], 1).flatten(0, 1) for k in range(3)]
+            del per_view
         intrinsics = intrinsics.float()
         cam_from_world = cam_from_world.float()
         depth_min = depth_min.float()
@@ -87,15 +129,29 @@ class SDLMVS(nn.Module):
                   for i in range(1, N)]
             with torch.autocast(images.device.type, enabled=False):
                 hyps, centre = self.dhd(k, depth_min, depth_max, (h, w), depth, sigma)
-            volume = self.pss[k](f[:, 0], [f[:, i] for i in range(1, N)], Hs, hyps, centre)
-            logits = self.regularization[k](volume)
-            prob = torch.softmax(logits.float(), 1)
-            depth, sigma = depth_statistics(prob, hyps)
-            stages.append({"depth": depth, "sigma": sigma, "confidence": photometric_confidence(prob),
-                           "hypotheses": hyps})
+            rows = band_rows(f.shape[2], hyps.shape[1], w, volume_mb)
+            parts = [self._stage_band(k, f, Hs, hyps, centre, s0, s1, c0, c1)
+                     for s0, s1, c0, c1 in bands(h, rows)]
+            depth, sigma, conf = (torch.cat(maps, 1) for maps in zip(*parts))
+            stages.append({"depth": depth, "sigma": sigma, "confidence": conf, "hypotheses": hyps})
         last = stages[-1]
         return {"depth": last["depth"], "confidence": last["confidence"], "sigma": last["sigma"],
                 "stages": stages}
+
+    def _stage_band(self, k: int, f: torch.Tensor, Hs: list[torch.Tensor], hyps: torch.Tensor,
+                    centre: torch.Tensor, s0: int, s1: int, c0: int, c1: int):
+        """Depth, sigma and confidence (B, c1 - c0, w) of stage ``k`` for rows [c0, c1), from
+        the band of rows [s0, s1) of the reference (the sources stay whole)."""
+        N = f.shape[1]
+        Hb = [shift_rows(H, s0) for H in Hs] if s0 else Hs
+        hb = hyps[:, :, s0:s1]
+        volume = self.pss[k](f[:, 0, :, s0:s1], [f[:, i] for i in range(1, N)], Hb, hb, centre[:, s0:s1])
+        logits = self.regularization[k](volume)
+        del volume
+        prob = torch.softmax(logits.float(), 1)
+        depth, sigma = depth_statistics(prob, hb)
+        core = slice(c0 - s0, c1 - s0)
+        return depth[:, core], sigma[:, core], photometric_confidence(prob)[:, core]
 
     def _check_inputs(self, images, intrinsics, cam_from_world, depth_min, depth_max):
         if images.dim() != 5 or images.shape[2] != 3:
