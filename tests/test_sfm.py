@@ -1,4 +1,7 @@
-"""run_sfm end to end on four real drone photos (downscaled), and the CLI's user errors."""
+"""run_sfm end to end on four real drone photos (downscaled), and the CLI's user errors.
+
+The photos are a fixture of the repository (``tests/data/brighton``: four Brighton Beach
+photos at 1000 px with their EXIF and XMP), so these tests need no ``../shared``."""
 import json
 from pathlib import Path
 
@@ -11,8 +14,7 @@ from sdlmvs_colmap.cli import main
 from sdlmvs_colmap.errors import SdlmvsError
 from sdlmvs_colmap.sfm import SfmOptions, _matcher_for, run_sfm
 
-# shared/ lies beside the repository (development and CI checkouts alike).
-BRIGHTON = Path(__file__).resolve().parents[2] / "shared" / "data" / "brighton_beach" / "images"
+BRIGHTON = Path(__file__).resolve().parent / "data" / "brighton"
 PHOTOS = ["DJI_0019.JPG", "DJI_0020.JPG", "DJI_0021.JPG", "DJI_0022.JPG"]
 
 
