@@ -1,6 +1,7 @@
 """Real photos: ``sdlmvs reconstruct`` on Brighton Beach, and its DSM against two references.
 
     nice -n 5 .venv/bin/python bench/brighton_products.py --out /tmp/brighton [--max-size 1600]
+    nice -n 5 .venv/bin/python bench/brighton_products.py --out /tmp/brighton_adapt --adapt 5 --from /tmp/brighton
 
 1. Runs reconstruct on the 18 photos (skipped when ``--out`` already holds a finished run).
 2. DSM vs the SfM tie points: dsm.tif sampled at every sparse point's (E, N), dz = DSM - z.
@@ -8,6 +9,8 @@
    ground truth): the ODM points are gridded like ours (75th percentile per cell) and compared
    with eval-dsm, raw and after a vertical bias + horizontal shift search (the two
    georegistrations differ by GPS error).
+``--adapt M`` runs ``reconstruct --adapt M``; with ``--from RUN`` it starts from that run's
+SfM and undistortion (same poses), so the two DSMs differ by the dense step alone.
 Prints one JSON object.
 """
 from __future__ import annotations
@@ -69,14 +72,22 @@ def main() -> None:
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--max-size", type=int, default=1600)
     ap.add_argument("--views", type=int, default=5)
+    ap.add_argument("--adapt", type=float, default=None, metavar="MINUTES")
+    ap.add_argument("--from", dest="base", type=Path, default=None, help="reuse this run's SfM and undistortion")
     args = ap.parse_args()
     t0 = time.perf_counter()
     if not (args.out / "report.json").exists():
+        if args.base is not None:
+            from _reuse import copy_sparse_run
+
+            copy_sparse_run(args.base, args.out)
         cmd = [sys.executable, "-m", "sdlmvs_colmap", "reconstruct", str(DATA / "images"), "-o", str(args.out),
                "--max-size", str(args.max_size), "--views", str(args.views)]
+        cmd += ["--adapt", str(args.adapt)] if args.adapt else []
         subprocess.run(cmd, check=True)
     report = json.loads((args.out / "report.json").read_text())
     print(json.dumps({
+        "adapt_minutes": args.adapt, "from": None if args.base is None else str(args.base),
         "seconds_this_run": round(time.perf_counter() - t0, 1),
         "seconds_per_stage": {k: round(v["seconds"], 1) for k, v in report["stages"].items()},
         "registered": f"{report['images']['registered']}/{report['images']['total']}",

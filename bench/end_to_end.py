@@ -43,11 +43,20 @@ def main() -> None:
     ap.add_argument("--oblique", action="store_true", help="photos tilted 30 deg in turn (an oblique survey)")
     ap.add_argument("--gps", choices=("consumer", "rtk"), default="consumer")
     ap.add_argument("--adapt", type=float, default=None, help="reconstruct --adapt MINUTES")
+    ap.add_argument("--from", dest="base", type=Path, default=None,
+                    help="an earlier --work of the same flight: reuse its flight, SfM and undistortion")
     ap.add_argument("--reuse", action="store_true", help="score an existing run in --work instead of rerunning")
     args = ap.parse_args()
     width, height = (int(v) for v in args.size.lower().split("x"))
     work = args.work or Path(tempfile.mkdtemp(prefix="sdlmvs_e2e_"))
     flight, out = work / "flight", work / "out"
+    if args.base is not None and not (out / "report.json").exists():
+        from _reuse import copy_sparse_run  # bench/ sibling
+
+        work.mkdir(parents=True, exist_ok=True)
+        if not flight.exists():
+            flight.symlink_to((args.base / "flight").resolve())
+        copy_sparse_run(args.base / "out", out)
 
     if not (flight / "truth.json").exists():
         from sdlmvs_colmap.synth import FlightOptions, write_flight
@@ -58,7 +67,8 @@ def main() -> None:
     if not (args.reuse and (out / "report.json").exists()):
         t0 = time.perf_counter()
         cmd = [sys.executable, "-m", "sdlmvs_colmap", "-q", "reconstruct", str(flight / "images"), "-o", str(out),
-               "--views", str(args.views), "--max-size", str(args.max_size), "--weights", args.weights, "--force"]
+               "--views", str(args.views), "--max-size", str(args.max_size), "--weights", args.weights]
+        cmd += [] if args.base is not None else ["--force"]
         cmd += ["--adapt", str(args.adapt)] if args.adapt else []
         proc = subprocess.run(cmd, capture_output=True, text=True)
         wall = time.perf_counter() - t0

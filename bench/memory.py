@@ -5,8 +5,9 @@
 Every measurement runs in its own subprocess, so a peak is that run's alone. densify: a
 synthetic nadir workspace of ``--views`` 1600 x 1200 photos (random texture, as
 ``densify_speed.py``) densified at each ``--sizes`` long side on the CPU with the default
-band budget (``DensifyOptions.volume_mb``), with glibc's buffer reuse on (the default) and
-off (``SDLMVS_MALLOC_TUNING=0``), and at ``--whole-sizes`` also with whole-map cost volumes
+band budget (``DensifyOptions.volume_mb``), with glibc's buffer reuse on (the default) and,
+at ``--plain-malloc-sizes``, off (``SDLMVS_MALLOC_TUNING=0``), and at ``--whole-sizes`` also
+with whole-map cost volumes
 (``--volume-mb 0``, the behaviour before bands). reconstruct: a ``--photos`` synthetic flight
 (default 20 photos of 1600 x 1200, reconstruct's defaults: 800-px depth maps on a CPU); a
 sampler thread records the largest RSS seen while each stage runs. Prints JSON (MB = 2**20 bytes).
@@ -108,6 +109,8 @@ def main() -> None:
     ap.add_argument("--views", type=int, default=5)
     ap.add_argument("--whole-sizes", type=int, nargs="*", default=[800],
                     help="sizes also measured with whole-map cost volumes")
+    ap.add_argument("--plain-malloc-sizes", type=int, nargs="*", default=[800],
+                    help="sizes also measured with SDLMVS_MALLOC_TUNING=0")
     ap.add_argument("--photos", type=int, default=20, help="photos of the reconstruct flight")
     ap.add_argument("--photo-size", type=int, nargs=2, default=(1600, 1200), metavar=("W", "H"))
     ap.add_argument("--weights", default="default")
@@ -129,7 +132,8 @@ def main() -> None:
     out = {"densify": [], "reconstruct": None}
     bands = str(DensifyOptions.volume_mb or 0)
     for size in args.sizes:
-        runs = [(bands, "1"), (bands, "0")] + ([("0", "1")] if size in args.whole_sizes else [])
+        runs = [(bands, "1")] + ([(bands, "0")] if size in args.plain_malloc_sizes else []) \
+            + ([("0", "1")] if size in args.whole_sizes else [])
         for volume, tuning in runs:
             out["densify"].append(child([*common, "--one", "densify", str(size), volume],
                                         {"SDLMVS_MALLOC_TUNING": tuning}))

@@ -67,7 +67,7 @@ class DensifyOptions:
     max_reproj_px: float = 1.0
     max_rel_depth: float = 0.01
     precision: str = "fp32"
-    volume_mb: float | None = 32.0
+    volume_mb: float | None = 24.0
     view_options: ViewOptions = field(default_factory=ViewOptions)
     # "local" (a Ray instance for this run) or a running cluster's "host:port": the network
     # and the filter run as Ray work (distributed.py); None runs here, in this process.

@@ -130,3 +130,28 @@ def test_hand_written_backwards_match_autograd():
         assert torch.autograd.gradcheck(_Variance.apply, (first, *ys))
     assert torch.autograd.gradcheck(_PointMix.apply, (torch.randn(1, 2, 3, 4, 5, 6, **d), torch.rand(1, 3, 5, 6, **d)))
     assert torch.autograd.gradcheck(_ViewMix.apply, (torch.rand(1, 3, 5, 6, **d), torch.randn(1, 2, 5, 6, **d), *ys))
+
+
+@pytest.mark.parametrize("mode", ["both", "3d", "2d"])
+def test_streamed_inference_volume_equals_the_autograd_path(mode):
+    """Without autograd, PSS accumulates the volume one source and one point at a time
+    (memory); it must give the training path's cost volume."""
+    torch.manual_seed(2)
+    h, w, C, D = 16, 24, 6, 5
+    K, T_ref, T_src = _stereo_pair(h, w)
+    T2 = T_src.clone()
+    T2[1, 3] = 1.0
+    Hs = [ref_to_src(K[None], T_ref[None], K[None], T[None]) for T in (T_src, T2, T_src)]
+    pss = PSS(C, mode=mode, points=3, seed=4)
+    with torch.no_grad():  # non-zero offsets and weights, so every term is exercised
+        pss.head[-1].weight.normal_(0, 0.3)
+        pss.head[-1].bias.normal_(0, 0.3)
+    ref, srcs = torch.randn(1, C, h, w), [torch.randn(1, C, h, w) for _ in Hs]
+    hyps = torch.linspace(8.0, 14.0, D).view(1, D, 1, 1).expand(1, D, h, w).contiguous()
+    centre = hyps.mean(1)
+    with torch.enable_grad():
+        reference = pss(ref, srcs, Hs, hyps, centre).detach()
+    with torch.no_grad():
+        streamed = pss(ref, srcs, Hs, hyps, centre)
+    assert reference.abs().mean() > 0.1
+    torch.testing.assert_close(streamed, reference, atol=1e-5, rtol=1e-4)

@@ -82,7 +82,8 @@ class SDLMVS(nn.Module):
     * volume_mb: inference memory bound. Each stage builds, regularises and reduces its cost
       volume in horizontal bands whose (C, D, rows, w) feature volume is at most this many
       MiB (plus :data:`BAND_HALO` context rows on each side, so a band sees what the whole
-      map would; the outputs differ from one pass by millimetres, ``tests/test_model.py``).
+      map would; ``bench/flight_depth.py --volume-mb 0 32``: median difference from one pass
+      8 um, 99th percentile 2.5 mm, ``tests/test_bands.py``).
       In eval mode the feature pyramid also runs one view at a time. None: one band.
 
     Returns ``{"depth", "confidence", "sigma"}`` each (B, H, W) (metres, [0, 1], metres)

@@ -82,6 +82,8 @@ class PSS(nn.Module):
         if self.mode == "off":
             ys = (homography_warp(src, H, hyps) for src, H in zip(srcs, Hs))
             return _variance(ref[:, :, None], ys, n_views)
+        if not torch.is_grad_enabled():
+            return self._streamed(ref, srcs, Hs, hyps, centre)
         logits = [self.ref_logit(ref)[:, 0]]
         ys = []
         for src, H in zip(srcs, Hs):
@@ -91,12 +93,45 @@ class PSS(nn.Module):
         fused = _ViewMix.apply(torch.softmax(torch.stack(logits, 1), 1), ref, *ys)
         return _variance(fused, ys, n_views)
 
-    def sample_source(self, ref: torch.Tensor, src: torch.Tensor, H: torch.Tensor, hyps: torch.Tensor,
-                      centre: torch.Tensor):
-        """Deformably sampled source volume ``Y_i`` (B, C, D, h, w) and its view logit (B, h, w)."""
-        B, D, h, w = hyps.shape
+    def _streamed(self, ref, srcs, Hs, hyps, centre) -> torch.Tensor:
+        """:meth:`forward` without autograd, holding 5 volumes instead of N + 3: the view
+        weights need only the (2D) heads, so ``F^_1``, the sum and the sum of squares of the
+        ``Y_i`` are accumulated one source, and one 2D point, at a time."""
+        raws = [self.predict(ref, src, H, centre) for src, H in zip(srcs, Hs)]
+        w = torch.softmax(torch.stack([self.ref_logit(ref)[:, 0]] + [r[:, -1] for r in raws], 1), 1)
+        fused = total = sq = None
+        for i, (src, H, raw) in enumerate(zip(srcs, Hs, raws), start=1):
+            x, y, off, pw = self.sample_points(raw, H, hyps)
+            if off is None:
+                vol = sample(src, x, y)
+            else:
+                vol = None
+                for p in range(self.points):
+                    s = sample(src, x + off[:, p, 0, None], y + off[:, p, 1, None])
+                    vol = s.mul_(pw[:, p, None, None]) if vol is None else vol.addcmul_(s, pw[:, p, None, None])
+                    del s
+            if fused is None:
+                fused = (vol * w[:, 1, None, None]).addcmul_(ref[:, :, None], w[:, 0, None, None])
+                total, sq = vol.clone(), vol * vol
+            else:
+                fused.addcmul_(vol, w[:, i, None, None])
+                total.add_(vol)
+                sq.addcmul_(vol, vol)
+            del vol
+        n = len(srcs) + 1
+        mean = total.add_(fused).div_(n)
+        return sq.addcmul_(fused, fused).div_(n).addcmul_(mean, mean, value=-1)
+
+    def predict(self, ref: torch.Tensor, src: torch.Tensor, H: torch.Tensor, centre: torch.Tensor) -> torch.Tensor:
+        """Raw head output (B, n_out, h, w) from the source aligned at ``centre``; the last
+        channel is the view logit."""
         aligned = homography_warp(src, H, centre[:, None])[:, :, 0]
-        raw = self.head(torch.cat([ref, aligned], 1)).float()
+        return self.head(torch.cat([ref, aligned], 1)).float()
+
+    def sample_points(self, raw: torch.Tensor, H: torch.Tensor, hyps: torch.Tensor):
+        """Source coordinates of the frustum points: x, y (B, D, h, w), and with 2D points
+        their offsets (B, P, 2, h, w) and softmax weights (B, P, h, w) (else None, None)."""
+        B, D, h, w = hyps.shape
         u, v = pixel_grid(h, w, hyps.device)
         depth = hyps.float()
         k = 0
@@ -109,13 +144,21 @@ class PSS(nn.Module):
             k = 3
         x, y = project(H, u[:, None], v[:, None], depth)  # (B, D, h, w)
         if not self.use_2d:
-            return sample(src, x, y), raw[:, k]
+            return x, y, None, None
         P = self.points
         off = self.max_offset_px * torch.tanh(raw[:, k:k + 2 * P]).view(B, P, 2, h, w)
-        weights = torch.softmax(raw[:, k + 2 * P:k + 3 * P], 1)  # (B, P, h, w)
+        return x, y, off, torch.softmax(raw[:, k + 2 * P:k + 3 * P], 1)
+
+    def sample_source(self, ref: torch.Tensor, src: torch.Tensor, H: torch.Tensor, hyps: torch.Tensor,
+                      centre: torch.Tensor):
+        """Deformably sampled source volume ``Y_i`` (B, C, D, h, w) and its view logit (B, h, w)."""
+        raw = self.predict(ref, src, H, centre)
+        x, y, off, weights = self.sample_points(raw, H, hyps)
+        if off is None:
+            return sample(src, x, y), raw[:, -1]
         # points as a leading axis: (B, P, D, h, w) coordinates, one grid_sample for all of them
         vol = sample(src, x[:, None] + off[:, :, 0, None], y[:, None] + off[:, :, 1, None])  # (B, C, P, D, h, w)
-        return _PointMix.apply(vol, weights), raw[:, k + 3 * P]
+        return _PointMix.apply(vol, weights), raw[:, -1]
 
 
 class _PointMix(torch.autograd.Function):
