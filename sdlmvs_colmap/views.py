@@ -3,6 +3,14 @@
 Sources follow COLMAP's PatchMatch heuristic (``mvs/model.cc``): rank the other images by
 the number of 3D points they share with the reference, after dropping pairs whose 75th
 percentile triangulation angle is below 1 degree (too little parallax to measure depth).
+One change: the shared-point count is down-weighted by the angle between the two optical
+axes beyond ``axis_angle_free_deg`` (a half-Gaussian of ``axis_angle_sigma_deg``). The
+network was trained on near-parallel views (plane-sweep stereo compares patches that look
+alike); PatchMatch picks its sources per pixel and copes, but a whole-image network fed an
+oblique photo and one tilted the other way sees two different pictures of the same facade.
+On nadir flights all axes are within a few degrees and nothing changes; on an oblique
+survey (photos tilted forward, right, back, left in turn) sources tilted the same way are
+preferred, and the others only fill in.
 The depth range is the 1st-99th percentile of the reference's sparse point depths, widened
 by 0.75 / 1.25. An image that sees too few points takes its range from its sources
 (union of their ranges) and is flagged ``fallback``.
@@ -28,6 +36,8 @@ class ViewOptions:
     depth_percentiles: tuple[float, float] = (1.0, 99.0)
     depth_widen: tuple[float, float] = (0.75, 1.25)
     min_points: int = 20
+    axis_angle_free_deg: float = 15.0  # optical axes this close count fully
+    axis_angle_sigma_deg: float = 10.0  # beyond that, weight exp(-excess^2 / 2 sigma^2)
 
 
 @dataclass
@@ -37,7 +47,7 @@ class ViewSelection:
     depth_max: float
     fallback: bool  # depth range borrowed from neighbours (too few own points)
     n_points: int  # sparse points seen by the reference
-    scores: list[int]  # shared 3D points per source
+    scores: list[float]  # shared 3D points per source, weighted by the optical-axis angle
 
 
 def _pose_data(rec):
@@ -48,6 +58,13 @@ def _pose_data(rec):
         pids = np.array([p.point3D_id for p in im.points2D if p.has_point3D()], dtype=np.int64)
         out[img_id] = (im.name, np.asarray(im.projection_center()), im.cam_from_world().matrix(), np.unique(pids))
     return out
+
+
+def _axis_weight(Ti: np.ndarray, Tj: np.ndarray, opts: ViewOptions) -> float:
+    """Weight in (0, 1] of a pair from the angle between the optical axes (rows 2 of R)."""
+    cos = float(np.clip(np.dot(Ti[2, :3], Tj[2, :3]), -1.0, 1.0))
+    excess = max(0.0, np.degrees(np.arccos(cos)) - opts.axis_angle_free_deg)
+    return float(np.exp(-0.5 * (excess / opts.axis_angle_sigma_deg) ** 2))
 
 
 def select_views(rec, opts: ViewOptions = ViewOptions()) -> dict[str, ViewSelection]:
@@ -81,7 +98,7 @@ def select_views(rec, opts: ViewOptions = ViewOptions()) -> dict[str, ViewSelect
             ri, rj = pts - data[i][1], pts - data[j][1]
             cos = np.sum(ri * rj, 1) / (np.linalg.norm(ri, axis=1) * np.linalg.norm(rj, axis=1) + 1e-12)
             if np.percentile(np.arccos(np.clip(cos, -1, 1)), opts.angle_percentile) >= min_angle:
-                score[i][j] = score[j][i] = len(shared)
+                score[i][j] = score[j][i] = len(shared) * _axis_weight(data[i][2], data[j][2], opts)
 
     own: dict[int, tuple[float, float] | None] = {}
     for i in ids:

@@ -88,3 +88,32 @@ def test_image_with_few_points_borrows_its_neighbours_range(flight):
 def test_bad_view_count_is_a_user_error(flight):
     with pytest.raises(SdlmvsError, match="at least 2"):
         select_views(flight[0], ViewOptions(num_views=1))
+
+
+def _tilted(C, pitch_deg):
+    """A camera at C looking down, pitched forward (towards +x) by ``pitch_deg``."""
+    a = np.radians(pitch_deg)
+    R_down = np.diag([1.0, -1.0, -1.0])
+    tilt = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])  # about camera y
+    T = np.eye(4)
+    T[:3, :3] = tilt.T @ R_down
+    T[:3, 3] = -T[:3, :3] @ np.asarray(C, float)
+    return T
+
+
+def test_oblique_sources_tilted_the_same_way_are_preferred():
+    """An oblique reference: a source tilted the other way that shares more points ranks
+    below one tilted alike; nadir-only selection (the whole suite above) is unchanged."""
+    rng = np.random.default_rng(1)
+    K = np.array([[800.0, 0, 399.5], [0, 800.0, 299.5], [0, 0, 1]])
+    cams = [{"name": n, "K": K, "cam_from_world": T, "width": 800, "height": 600} for n, T in [
+        ("ref.jpg", _tilted((0, 0, ALT), 30)),
+        ("same.jpg", _tilted((20, 0, ALT), 30)),        # 20 m further on, tilted alike
+        ("facing.jpg", _tilted((115, 0, ALT), -30)),     # looks back at the same ground
+    ]]
+    pts = np.c_[rng.uniform(0, 120, 20000), rng.uniform(-40, 40, 20000), rng.normal(0, 1.0, 20000)]
+    rec = reconstruction_from_poses(cams, pts)
+    flat = select_views(rec, ViewOptions(num_views=2, axis_angle_sigma_deg=1e9))  # shared points alone
+    sel = select_views(rec, ViewOptions(num_views=2))
+    assert flat["ref.jpg"].sources == ["facing.jpg"]  # the count alone picks the opposite tilt
+    assert sel["ref.jpg"].sources == ["same.jpg"]
