@@ -35,6 +35,7 @@ from .images import discover_images
 from .mesh import MeshOptions, mesh
 from .model.weights import resolve_weights, weights_checksum
 from .sfm import SfmOptions, run_sfm
+from .split import SplitOptions
 from .undistort import UndistortOptions, undistort
 
 STATE_DIR = ".sdlmvs"
@@ -62,6 +63,9 @@ class ReconstructOptions:
     ray: str | None = None  # densify on Ray: "local" or a cluster address (DensifyOptions.ray)
     sfm: SfmOptions = field(default_factory=SfmOptions)
     fusion: FusionOptions = field(default_factory=FusionOptions)
+    # Photos per block: a flight with more photos takes the split-merge path (split.py).
+    split: int | None = None
+    split_options: SplitOptions | None = None  # None: SplitOptions() defaults
 
 
 @dataclass
@@ -196,7 +200,12 @@ def reconstruct(images: Path, out: Path, opts: ReconstructOptions | None = None)
     logger.setLevel(min(old_level or logging.INFO, logging.INFO))
     logger.info("sdlmvs-colmap %s: %s -> %s on %s", __version__, images, out, device)
     try:
-        report = _run_stages(images, out, opts, device, state)
+        if opts.split is not None and len(files) > opts.split:
+            from .split import run_split
+
+            report = run_split(images, out, opts, device, state)
+        else:
+            report = _run_stages(images, out, opts, device, state)
     finally:
         logger.removeHandler(log_handler)
         logger.setLevel(old_level)

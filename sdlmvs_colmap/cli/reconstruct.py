@@ -28,6 +28,9 @@ def register(subparsers) -> None:
                    help="fine-tune the network on these photos (self-supervised) for MINUTES before densify")
     p.add_argument("--ray", metavar="ADDRESS|local", default=None,
                    help="densify on Ray ('local' or a running cluster's HOST:PORT), see `sdlmvs densify --help`")
+    p.add_argument("--split", type=int, default=None, metavar="N",
+                   help="large flights: overlapping blocks of about N photos each (SfM and densify per block, "
+                        "products merged by area tile); flights of N photos or fewer run as one block")
     add_gcp_arguments(p)
     p.add_argument("--force", action="store_true",
                    help="redo every stage; also allows writing into a folder that holds something else")
@@ -41,6 +44,7 @@ def run(args) -> int:
     reconstruct(args.images, args.output, ReconstructOptions(
         views=args.views, max_size=args.max_size, depth_size=args.depth_size, device=args.device, dsm_gsd=args.dsm_gsd,
         weights=args.weights, force=args.force, mesh_method=args.mesh, adapt_minutes=args.adapt, ray=args.ray,
+        split=args.split,
         sfm=SfmOptions(refine_intrinsics=not args.fixed_intrinsics, gcp_file=args.gcp,
                        georef=georef_options(args))))
     return 0

@@ -1,0 +1,209 @@
+"""Split-merge of large flights (split.py): block planning, alignment, and a tiny flight
+split into two blocks that must give one continuous DSM."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from sdlmvs_colmap.split import (Sim3, SplitOptions, _owners, _robust_similarity, plan_blocks_gps,
+                                 plan_blocks_graph)
+
+
+def _grid(rows: int, cols: int, dx: float = 20.0, dy: float = 12.0, noise: float = 0.8, seed: int = 0):
+    """A serpentine survey's photo positions (GPS noise added) and names."""
+    rng = np.random.default_rng(seed)
+    xy = np.array([(c * dx, r * dy) for c in range(cols) for r in range(rows)], float)
+    xy += rng.normal(0, noise, xy.shape)
+    return [f"IMG_{i:04d}.JPG" for i in range(len(xy))], xy
+
+
+@pytest.mark.parametrize("n_per_block", [10, 17, 40])
+def test_gps_plan_covers_every_photo_once_in_a_core_and_respects_the_size(n_per_block):
+    names, xy = _grid(12, 10)
+    blocks = plan_blocks_gps(names, xy, n_per_block, margin=25.0)
+    assert len(blocks) == int(np.ceil(len(names) / n_per_block))
+    cores = [n for b in blocks for n in b.core]
+    assert sorted(cores) == sorted(names)  # every photo in exactly one core
+    for b in blocks:
+        assert len(b.core) <= n_per_block
+        assert set(b.core) <= set(b.images)
+    # The core rectangles tile the plane: each photo's position lies in its own block's core only.
+    index = {n: i for i, n in enumerate(names)}
+    own = _owners(xy, blocks, None)
+    for k, b in enumerate(blocks):
+        assert all(own[index[n]] == k for n in b.core)
+
+
+def test_gps_plan_overlaps_neighbours_by_the_margin():
+    names, xy = _grid(12, 10)
+    blocks = plan_blocks_gps(names, xy, 40, margin=25.0)
+    pos = dict(zip(names, xy))
+    for b in blocks:
+        x0, y0, x1, y1 = b.rect
+        extra = set(b.images) - set(b.core)
+        assert extra, f"{b.name} has no overlap photos"
+        for n in extra:  # overlap photos lie outside the core, within the margin of it
+            x, y = pos[n]
+            assert not (x0 <= x < x1 and y0 <= y < y1)
+            assert x0 - 25 <= x < x1 + 25 and y0 - 25 <= y < y1 + 25
+    # Neighbouring blocks share photos (what alignment needs): the share graph is connected.
+    shared = {(a, b) for a in range(len(blocks)) for b in range(len(blocks))
+              if a != b and set(blocks[a].images) & set(blocks[b].images)}
+    seen, todo = {0}, [0]
+    while todo:
+        a = todo.pop()
+        for (p, q) in shared:
+            if p == a and q not in seen:
+                seen.add(q)
+                todo.append(q)
+    assert seen == set(range(len(blocks)))
+    # No margin, no overlap.
+    assert all(set(b.images) == set(b.core) for b in plan_blocks_gps(names, xy, 40, margin=0.0))
+
+
+def test_gps_plan_is_deterministic_and_independent_of_the_input_order():
+    names, xy = _grid(9, 8, seed=3)
+    a = plan_blocks_gps(names, xy, 20, 30.0)
+    perm = np.random.default_rng(1).permutation(len(names))
+    b = plan_blocks_gps([names[i] for i in perm], xy[perm], 20, 30.0)
+    assert [(x.name, x.core, x.images, x.rect) for x in a] == [(x.name, x.core, x.images, x.rect) for x in b]
+
+
+def test_gps_plan_cuts_between_rows_not_through_them():
+    # 6 lines along y, 10 photos each; 2 blocks: the cut must fall between two lines (x gap).
+    names, xy = _grid(10, 6, dx=40.0, dy=12.0, noise=0.8)
+    blocks = plan_blocks_gps(names, xy, 30, 0.0)
+    cols = {n: int(round(x / 40.0)) for n, (x, _) in zip(names, xy)}
+    for b in blocks:
+        lines = {cols[n] for n in b.core}
+        assert all(sum(cols[n] == c for n in b.core) == 10 for c in lines)  # whole lines per core
+
+
+def test_graph_plan_separates_two_clusters_and_grows_an_overlap():
+    # Two chains of 12 photos linked by one weak bridge: the cut must go through the bridge.
+    n = 24
+    W = np.zeros((n, n))
+    for i in range(n - 1):
+        W[i, i + 1] = W[i + 1, i] = 200.0
+        if i + 2 < n:
+            W[i, i + 2] = W[i + 2, i] = 80.0
+    W[11, 12] = W[12, 11] = 5.0
+    W[10, 12] = W[12, 10] = W[11, 13] = W[13, 11] = 0.0
+    names = [f"P{i:02d}.jpg" for i in range(n)]
+    blocks = plan_blocks_graph(names, W, 12, overlap=0.25)
+    assert sorted(sorted(b.core) for b in blocks) == [names[:12], names[12:]]
+    for b in blocks:
+        extra = set(b.images) - set(b.core)
+        assert 1 <= len(extra) <= 3
+    assert plan_blocks_graph(names, W, 12, 0.25)[0].images == blocks[0].images
+
+
+def test_plan_rejects_a_silly_block_size():
+    from sdlmvs_colmap.errors import SdlmvsError
+
+    names, xy = _grid(3, 3)
+    with pytest.raises(SdlmvsError, match="at least 2 photos"):
+        plan_blocks_gps(names, xy, 1, 10.0)
+
+
+def test_robust_similarity_recovers_a_block_offset_despite_outliers():
+    rng = np.random.default_rng(0)
+    src = rng.uniform(-50, 50, (300, 3)) * [1, 1, 0.2]
+    a = np.radians(0.3)
+    R = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    true = Sim3(1.002, R, np.array([0.8, -0.4, 1.3]))
+    dst = true.apply(src) + rng.normal(0, 0.01, src.shape)
+    dst[:20] += rng.normal(0, 5, (20, 3))  # wrong correspondences
+    sim, keep = _robust_similarity(src, dst, SplitOptions())
+    assert keep[20:].mean() > 0.95 and keep[:20].mean() < 0.3
+    probe = rng.uniform(-50, 50, (10, 3))
+    assert np.abs(sim.apply(probe) - true.apply(probe)).max() < 0.02
+
+
+@pytest.fixture(scope="module")
+def split_run(tmp_path_factory):
+    """A 20-photo 480 x 360 flight, reconstructed with --split 10 (2 blocks)."""
+    from sdlmvs_colmap.reconstruct import ReconstructOptions, reconstruct
+    from sdlmvs_colmap.synth import FlightOptions, write_flight
+
+    root = tmp_path_factory.mktemp("split")
+    write_flight(root / "flight", FlightOptions(n_images=20, width=480, height=360, seed=3))
+    out = root / "out"
+    report = reconstruct(root / "flight" / "images", out,
+                         ReconstructOptions(max_size=480, views=3, split=10, device="cpu")).report
+    return root, out, report
+
+
+@pytest.mark.slow
+def test_split_merge_gives_one_continuous_dsm(split_run):
+    """Two blocks, one DSM: no gap and no step along the seam between the blocks' core areas."""
+    import rasterio
+
+    root, out, report = split_run
+    blocks = json.loads((out / "blocks.json").read_text())
+    assert [b["name"] for b in blocks["blocks"]] == ["b00", "b01"]
+    assert set(blocks["blocks"][0]["images"]) & set(blocks["blocks"][1]["images"])
+    for b in blocks["blocks"]:
+        assert b["registered"] == len(b["images"])
+    assert blocks["blocks"][1 - [b["alignment"].get("reference", False) for b in blocks["blocks"]].index(True)][
+        "alignment"]["after"]["rms_m"] < 0.5
+    assert json.loads((out / "georef.json").read_text())["crs"].startswith("EPSG:326")
+    for rel in ("dsm.tif", "fused.laz", "tiles/tile_00.laz", "tiles/tile_01.laz", "tiles/tile_00.tif",
+                "tiles/tile_01.tif", "report.json"):
+        assert (out / rel).is_file(), rel
+
+    # The seam: the boundary between the two core rectangles (one shared edge).
+    r0, r1 = (b["core_rect"] for b in blocks["blocks"])
+    axis = next(i for i in range(2) if r0[i + 2] is not None and r0[i + 2] == r1[i]
+                or r1[i + 2] is not None and r1[i + 2] == r0[i])
+    cut = r0[axis + 2] if r0[axis + 2] is not None and r0[axis + 2] == r1[axis] else r1[axis + 2]
+
+    with rasterio.open(out / "dsm.tif") as ds:
+        assert ds.overviews(1), "the merged DSM is a COG with overviews"
+        z = ds.read(1, masked=True)
+        T = ds.transform
+        rows, cols = z.shape
+        xs = T.c + (np.arange(cols) + 0.5) * T.a
+        ys = T.f + (np.arange(rows) + 0.5) * T.e
+    valid = ~np.ma.getmaskarray(z)
+    coord = xs if axis == 0 else ys
+    dist = coord - cut  # signed distance of each column (axis 0) or row (axis 1) from the seam
+    near = np.abs(dist) < 3.0
+    mid = (np.abs(dist) > 15) & (np.abs(dist) < 40)
+    along = valid[:, near] if axis == 0 else valid[near, :]
+    away = valid[:, mid] if axis == 0 else valid[mid, :]
+    # Only the cross-section where the DSM has data at all (the flight's width).
+    span = (valid.any(1) if axis == 0 else valid.any(0))
+    along = along[span] if axis == 0 else along[:, span]
+    away = away[span] if axis == 0 else away[:, span]
+    assert along.mean() > 0.9 * away.mean() and along.mean() > 0.8, (along.mean(), away.mean())
+
+    # No height step across the seam: the cells just either side agree about as well as two
+    # neighbouring columns elsewhere.
+    def step(lo, hi):
+        a = (z[:, (dist > lo) & (dist < hi)] if axis == 0 else z[(dist > lo) & (dist < hi), :])
+        b = (z[:, (dist > -hi) & (dist < -lo)] if axis == 0 else z[(dist > -hi) & (dist < -lo), :])
+        return float(np.ma.median(np.ma.abs(np.ma.median(a, axis=1 - axis) - np.ma.median(b, axis=1 - axis))))
+
+    at_seam, elsewhere = step(0, 2), step(20, 22)
+    assert at_seam < max(0.3, 2 * elsewhere), (at_seam, elsewhere)
+    assert blocks["seams"]["n_cells"] > 1000 and blocks["seams"]["median_abs_dz_m"] < 0.3
+
+    # Against the truth, as good as a plain DSM of this size (the e2e bench's order of magnitude).
+    from sdlmvs_colmap.eval_dsm import EvalOptions, eval_dsm
+
+    ev = eval_dsm(out / "dsm.tif", root / "flight" / "dsm_gt.tif", EvalOptions(buffer_m=5.0))
+    assert ev["median_abs_dz"] < 0.5, ev
+    assert report["split"] and len(report["blocks"]) == 2 and report["dsm"]["shape"][0] > 100
+
+
+@pytest.mark.slow
+def test_split_rerun_resumes(split_run):
+    from sdlmvs_colmap.reconstruct import ReconstructOptions, reconstruct
+
+    root, out, _ = split_run
+    before = (out / "dsm.tif").stat().st_mtime_ns, (out / "blocks" / "b00" / "fused.ply").stat().st_mtime_ns
+    reconstruct(root / "flight" / "images", out, ReconstructOptions(max_size=480, views=3, split=10, device="cpu"))
+    assert ((out / "dsm.tif").stat().st_mtime_ns, (out / "blocks" / "b00" / "fused.ply").stat().st_mtime_ns) == before
