@@ -169,6 +169,8 @@ def reconstruct(images: Path, out: Path, opts: ReconstructOptions | None = None)
     images, out = Path(images), Path(out)
     if opts.views < 2:
         raise SdlmvsError(f"--views must be at least 2, got {opts.views}")
+    if opts.split is not None and opts.split < 2:
+        raise SdlmvsError(f"--split takes the number of photos per block (at least 2), got {opts.split}")
     if opts.adapt_minutes is not None and opts.adapt_minutes <= 0:
         raise SdlmvsError(f"--adapt takes a positive number of minutes, got {opts.adapt_minutes}")
     # Everything that can be checked up front is, before any work or any write.

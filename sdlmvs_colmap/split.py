@@ -602,13 +602,19 @@ def run_split(images: Path, out: Path, opts, device: str, state: Path) -> dict:
         if xy is not None:
             margin = _gps_margin(xy, sopts)
             blocks = plan_blocks_gps(names, xy, sopts.photos_per_block, margin)
-            return {"method": "gps", "crs": crs, "margin_m": margin, "blocks": [_block_json(b) for b in blocks]}
+            return {"method": "gps", "crs": crs, "margin_m": margin, "blocks": [_block_json(b) for b in blocks],
+                    "settings": {"photos_per_block": sopts.photos_per_block, "overlap_m": sopts.overlap_m}}
         logger.info("split: not every photo has GPS: blocks from the view graph")
         gnames, W = view_graph(images, out / "plan", opts.sfm)
         blocks = plan_blocks_graph(gnames, W, sopts.photos_per_block, sopts.graph_overlap)
-        return {"method": "view-graph", "crs": None, "margin_m": None, "blocks": [_block_json(b) for b in blocks]}
+        return {"method": "view-graph", "crs": None, "margin_m": None, "blocks": [_block_json(b) for b in blocks],
+                "settings": {"photos_per_block": sopts.photos_per_block, "overlap_m": sopts.overlap_m}}
 
     planned = _stage(state / "split_plan.json", plan)
+    settings = {"photos_per_block": sopts.photos_per_block, "overlap_m": sopts.overlap_m}
+    if planned.setdefault("settings", settings) != settings:
+        raise SdlmvsError(f"{out} was split with {planned['settings']}, now {settings}: "
+                          "use --force to redo the blocks, or the earlier --split")
     blocks = [Block(b["name"], b["core"], b["images"], None if b["rect"] is None else
                     [float("inf") * (1 if i >= 2 else -1) if v is None else float(v) for i, v in enumerate(b["rect"])])
               for b in planned["blocks"]]

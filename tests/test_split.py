@@ -124,16 +124,22 @@ def test_robust_similarity_recovers_a_block_offset_despite_outliers():
 
 @pytest.fixture(scope="module")
 def split_run(tmp_path_factory):
-    """A 20-photo 480 x 360 flight, reconstructed with --split 10 (2 blocks)."""
+    """A 20-photo 400 x 300 flight (3 lines), reconstructed with --split 10: 2 blocks of
+    10 core photos, each with a 30 m margin (about 1.5 photos along each line)."""
     from sdlmvs_colmap.reconstruct import ReconstructOptions, reconstruct
     from sdlmvs_colmap.synth import FlightOptions, write_flight
 
     root = tmp_path_factory.mktemp("split")
-    write_flight(root / "flight", FlightOptions(n_images=20, width=480, height=360, seed=3))
+    write_flight(root / "flight", FlightOptions(n_images=20, width=400, height=300, seed=3))
     out = root / "out"
-    report = reconstruct(root / "flight" / "images", out,
-                         ReconstructOptions(max_size=480, views=3, split=10, device="cpu")).report
+    report = reconstruct(root / "flight" / "images", out, _opts()).report
     return root, out, report
+
+
+def _opts():
+    from sdlmvs_colmap.reconstruct import ReconstructOptions
+
+    return ReconstructOptions(max_size=400, views=3, split=10, device="cpu", split_options=SplitOptions(overlap_m=30.0))
 
 
 @pytest.mark.slow
@@ -144,7 +150,8 @@ def test_split_merge_gives_one_continuous_dsm(split_run):
     root, out, report = split_run
     blocks = json.loads((out / "blocks.json").read_text())
     assert [b["name"] for b in blocks["blocks"]] == ["b00", "b01"]
-    assert set(blocks["blocks"][0]["images"]) & set(blocks["blocks"][1]["images"])
+    shared = set(blocks["blocks"][0]["images"]) & set(blocks["blocks"][1]["images"])
+    assert 3 <= len(shared) < 20 - 4  # a real split: overlap, but neither block holds the whole flight
     for b in blocks["blocks"]:
         assert b["registered"] == len(b["images"])
     assert blocks["blocks"][1 - [b["alignment"].get("reference", False) for b in blocks["blocks"]].index(True)][
@@ -191,19 +198,67 @@ def test_split_merge_gives_one_continuous_dsm(split_run):
     assert at_seam < max(0.3, 2 * elsewhere), (at_seam, elsewhere)
     assert blocks["seams"]["n_cells"] > 1000 and blocks["seams"]["median_abs_dz_m"] < 0.3
 
-    # Against the truth, as good as a plain DSM of this size (the e2e bench's order of magnitude).
+    # Against the truth inside the cameras' rectangle (well seen by both blocks' photos),
+    # after eval-dsm's bias/shift search (consumer GPS altitudes leave a vertical offset): a
+    # surface, not two blocks at different heights or places.
     from sdlmvs_colmap.eval_dsm import EvalOptions, eval_dsm
 
-    ev = eval_dsm(out / "dsm.tif", root / "flight" / "dsm_gt.tif", EvalOptions(buffer_m=5.0))
-    assert ev["median_abs_dz"] < 0.5, ev
+    truth = json.loads((root / "flight" / "truth.json").read_text())
+    utm = np.array([im["utm"] for im in truth["images"]])
+    with rasterio.open(root / "flight" / "dsm_gt.tif") as gt:
+        profile = {**gt.profile, "dtype": "uint8", "nodata": 0}
+        rr, cc = np.mgrid[0:gt.height, 0:gt.width]
+        gx, gy = rasterio.transform.xy(gt.transform, rr.ravel(), cc.ravel())
+    gx, gy = np.asarray(gx).reshape(rr.shape), np.asarray(gy).reshape(rr.shape)
+    inside = ((gx > utm[:, 0].min()) & (gx < utm[:, 0].max()) & (gy > utm[:, 1].min()) & (gy < utm[:, 1].max()))
+    with rasterio.open(root / "mask.tif", "w", **profile) as m:
+        m.write(inside.astype(np.uint8), 1)
+    ev = eval_dsm(out / "dsm.tif", root / "flight" / "dsm_gt.tif", EvalOptions(mask=root / "mask.tif", align=True))
+    assert ev["n_compared"] > 0.9 * ev["n_region"] and ev["median_abs_dz"] < 0.5, ev
     assert report["split"] and len(report["blocks"]) == 2 and report["dsm"]["shape"][0] > 100
 
 
 @pytest.mark.slow
 def test_split_rerun_resumes(split_run):
-    from sdlmvs_colmap.reconstruct import ReconstructOptions, reconstruct
+    from sdlmvs_colmap.reconstruct import reconstruct
 
     root, out, _ = split_run
     before = (out / "dsm.tif").stat().st_mtime_ns, (out / "blocks" / "b00" / "fused.ply").stat().st_mtime_ns
-    reconstruct(root / "flight" / "images", out, ReconstructOptions(max_size=480, views=3, split=10, device="cpu"))
+    reconstruct(root / "flight" / "images", out, _opts())
     assert ((out / "dsm.tif").stat().st_mtime_ns, (out / "blocks" / "b00" / "fused.ply").stat().st_mtime_ns) == before
+
+
+@pytest.mark.slow
+def test_view_graph_blocks_are_compact_on_the_ground(tiny_flight, tmp_path):
+    """Without GPS the plan comes from the matches: its cores must still be contiguous areas."""
+    from sdlmvs_colmap.sfm import SfmOptions
+    from sdlmvs_colmap.split import view_graph
+
+    names, W = view_graph(tiny_flight / "images", tmp_path / "plan", SfmOptions(max_image_size=640))
+    assert len(names) == 12 and (W > 0).sum() >= 2 * 11  # every photo matched to some other
+    blocks = plan_blocks_graph(names, W, 6, overlap=0.5)
+    assert sorted(n for b in blocks for n in b.core) == sorted(names)
+    truth = json.loads((tiny_flight / "truth.json").read_text())
+    pos = {im["name"]: np.array(im["utm"][:2]) for im in truth["images"]}
+    a, b = (np.array([pos[n] for n in blk.core]) for blk in blocks)
+    within = np.mean([np.linalg.norm(p - q) for c in (a, b) for p in c for q in c if p is not q])
+    between = np.mean([np.linalg.norm(p - q) for p in a for q in b])
+    assert between > 1.3 * within, (within, between)
+    for blk in blocks:
+        assert set(blk.images) - set(blk.core)  # grown by matched neighbours
+
+
+def test_cli_split_needs_two_photos_per_block(tmp_path):
+    import subprocess
+    import sys
+
+    from PIL import Image
+
+    (tmp_path / "p").mkdir()
+    for i in range(3):
+        Image.new("RGB", (64, 48), (i * 40, 90, 20)).save(tmp_path / "p" / f"{i}.jpg")
+    proc = subprocess.run([sys.executable, "-m", "sdlmvs_colmap", "reconstruct", str(tmp_path / "p"), "-o",
+                           str(tmp_path / "out"), "--split", "1"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert "sdlmvs: error: --split takes the number of photos per block" in proc.stderr
+    assert not (tmp_path / "out").exists()  # checked before anything is written
