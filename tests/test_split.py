@@ -3,6 +3,7 @@ split into two blocks that must give one continuous DSM."""
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass, field
 
 import numpy as np
 import pytest
@@ -262,3 +263,188 @@ def test_cli_split_needs_two_photos_per_block(tmp_path):
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     assert "sdlmvs: error: --split takes the number of photos per block" in proc.stderr
     assert not (tmp_path / "out").exists()  # checked before anything is written
+
+
+# ------------------------------------------------------------------ exact-data split-merge (fast)
+#
+# The analytic scene of _dense_fixture (ground + one box building) photographed by a 7 x 3
+# grid of nadir cameras; sfm, undistort and densify are replaced by exact poses and ray-cast
+# depth maps, and each block gets its own georef offset and its own registration error (as
+# independent GPS registrations do), so plan, alignment, fusion, tiles and merge run for real.
+
+SHIFT_LEFT = np.array([0.6, -0.4, 0.5])  # the western block's registration error (m)
+
+
+@dataclass
+class _FakeSfm:
+    n_images: int
+    n_registered: int
+    unregistered: list = field(default_factory=list)
+
+
+def _fake_stages(monkeypatch, centres: dict[str, tuple[float, float]], shifts: dict[str, np.ndarray]):
+    import cv2
+    import pycolmap
+    from _dense_fixture import EPSG, OFFSET, nadir_pose, raycast, texture
+
+    from sdlmvs_colmap import densify as densify_mod
+    from sdlmvs_colmap import sfm as sfm_mod
+    from sdlmvs_colmap import split as split_mod
+    from sdlmvs_colmap import undistort as undistort_mod
+    from sdlmvs_colmap.geometry import centre_to_colmap_K
+    from sdlmvs_colmap.io.colmap_bin import write_array
+
+    width, height, focal = 160, 120, 120.0
+    K = np.array([[focal, 0, (width - 1) / 2], [0, focal, (height - 1) / 2], [0, 0, 1]])
+    off = np.array(OFFSET, float)
+
+    def positions(files):
+        names = sorted(f.name for f in files)
+        return names, np.array([centres[n] for n in names]) + off[:2], f"EPSG:{EPSG}"
+
+    def block_frame(ws):
+        k = int(ws.name[1:])
+        offset_k = off + np.array([3 * k, -2 * k, 0.0])  # every block its own integer offset
+        names = sorted(p.name for p in (ws / "photos").iterdir())
+        d = shifts[ws.name]
+        # block local x_b = world - offset_k with the block's registration error d:
+        # x_b = x_true_local + OFFSET - offset_k - d, so x_true_local = x_b - c.
+        c = off - offset_k - d
+        return names, offset_k, c
+
+    def model(names, c):
+        rec = pycolmap.Reconstruction()
+        Kc = centre_to_colmap_K(K)
+        rec.add_camera_with_trivial_rig(pycolmap.Camera(model="PINHOLE", width=width, height=height,
+                                                        params=[Kc[0, 0], Kc[1, 1], Kc[0, 2], Kc[1, 2]], camera_id=1))
+        shift = np.eye(4)
+        shift[:3, 3] = -c
+        for i, nm in enumerate(names):
+            T = nadir_pose(*centres[nm]) @ shift  # cam_from_block
+            rec.add_image_with_trivial_frame(pycolmap.Image(name=nm, camera_id=1, image_id=i + 1),
+                                             pycolmap.Rigid3d(T[:3]))
+        return rec
+
+    def fake_sfm(images, ws, opts):
+        names, offset_k, c = block_frame(ws)
+        (ws / "sparse").mkdir(parents=True, exist_ok=True)
+        model(names, c).write(str(ws / "sparse"))
+        (ws / "georef.json").write_text(json.dumps({"crs": f"EPSG:{EPSG}", "offset": [int(v) for v in offset_k],
+                                                    "method": "test", "residual_m": 0.0}))
+        return _FakeSfm(len(names), len(names))
+
+    def fake_undistort(ws, opts):
+        names, _, c = block_frame(ws)
+        dense = ws / "dense"
+        for sub in ("images", "sparse", "stereo/depth_maps", "stereo/normal_maps", "stereo/confidence_maps",
+                    "stereo/sigma_maps"):
+            (dense / sub).mkdir(parents=True, exist_ok=True)
+        model(names, c).write(str(dense / "sparse"))
+        for nm in names:
+            T = nadir_pose(*centres[nm])
+            depth, pts, n_world = raycast(K, T, width, height)
+            cv2.imwrite(str(dense / "images" / nm), texture(pts)[..., ::-1])
+            st = dense / "stereo"
+            write_array(st / "depth_maps" / f"{nm}.geometric.bin", depth)
+            write_array(st / "normal_maps" / f"{nm}.geometric.bin", (n_world @ T[:3, :3].T).astype(np.float32))
+            write_array(st / "confidence_maps" / f"{nm}.bin", np.full((height, width), 0.9, np.float32))
+            write_array(st / "sigma_maps" / f"{nm}.bin", np.full((height, width), 0.05, np.float32))
+        return {"images": len(names)}
+
+    monkeypatch.setattr(split_mod, "photo_positions", positions)
+    monkeypatch.setattr(sfm_mod, "run_sfm", fake_sfm)
+    monkeypatch.setattr(undistort_mod, "undistort", fake_undistort)
+    monkeypatch.setattr(densify_mod, "densify", lambda ws, opts: {"n_images": 0})
+
+
+@pytest.fixture
+def exact_flight(tmp_path):
+    from PIL import Image
+
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    centres = {}
+    for i, (x, y) in enumerate((x, y) for x in np.arange(-30.0, 31.0, 10.0) for y in (-10.0, 0.0, 10.0)):
+        centres[f"img_{i:02d}.png"] = (x, y)
+        Image.new("RGB", (160, 120), (90, 90, 90)).save(photos / f"img_{i:02d}.png")
+    return photos, centres
+
+
+def test_split_merge_of_exact_blocks_is_seamless(exact_flight, tmp_path, monkeypatch):
+    import laspy
+    import rasterio
+    from _dense_fixture import OFFSET, gt_height
+
+    from sdlmvs_colmap.reconstruct import ReconstructOptions, reconstruct
+
+    photos, centres = exact_flight
+    # Block b00 is the western one (plan order: north to south, then west to east).
+    _fake_stages(monkeypatch, centres, {"b00": SHIFT_LEFT, "b01": np.zeros(3)})
+    out = tmp_path / "out"
+    opts = ReconstructOptions(weights=None, device="cpu", dsm_gsd=0.5, split=12,
+                              split_options=SplitOptions(overlap_m=15.0))
+    report = reconstruct(photos, out, opts).report
+    doc = json.loads((out / "blocks.json").read_text())
+    b0, b1 = doc["blocks"]
+    assert b0["core_rect"][2] == pytest.approx(OFFSET[0] - 5.0) and b1["core_rect"][0] == b0["core_rect"][2]
+    assert len(b0["core"]) == 9 and len(b1["core"]) == 12
+    assert len(set(b0["images"]) & set(b1["images"])) == 9  # the columns x = -20, -10, 0
+    assert json.loads((out / "georef.json").read_text())["offset"] == [int(v) for v in np.median(
+        [np.array(OFFSET) + [0, 0, 0], np.array(OFFSET) + [3, -2, 0]], axis=0).round()]
+
+    with rasterio.open(out / "dsm.tif") as ds:
+        z = ds.read(1, masked=True)
+        T = ds.transform
+        gsd = T.a
+        xs = T.c + (np.arange(z.shape[1]) + 0.5) * gsd
+        ys = T.f + (np.arange(z.shape[0]) + 0.5) * T.e
+    for tile in ("tile_00.tif", "tile_01.tif"):  # tiles on the merged grid: origins on whole cells
+        with rasterio.open(out / "tiles" / tile) as t:
+            assert t.res == (gsd, gsd)
+            assert ((t.transform.c - T.c) / gsd) == pytest.approx(round((t.transform.c - T.c) / gsd), abs=1e-6)
+    X, Y = np.meshgrid(xs - OFFSET[0], ys - OFFSET[1])
+    truth = gt_height(X, Y) + OFFSET[2]
+    seam_x = -5.0
+    interior = (np.abs(Y) < 15) & (X > -35) & (X < 35)
+    near = interior & (np.abs(X - seam_x) < 2.0)
+    away = interior & (np.abs(X - seam_x) > 10)
+    valid = ~np.ma.getmaskarray(z)
+    assert valid[near].mean() > 0.95 and valid[near].mean() >= valid[away].mean() - 0.05
+    dz = np.abs(z.filled(np.nan) - truth)
+    # Heights right at the seam are as exact as elsewhere (roof edges aside): no 0.5 m step.
+    flat = interior & (np.abs(gt_height(X + gsd, Y) - gt_height(X - gsd, Y)) == 0) \
+        & (np.abs(gt_height(X, Y + gsd) - gt_height(X, Y - gsd)) == 0)
+    assert np.nanmedian(dz[near & flat]) < 0.05 and np.nanpercentile(dz[near & flat], 90) < 0.15
+    assert np.nanmedian(dz[away & flat]) < 0.05
+
+    # LAZ tiles hold their own core only; fused.laz is all of them, in the CRS.
+    seam_world = OFFSET[0] + seam_x
+    n = 0
+    for k, side in ((0, -1), (1, 1)):
+        las = laspy.read(out / "tiles" / f"tile_{k:02d}.laz")
+        assert len(las.x) > 1000 and np.all(side * (np.asarray(las.x) - seam_world) >= -1e-3)
+        n += len(las.x)
+    merged = laspy.read(out / "fused.laz")
+    assert len(merged.x) == n == report["points"] and merged.header.parse_crs() is not None
+    assert report["split"] and [b["name"] for b in report["blocks"]] == ["b00", "b01"]
+
+    # b01 (more photos) is the reference; b00 is moved onto it by its registration error.
+    assert b1["alignment"] == {"reference": True}
+    assert b0["alignment"]["before"]["rms_m"] == pytest.approx(np.linalg.norm(SHIFT_LEFT), abs=0.01)
+    assert b0["alignment"]["after"]["rms_m"] < 0.005
+    assert np.allclose(np.array(b0["alignment"]["shift_m"]), SHIFT_LEFT, atol=0.01)
+    assert doc["seams"]["n_cells"] > 500 and doc["seams"]["median_abs_dz_m"] < 0.02
+
+
+def test_small_flight_without_split_takes_the_usual_path(exact_flight, tmp_path, monkeypatch):
+    from sdlmvs_colmap import reconstruct as rc
+    from sdlmvs_colmap import split as split_mod
+
+    photos, _ = exact_flight
+    calls = []
+    monkeypatch.setattr(rc, "_run_stages", lambda *a: calls.append("usual") or {})
+    monkeypatch.setattr(split_mod, "run_split", lambda *a: calls.append("split") or {})
+    rc.reconstruct(photos, tmp_path / "a", rc.ReconstructOptions(weights=None, device="cpu", split=21))
+    rc.reconstruct(photos, tmp_path / "b", rc.ReconstructOptions(weights=None, device="cpu"))
+    rc.reconstruct(photos, tmp_path / "c", rc.ReconstructOptions(weights=None, device="cpu", split=20))
+    assert calls == ["usual", "usual", "split"]
