@@ -52,6 +52,10 @@ def main() -> None:
     ap.add_argument("--min-cover", type=int, default=3)
     ap.add_argument("--buffer", type=float, default=2.0)
     ap.add_argument("--reuse", action="store_true", help="score existing runs in --work instead of rerunning")
+    ap.add_argument("--only", choices=("split", "single"), default=None,
+                    help="make only this run (two shells can run both at once), then score what exists")
+    ap.add_argument("--resume", action="store_true",
+                    help="resume a killed run instead of --force (its seconds and peak then cover the rest only)")
     args = ap.parse_args()
     os.environ.setdefault("GLOG_minloglevel", "1")
     width, height = (int(v) for v in args.size.lower().split("x"))
@@ -66,12 +70,17 @@ def main() -> None:
     runs = {"split": work / "out_split", "single": work / "out_single"}
     timing = {}
     for name, out in runs.items():
-        if args.reuse and (out / "report.json").exists():
-            timing[name] = {"seconds": None, "peak_rss_mb": None}
+        saved = work / f"timing_{name}.json"  # each run's own seconds and peak, kept for --reuse / --only
+        if args.reuse or (args.only and args.only != name):
+            timing[name] = json.loads(saved.read_text()) if saved.exists() else {"seconds": None, "peak_rss_mb": None}
             continue
         cmd = [sys.executable, "-m", "sdlmvs_colmap", "-q", "reconstruct", str(flight / "images"), "-o", str(out),
-               *common, "--force"] + (["--split", str(args.split)] if name == "split" else [])
-        timing[name] = run(cmd)
+               *common] + ([] if args.resume else ["--force"]) + (["--split", str(args.split)] if name == "split" else [])
+        timing[name] = {**run(cmd), "resumed": args.resume}
+        saved.write_text(json.dumps(timing[name]))
+    if not all((out / "report.json").exists() for out in runs.values()):
+        print(json.dumps({"timing": timing, "note": "not every run is done yet"}))
+        return
 
     from dsm_accuracy import inner_footprint_mask
 

@@ -13,7 +13,7 @@ path when the flight has more than N photos. Layout::
     OUT/fused.laz              all tiles in one file (streamed, never all in memory)
     OUT/dsm.tif                the tiles merged by rasterio into one COG with overviews
                                (+ dsm_uncertainty.tif, dsm_mask.tif, dsm_hillshade.png)
-    OUT/report.json
+    OUT/report.json OUT/report.html   blocks, seams, products, timings (no mesh on this path)
 
 Blocks (:func:`plan_blocks`): with GPS on every photo, recursive bisection of the GPS
 positions along the longer axis, cut in the widest gap near the balanced position (between
@@ -726,7 +726,7 @@ def run_split(images: Path, out: Path, opts, device: str, state: Path) -> dict:
             "block_georef": georefs[k].to_json(), "to_merged": sims[k].to_json(),
             "alignment": aligned["alignment"][k], "tile": tile_res["tiles"][k]})
     write_json(out / "blocks.json", blocks_doc)
-    return _report(images, out, opts, device, blocks_doc, merged, merged_georef, stages, results)
+    return _report(images, out, opts, device, blocks_doc, merged, merged_georef, stages, core_centres)
 
 
 def _block_json(b: Block) -> dict:
@@ -845,8 +845,9 @@ def _merge_products(out: Path, blocks: list[Block], tile_res: dict, georef, opts
                     "filled_fraction": n_fill / total}, "n_points": n_points}
 
 
-def _report(images, out, opts, device, blocks_doc, merged, georef, stages, results) -> dict:
+def _report(images, out, opts, device, blocks_doc, merged, georef, stages, core_centres) -> dict:
     from .reconstruct import _jsonable
+    from .report import write_report
 
     n_images = len({n for b in blocks_doc["blocks"] for n in b["images"]})
     registered = {n for b in blocks_doc["blocks"] for n in b["images"] if n not in b["unregistered"]}
@@ -872,11 +873,31 @@ def _report(images, out, opts, device, blocks_doc, merged, georef, stages, resul
                 "extent": merged["dsm"]["bounds"], "shape": merged["dsm"]["shape"],
                 "completeness": merged["dsm"]["completeness"], "filled_fraction": merged["dsm"]["filled_fraction"]},
         "products": sorted(p for p in ("fused.laz", "dsm.tif", "dsm_uncertainty.tif", "dsm_mask.tif",
-                                       "dsm_hillshade.png", "blocks.json", "georef.json") if (out / p).exists())
+                                       "dsm_hillshade.png", "blocks.json", "georef.json", "report.html")
+                           if (out / p).exists() or p == "report.html")
         + sorted(f"tiles/{p.name}" for p in (out / "tiles").glob("tile_*")),
         "warnings": warnings,
     }
-    write_json(out / "report.json", _jsonable(report))
+    seams = blocks_doc["seams"]
+    report["summary"] = {
+        "blocks": f"{len(blocks_doc['blocks'])} ({', '.join(str(len(b['images'])) for b in blocks_doc['blocks'])} photos)",
+        "registered images": f"{len(registered)} / {n_images}",
+        "block alignment RMS": "n/a" if georef.details.get("alignment_rms_m") is None
+        else f"{georef.details['alignment_rms_m']:.3f} m (worst block)",
+        "seam |dz| median / p90": "n/a" if seams["median_abs_dz_m"] is None
+        else f"{seams['median_abs_dz_m']:.3f} / {seams['p90_abs_dz_m']:.3f} m",
+        "fused points": merged["n_points"],
+        "DSM GSD": f"{merged['dsm']['gsd']:.3f} m",
+        "DSM completeness": f"{100 * merged['dsm']['completeness']:.1f} %",
+        "CRS": georef.crs or "none (local frame)",
+        "total time": f"{sum(stages.values()):.0f} s",
+    }
+    depth_maps = sorted((out / "blocks" / blocks_doc["blocks"][0]["name"] / "dense" / "stereo" / "depth_maps")
+                        .glob("*.geometric.bin"))
+    centres = np.concatenate([np.asarray(c).reshape(-1, 3) for c in core_centres])
+    write_report(out, _jsonable(report), depth_maps=depth_maps,
+                 hillshade=out / "dsm_hillshade.png" if (out / "dsm_hillshade.png").exists() else None,
+                 camera_centres=centres, camera_registered=[True] * len(centres))
     logger.info("made in %s: %d blocks, %s points, DSM %s, seams median |dz| %s m", out, len(blocks_doc["blocks"]),
                 merged["n_points"], "x".join(map(str, merged["dsm"]["shape"])),
                 "n/a" if blocks_doc["seams"]["median_abs_dz_m"] is None else f"{blocks_doc['seams']['median_abs_dz_m']:.3f}")

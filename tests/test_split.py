@@ -427,6 +427,7 @@ def test_split_merge_of_exact_blocks_is_seamless(exact_flight, tmp_path, monkeyp
     merged = laspy.read(out / "fused.laz")
     assert len(merged.x) == n == report["points"] and merged.header.parse_crs() is not None
     assert report["split"] and [b["name"] for b in report["blocks"]] == ["b00", "b01"]
+    assert "<svg" in (out / "report.html").read_text() and "report.html" in report["products"]
 
     # b01 (more photos) is the reference; b00 is moved onto it by its registration error.
     assert b1["alignment"] == {"reference": True}
