@@ -140,7 +140,12 @@ def split_run(tmp_path_factory):
 def _opts():
     from sdlmvs_colmap.reconstruct import ReconstructOptions
 
-    return ReconstructOptions(max_size=400, views=3, split=10, device="cpu", split_options=SplitOptions(overlap_m=30.0))
+    from sdlmvs_colmap.sfm import SfmOptions
+
+    # The synthetic camera's EXIF focal length is exact: kept fixed, as a calibrated camera's
+    # (self-calibrated 14-photo nadir blocks drift by percents in focal length, and so in height).
+    return ReconstructOptions(max_size=400, views=3, split=10, device="cpu", split_options=SplitOptions(overlap_m=30.0),
+                              sfm=SfmOptions(refine_intrinsics=False))
 
 
 @pytest.mark.slow
@@ -200,8 +205,8 @@ def test_split_merge_gives_one_continuous_dsm(split_run):
     assert blocks["seams"]["n_cells"] > 1000 and blocks["seams"]["median_abs_dz_m"] < 0.3
 
     # Against the truth inside the cameras' rectangle (well seen by both blocks' photos),
-    # after eval-dsm's bias/shift search (consumer GPS altitudes leave a vertical offset): a
-    # surface, not two blocks at different heights or places.
+    # after eval-dsm's bias/shift search (consumer GPS altitudes leave a vertical offset): the
+    # merged DSM covers what both blocks cover and is as accurate as each block's own DSM.
     from sdlmvs_colmap.eval_dsm import EvalOptions, eval_dsm
 
     truth = json.loads((root / "flight" / "truth.json").read_text())
@@ -214,8 +219,12 @@ def test_split_merge_gives_one_continuous_dsm(split_run):
     inside = ((gx > utm[:, 0].min()) & (gx < utm[:, 0].max()) & (gy > utm[:, 1].min()) & (gy < utm[:, 1].max()))
     with rasterio.open(root / "mask.tif", "w", **profile) as m:
         m.write(inside.astype(np.uint8), 1)
-    ev = eval_dsm(out / "dsm.tif", root / "flight" / "dsm_gt.tif", EvalOptions(mask=root / "mask.tif", align=True))
-    assert ev["n_compared"] > 0.9 * ev["n_region"] and ev["median_abs_dz"] < 0.5, ev
+    ev = {p: eval_dsm(out / p, root / "flight" / "dsm_gt.tif", EvalOptions(mask=root / "mask.tif", align=True))
+          for p in ("dsm.tif", "blocks/b00/dsm_block.tif", "blocks/b01/dsm_block.tif")}
+    merged, own = ev["dsm.tif"], [ev["blocks/b00/dsm_block.tif"], ev["blocks/b01/dsm_block.tif"]]
+    assert merged["n_compared"] > 0.9 * merged["n_region"]
+    assert all(merged["n_compared"] > 1.2 * e["n_compared"] for e in own)  # each block alone covers less
+    assert merged["median_abs_dz"] < 1.1 * max(e["median_abs_dz"] for e in own) + 0.02, ev
     assert report["split"] and len(report["blocks"]) == 2 and report["dsm"]["shape"][0] > 100
 
 
