@@ -291,7 +291,8 @@ class _FakeSfm:
     unregistered: list = field(default_factory=list)
 
 
-def _fake_stages(monkeypatch, centres: dict[str, tuple[float, float]], shifts: dict[str, np.ndarray]):
+def _fake_stages(monkeypatch, centres: dict[str, tuple[float, float]], shifts: dict[str, np.ndarray],
+                 gps: bool = True):
     import cv2
     import pycolmap
     from _dense_fixture import EPSG, OFFSET, nadir_pose, raycast, texture
@@ -305,15 +306,24 @@ def _fake_stages(monkeypatch, centres: dict[str, tuple[float, float]], shifts: d
 
     width, height, focal = 160, 120, 120.0
     K = np.array([[focal, 0, (width - 1) / 2], [0, focal, (height - 1) / 2], [0, 0, 1]])
-    off = np.array(OFFSET, float)
+    off = np.array(OFFSET if gps else (0, 0, 0), float)
+    crs = f"EPSG:{EPSG}" if gps else None
 
     def positions(files):
         names = sorted(f.name for f in files)
-        return names, np.array([centres[n] for n in names]) + off[:2], f"EPSG:{EPSG}"
+        if not gps:
+            return names, None, None
+        return names, np.array([centres[n] for n in names]) + off[:2], crs
+
+    def graph(images, work, sfm_opts):  # matches fall off with the distance between photos
+        names = sorted(centres)
+        xy = np.array([centres[n] for n in names])
+        d = np.linalg.norm(xy[:, None] - xy[None], axis=-1)
+        return names, np.where(d < 25, 500 * np.exp(-d / 10), 0)
 
     def block_frame(ws):
         k = int(ws.name[1:])
-        offset_k = off + np.array([3 * k, -2 * k, 0.0])  # every block its own integer offset
+        offset_k = off + (np.array([3 * k, -2 * k, 0.0]) if gps else 0)  # every block its own integer offset
         names = sorted(p.name for p in (ws / "photos").iterdir())
         d = shifts[ws.name]
         # block local x_b = world - offset_k with the block's registration error d:
@@ -338,8 +348,9 @@ def _fake_stages(monkeypatch, centres: dict[str, tuple[float, float]], shifts: d
         names, offset_k, c = block_frame(ws)
         (ws / "sparse").mkdir(parents=True, exist_ok=True)
         model(names, c).write(str(ws / "sparse"))
-        (ws / "georef.json").write_text(json.dumps({"crs": f"EPSG:{EPSG}", "offset": [int(v) for v in offset_k],
-                                                    "method": "test", "residual_m": 0.0}))
+        (ws / "georef.json").write_text(json.dumps({"crs": crs, "offset": [int(v) for v in offset_k],
+                                                    "method": "test", "residual_m": 0.0,
+                                                    **({} if gps else {"frame": "local-levelled"})}))
         return _FakeSfm(len(names), len(names))
 
     def fake_undistort(ws, opts):
@@ -361,6 +372,7 @@ def _fake_stages(monkeypatch, centres: dict[str, tuple[float, float]], shifts: d
         return {"images": len(names)}
 
     monkeypatch.setattr(split_mod, "photo_positions", positions)
+    monkeypatch.setattr(split_mod, "view_graph", graph)
     monkeypatch.setattr(sfm_mod, "run_sfm", fake_sfm)
     monkeypatch.setattr(undistort_mod, "undistort", fake_undistort)
     monkeypatch.setattr(densify_mod, "densify", lambda ws, opts: {"n_images": 0})
@@ -444,6 +456,42 @@ def test_split_merge_of_exact_blocks_is_seamless(exact_flight, tmp_path, monkeyp
     assert b0["alignment"]["after"]["rms_m"] < 0.005
     assert np.allclose(np.array(b0["alignment"]["shift_m"]), SHIFT_LEFT, atol=0.01)
     assert doc["seams"]["n_cells"] > 500 and doc["seams"]["median_abs_dz_m"] < 0.02
+
+
+def test_split_merge_without_gps_uses_the_view_graph_and_one_local_frame(exact_flight, tmp_path, monkeypatch):
+    """No GPS: blocks from the view graph, each block in its own frame, put into the
+    reference block's by the similarity alone; products without CRS (PLY tiles, no LAZ)."""
+    import rasterio
+    from _dense_fixture import gt_height
+
+    from sdlmvs_colmap.reconstruct import ReconstructOptions, reconstruct
+
+    photos, centres = exact_flight
+    _fake_stages(monkeypatch, centres, {"b00": np.array([0.0, 0.0, 0.0]), "b01": np.array([-0.7, 0.3, 0.6])},
+                 gps=False)
+    out = tmp_path / "out"
+    report = reconstruct(photos, out, ReconstructOptions(weights=None, device="cpu", dsm_gsd=0.5, split=12)).report
+    doc = json.loads((out / "blocks.json").read_text())
+    assert doc["method"] == "view-graph" and all(b["core_rect"] is None for b in doc["blocks"])
+    assert sorted(n for b in doc["blocks"] for n in b["core"]) == sorted(centres)
+    moved = [b for b in doc["blocks"] if not b["alignment"].get("reference")]
+    assert len(moved) == 1 and moved[0]["alignment"]["after"]["rms_m"] < 0.005
+    assert moved[0]["alignment"]["before"]["rms_m"] > 0.5
+    assert report["georef"]["crs"] is None and report["dsm"]["crs"] is None
+    assert not (out / "fused.laz").exists() and len(list((out / "tiles").glob("tile_*.ply"))) == 2
+    # The merged frame is the reference block's; heights match the scene there.
+    d_ref = np.zeros(3) if doc["blocks"][0]["alignment"].get("reference") else np.array([-0.7, 0.3, 0.6])
+    with rasterio.open(out / "dsm.tif") as ds:
+        assert ds.crs is None
+        z = ds.read(1, masked=True)
+        T = ds.transform
+    xs = T.c + (np.arange(z.shape[1]) + 0.5) * T.a + d_ref[0]
+    ys = T.f + (np.arange(z.shape[0]) + 0.5) * T.e + d_ref[1]
+    X, Y = np.meshgrid(xs, ys)
+    inner = (np.abs(X) < 35) & (np.abs(Y) < 15)
+    assert (~np.ma.getmaskarray(z))[inner].mean() > 0.95
+    dz = np.abs(z.filled(np.nan) + d_ref[2] - gt_height(X, Y))
+    assert np.nanmedian(dz[inner]) < 0.05
 
 
 def test_small_flight_without_split_takes_the_usual_path(exact_flight, tmp_path, monkeypatch):
