@@ -78,9 +78,7 @@ def main() -> None:
                *common] + ([] if args.resume else ["--force"]) + (["--split", str(args.split)] if name == "split" else [])
         timing[name] = {**run(cmd), "resumed": args.resume}
         saved.write_text(json.dumps(timing[name]))
-    if not all((out / "report.json").exists() for out in runs.values()):
-        print(json.dumps({"timing": timing, "note": "not every run is done yet"}))
-        return
+    missing = [name for name, out in runs.items() if not (out / "report.json").exists()]
 
     from dsm_accuracy import inner_footprint_mask
 
@@ -92,6 +90,9 @@ def main() -> None:
               "views": args.views, "weights": args.weights, "seed": args.seed, "runs": {}}
     keep = ("n_compared", "median_abs_dz", "rmse", "z68", "z90", "mean_dz", "completeness_1m")
     for name, out in runs.items():
+        if name in missing:
+            result["runs"][name] = {"missing": "not finished (run it with --only %s)" % name}
+            continue
         report = json.loads((out / "report.json").read_text())
         ev = eval_dsm(out / "dsm.tif", flight / "dsm_gt.tif", EvalOptions(mask=mask, buffer_m=args.buffer))
         result["runs"][name] = {
@@ -100,6 +101,9 @@ def main() -> None:
             "registered": report["images"]["registered"], "points": report["points"],
             "dsm": {k: report["dsm"][k] for k in ("gsd_m", "shape", "completeness", "filled_fraction")},
             "dsm_vs_truth": {k: ev[k] for k in keep}}
+    if "split" in missing:
+        print(json.dumps(result, indent=2))
+        return
     blocks = json.loads((runs["split"] / "blocks.json").read_text())
     result["blocks"] = [{"name": b["name"], "images": len(b["images"]), "core": len(b["core"]),
                          "registered": b["registered"],
@@ -107,8 +111,9 @@ def main() -> None:
                          "alignment_after_rms_m": b["alignment"].get("after", {}).get("rms_m"),
                          "n_correspondences": b["alignment"].get("n_correspondences")} for b in blocks["blocks"]]
     result["seam"] = blocks["seams"]
-    vs = eval_dsm(runs["split"] / "dsm.tif", runs["single"] / "dsm.tif", EvalOptions(mask=mask, buffer_m=args.buffer))
-    result["split_vs_single"] = {k: vs[k] for k in keep}
+    if "single" not in missing:
+        vs = eval_dsm(runs["split"] / "dsm.tif", runs["single"] / "dsm.tif", EvalOptions(mask=mask, buffer_m=args.buffer))
+        result["split_vs_single"] = {k: vs[k] for k in keep}
     result["work"] = str(work)
     print(json.dumps(result, indent=2))
 

@@ -350,7 +350,7 @@ def _correspondences(rec_a, rec_b) -> tuple[np.ndarray, np.ndarray, int]:
         n_centres += 1
         if len(im_a.points2D) != len(im_b.points2D):
             continue  # different keypoints: the point ids would not correspond
-        for k, (pa, pb) in enumerate(zip(im_a.points2D, im_b.points2D)):
+        for pa, pb in zip(im_a.points2D, im_b.points2D):
             if pa.has_point3D() and pb.has_point3D():
                 pairs.add((pa.point3D_id, pb.point3D_id))
     for pa, pb in sorted(pairs):
@@ -673,7 +673,7 @@ def run_split(images: Path, out: Path, opts, device: str, state: Path) -> dict:
             initial = [Sim3() for _ in blocks]
         sims, info = align_blocks(recs, initial, sopts, georeferenced)
         core_centres = []
-        for b, rec, sim, g in zip(blocks, recs, sims, georefs):
+        for b, rec, sim in zip(blocks, recs, sims):
             core = set(b.core)
             c = [np.asarray(rec.image(i).projection_center()) for i in rec.reg_image_ids()
                  if rec.image(i).name in core]
@@ -702,7 +702,6 @@ def run_split(images: Path, out: Path, opts, device: str, state: Path) -> dict:
 
     # ---- products by core area, one block's cloud at a time
     t0 = time.perf_counter()
-    tiles = out / "tiles"
     gsd = _stage(state / "split_gsd.json", lambda: {"gsd": _common_gsd(out, blocks, opts)})["gsd"]
     tile_res = _stage(state / "split_tiles.json", lambda: _make_tiles(
         out, blocks, sims, merged_georef, core_centres, gsd, opts))
@@ -810,7 +809,7 @@ def _make_tiles(out: Path, blocks: list[Block], sims: list[Sim3], georef, core_c
 def _merge_products(out: Path, blocks: list[Block], tile_res: dict, georef, opts) -> dict:
     import rasterio
 
-    from .dsm import FILLED, MEASURED, Raster, colour_relief, hillshade, write_png
+    from .dsm import FILLED, MEASURED, colour_relief, hillshade, write_png
 
     tiles = tile_res["tiles"]
     dsm_tiles = [out / t["dsm"] for t in tiles if t["dsm"]]
