@@ -672,6 +672,17 @@ def run_split(images: Path, out: Path, opts, device: str, state: Path) -> dict:
             offset = [0, 0, 0]
             initial = [Sim3() for _ in blocks]
         sims, info = align_blocks(recs, initial, sopts, georeferenced)
+        datum = np.zeros(3)
+        if georeferenced:
+            # The relative fit leaves the whole set at the reference block's GPS registration
+            # (one block's altitude error); move it to the mean of every block's own one, as
+            # one model registered on all the GPS fixes would be.
+            d = [initial[k].apply(c) - sims[k].apply(c) for k, rec in enumerate(recs)
+                 for c in [np.array([rec.image(i).projection_center() for i in rec.reg_image_ids()])]]
+            datum = np.concatenate(d).mean(0)
+            sims = [Sim3(sm.s, sm.R, sm.t + datum) for sm in sims]
+            logger.info("split: merged datum moved by %s m to the blocks' mean GPS registration",
+                        np.round(datum, 3).tolist())
         core_centres = []
         for b, rec, sim in zip(blocks, recs, sims):
             core = set(b.core)
@@ -679,7 +690,7 @@ def run_split(images: Path, out: Path, opts, device: str, state: Path) -> dict:
                  if rec.image(i).name in core]
             core_centres.append((sim.apply(np.array(c).reshape(-1, 3)) + np.asarray(offset, float)).tolist())
         return {"offset": offset, "sims": [s.to_json() for s in sims], "alignment": info,
-                "core_centres": core_centres}
+                "core_centres": core_centres, "datum_shift_m": datum.tolist()}
 
     aligned = _stage(state / "split_align.json", align)
     offset = aligned["offset"]
@@ -695,6 +706,7 @@ def run_split(images: Path, out: Path, opts, device: str, state: Path) -> dict:
         details={"frame": "crs" if georeferenced else g0.details.get("frame", "local-levelled"),
                  "blocks": [b.name for b in blocks], "block_models": [f"blocks/{b.name}/sparse" for b in blocks],
                  "alignment_rms_m": max(after) if after else None,
+                 "datum_shift_m": aligned.get("datum_shift_m"),
                  "sources_used": sorted({s for g in georefs for s in g.details.get("sources_used", [])}),
                  "tilt_sigma_deg": max((g.details.get("tilt_sigma_deg") or 0.0) for g in georefs)})
     write_georef(out / "georef.json", merged_georef)

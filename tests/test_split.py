@@ -423,8 +423,12 @@ def test_split_merge_of_exact_blocks_is_seamless(exact_flight, tmp_path, monkeyp
         with rasterio.open(out / "tiles" / tile) as t:
             assert t.res == (gsd, gsd)
             assert ((t.transform.c - T.c) / gsd) == pytest.approx(round((t.transform.c - T.c) / gsd), abs=1e-6)
-    X, Y = np.meshgrid(xs - OFFSET[0], ys - OFFSET[1])
-    truth = gt_height(X, Y) + OFFSET[2]
+    # The merged datum is the mean of the blocks' GPS registrations over their cameras:
+    # b00's 12 photos carry its error, b01's 18 none, so the merged frame = truth - 0.4 x error.
+    e = 12 / 30 * SHIFT_LEFT
+    assert np.allclose(json.loads((out / "georef.json").read_text())["datum_shift_m"], -e, atol=0.01)
+    X, Y = np.meshgrid(xs - OFFSET[0] + e[0], ys - OFFSET[1] + e[1])
+    truth = gt_height(X, Y) + OFFSET[2] - e[2]
     seam_x = -5.0
     interior = (np.abs(Y) < 15) & (X > -35) & (X < 35)
     near = interior & (np.abs(X - seam_x) < 2.0)
