@@ -84,7 +84,13 @@ def _tsdf(ws, opts: MeshOptions):
         depth_max = float(depth.max()) * 1.01
         d_img = o3d.t.geometry.Image(o3c.Tensor(depth))
         c_img = o3d.t.geometry.Image(o3c.Tensor(ws.read_image(view, depth.shape).astype(np.float32) / 255.0))
-        blocks = grid.compute_unique_block_coordinates(d_img, K, extrinsic, 1.0, depth_max, trunc)
+        try:
+            blocks = grid.compute_unique_block_coordinates(d_img, K, extrinsic, 1.0, depth_max, trunc)
+        except RuntimeError as e:  # Open3D samples every few pixels: a sparse map may touch no block
+            if "No block is touched" not in str(e):
+                raise
+            logger.debug("%s: its few depths touch no TSDF block; not integrated", view.name)
+            continue
         grid.integrate(blocks, d_img, c_img, K, K, extrinsic, 1.0, depth_max, trunc)
     tri = grid.extract_triangle_mesh(weight_threshold=opts.min_weight).to_legacy()
     if tri.has_vertex_colors():  # trilinear colour interpolation overshoots [0, 1] slightly

@@ -84,3 +84,19 @@ def test_cli(ws, tmp_path):
     bad = subprocess.run([sys.executable, "-m", "sdlmvs_colmap", "mesh", str(ws), "-o", str(tmp_path / "m.stl")],
                          capture_output=True, text=True)
     assert bad.returncode == 2 and "must end in" in bad.stderr
+
+
+def test_a_nearly_empty_depth_map_is_skipped_not_fatal(tmp_path):
+    """Open3D's TSDF samples every few pixels and raises "No block is touched" for a map
+    whose few depths all fall between its samples (an oblique photo the filter emptied)."""
+    from sdlmvs_colmap.io.colmap_bin import read_array, write_array
+
+    root = write_dense_workspace(tmp_path / "ws", depth_scale=0.5)
+    maps = sorted((root / "dense" / "stereo" / "depth_maps").glob("*.bin"))
+    for m in maps[:2]:  # both depth types of the first image: one depth at an odd pixel
+        d = read_array(m)
+        one = np.zeros_like(d)
+        one[1, 1] = d[1, 1] if d[1, 1] > 0 else 20.0
+        write_array(m, one)
+    res = mesh(root, tmp_path / "mesh.ply", MeshOptions(voxel_size=0.5))
+    assert res.n_triangles > 1000
