@@ -10,7 +10,7 @@ by point against the same truth (``cloud_vs_truth``) and as the yardstick's unfi
 90th-percentile grid of the cloud on the truth's cells (``grid90_vs_truth``), and prints one
 JSON object. ``--family B`` renders the held-out scenes (photo textures, cloud shadows,
 specular roofs), ``--oblique`` tilts the photos in turn forward/right/back/left, ``--gps rtk``
-gives centimetre camera positions, so the SfM is aligned to the true cameras.
+gives centimetre camera positions (georegistration then aligns the SfM to the true camera centres).
 Targets: issue #6, 20 images at 1600x1200 in <= 8 minutes on 2 CPU cores; issue #12, the
 40-photo oblique family-B flight with grid90 completeness@1 m >= 95 %, median <= 0.05 m.
 """
