@@ -16,3 +16,72 @@ def copy_sparse_run(src: Path, dst: Path) -> None:
                                                                             "dsm*", "report.*"))
     for stage in DENSE_STAGES:
         (dst / ".sdlmvs" / f"{stage}.json").unlink(missing_ok=True)
+
+
+def truth_sparse_run(src: Path, flight: Path, dst: Path) -> dict:
+    """``dst``: the SfM workspace of the finished run ``src`` with its model replaced by the
+    flight's **true cameras** (the yardsticks' "SfM aligned to the true cameras"), so the
+    dense step is measured on its own. Tie points are ``src``'s own verified matches
+    triangulated with the true poses (COLMAP's point triangulator; matches that disagree
+    with the true geometry are rejected by reprojection error). ``georef.json`` is the
+    truth's UTM frame; a rerun of ``reconstruct`` resumes at undistort."""
+    import dataclasses
+    import json
+
+    import numpy as np
+    import pycolmap
+
+    from sdlmvs_colmap.georef import Georef, utm_epsg, write_georef
+    from sdlmvs_colmap.geometry import centre_to_colmap_K
+    from sdlmvs_colmap.sfm import write_model
+
+    truth = json.loads((flight / "truth.json").read_text())
+    if dst.exists():
+        shutil.rmtree(dst)
+    dst.mkdir(parents=True)
+    shutil.copy2(src / "database.db", dst / "database.db")
+    shutil.copytree(src / "images", dst / "images", symlinks=True)
+    db = pycolmap.Database.open(dst / "database.db")
+    ids = {im.name: im.image_id for im in db.read_all_images()}
+    db.close()
+    cams = sorted(truth["images"], key=lambda c: ids[c["name"]])
+    if [ids[c["name"]] for c in cams] != list(range(1, len(cams) + 1)):
+        raise SystemExit("the database's image ids are not 1..N")
+    if any(not np.allclose(c["K"], cams[0]["K"]) for c in cams):
+        raise SystemExit("the flight's cameras differ: one shared camera expected")
+    # one camera, as in the database (SfM's extraction made one per camera group)
+    K = centre_to_colmap_K(np.asarray(cams[0]["K"], float))
+    rec = pycolmap.Reconstruction()
+    if not np.isclose(K[0, 0], K[1, 1]):
+        raise SystemExit("square pixels expected (the database's camera is SIMPLE_RADIAL)")
+    cam = pycolmap.Camera.create_from_model_name(1, "SIMPLE_RADIAL", float(K[0, 0]), cams[0]["width"],
+                                                 cams[0]["height"])
+    cam.params = [K[0, 0], K[0, 2], K[1, 2], 0.0]  # the synthetic lens is distortion-free
+    rec.add_camera_with_trivial_rig(cam)
+    for c in cams:
+        T = np.asarray(c["cam_from_world"], float)
+        rec.add_image_with_trivial_frame(pycolmap.Image(name=c["name"], camera_id=1, image_id=ids[c["name"]]),
+                                         pycolmap.Rigid3d(T[:3, :4]))
+    tmp = dst / ".triangulate"
+    tmp.mkdir()
+    rec = pycolmap.triangulate_points(rec, dst / "database.db", dst / "images", tmp)
+    shutil.rmtree(tmp)
+    write_model(rec, dst / "sparse")
+    lat, lon = truth["origin"]
+    epsg = truth.get("epsg") or utm_epsg(lat, lon)
+    georef = Georef(crs=f"EPSG:{epsg}", offset=[int(v) for v in truth["offset"]], method="true-cameras",
+                    residual_m=0.0, details={"frame": "crs", "reason": "bench: the flight's true cameras"})
+    write_georef(dst / "georef.json", georef)
+    # what reconstruct's sfm stage records (sfm.SfmResult), so the later stages and the report run as usual
+    summary = {"sparse": str(dst / "sparse"), "georef": dataclasses.asdict(georef), "n_images": len(cams),
+               "n_registered": rec.num_reg_images(), "unregistered": [], "skipped": [],
+               "n_points": rec.num_points3D(), "mean_reprojection_error_px": rec.compute_mean_reprojection_error(),
+               "matcher": "truth", "seconds": {}, "focal_change_pct": 0.0, "poses": "truth"}
+    (dst / ".sdlmvs").mkdir()
+    from sdlmvs_colmap import __version__  # the run's project record, as reconstruct writes it
+
+    (dst / ".sdlmvs" / "project.json").write_text(json.dumps(
+        {"images": str((flight / "images").resolve()), "version": __version__}))
+    (dst / ".sdlmvs" / "sfm.json").write_text(json.dumps(summary))
+    (dst / "sfm.json").write_text(json.dumps(summary, indent=2))
+    return summary

@@ -2,6 +2,7 @@
 
     nice -n 5 .venv/bin/python bench/end_to_end.py [--images 20] [--size 1600x1200] [--seed 4242] [--work DIR]
         [--family B --oblique --gps rtk]      # the held-out hard flight of issue #12
+        [--poses truth]                       # dense step on the true cameras (yardsticks' setting)
 
 Generates the flight (seed disjoint from training, kept in --work for reruns), runs
 reconstruct in a subprocess (so peak RSS is the run's own), scores ``dsm.tif`` against the
@@ -11,6 +12,10 @@ by point against the same truth (``cloud_vs_truth``) and as the yardstick's unfi
 JSON object. ``--family B`` renders the held-out scenes (photo textures, cloud shadows,
 specular roofs), ``--oblique`` tilts the photos in turn forward/right/back/left, ``--gps rtk``
 gives centimetre camera positions (georegistration then aligns the SfM to the true camera centres).
+``--poses truth`` runs SfM for its matches only and replaces its model with the true cameras
+(tie points triangulated from those matches with the true poses), the yardsticks' "SfM
+aligned to the true cameras" even where SfM itself fails (family B's mirror-tiled photo
+textures give thousands of consistent false matches on oblique flights).
 Targets: issue #6, 20 images at 1600x1200 in <= 8 minutes on 2 CPU cores; issue #12, the
 40-photo oblique family-B flight with grid90 completeness@1 m >= 95 %, median <= 0.05 m.
 """
@@ -42,6 +47,8 @@ def main() -> None:
     ap.add_argument("--family", choices=("A", "B"), default="A")
     ap.add_argument("--oblique", action="store_true", help="photos tilted 30 deg in turn (an oblique survey)")
     ap.add_argument("--gps", choices=("consumer", "rtk"), default="consumer")
+    ap.add_argument("--poses", choices=("sfm", "truth"), default="sfm",
+                    help="truth: the dense step on the flight's true cameras (SfM for its matches only)")
     ap.add_argument("--adapt", type=float, default=None, help="reconstruct --adapt MINUTES")
     ap.add_argument("--from", dest="base", type=Path, default=None,
                     help="an earlier --work of the same flight: reuse its flight, SfM and undistortion")
@@ -56,19 +63,31 @@ def main() -> None:
         work.mkdir(parents=True, exist_ok=True)
         if not flight.exists():
             flight.symlink_to((args.base / "flight").resolve())
-        copy_sparse_run(args.base / "out", out)
+        if args.poses == "sfm":
+            copy_sparse_run(args.base / "out", out)
 
     if not (flight / "truth.json").exists():
         from sdlmvs_colmap.synth import FlightOptions, write_flight
 
         write_flight(flight, FlightOptions(n_images=args.images, width=width, height=height, seed=args.seed,
                                            family=args.family, oblique=args.oblique, gps=args.gps))
+    marker = out / ".sdlmvs" / "sfm.json"
+    if args.poses == "truth" and not (marker.exists() and json.loads(marker.read_text()).get("poses") == "truth"):
+        from _reuse import truth_sparse_run  # bench/ sibling
+
+        matches = args.base / "out" if args.base is not None else work / "sfm"
+        if not (matches / "database.db").exists():
+            proc = subprocess.run([sys.executable, "-m", "sdlmvs_colmap", "-q", "sfm", str(flight / "images"),
+                                   "-o", str(matches)], capture_output=True, text=True)
+            if not (matches / "database.db").exists():
+                raise SystemExit(f"sfm failed: {(proc.stderr.strip().splitlines() or ['?'])[-1]}")
+        truth_sparse_run(matches, flight, out)
     wall = peak_rss_mb = None
     if not (args.reuse and (out / "report.json").exists()):
         t0 = time.perf_counter()
         cmd = [sys.executable, "-m", "sdlmvs_colmap", "-q", "reconstruct", str(flight / "images"), "-o", str(out),
                "--views", str(args.views), "--max-size", str(args.max_size), "--weights", args.weights]
-        cmd += [] if args.base is not None else ["--force"]
+        cmd += [] if args.base is not None or args.poses == "truth" else ["--force"]
         cmd += ["--adapt", str(args.adapt)] if args.adapt else []
         proc = subprocess.run(cmd, capture_output=True, text=True)
         wall = time.perf_counter() - t0
@@ -91,6 +110,7 @@ def main() -> None:
     grid_eval = cloud_grid_vs_dsm(cloud, flight / "dsm_gt.tif", mask=mask)
     print(json.dumps({
         "flight": {"family": args.family, "oblique": args.oblique, "gps": args.gps, "seed": args.seed},
+        "poses": args.poses,
         "adapt_minutes": args.adapt, "images": args.images, "size": [width, height], "max_size": args.max_size, "views": args.views,
         "weights": args.weights, "weights_sha256": report["weights_sha256"],
         "seconds_total": None if wall is None else round(wall, 1),

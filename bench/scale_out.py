@@ -12,7 +12,13 @@
 3. Builds a cost model from those figures (per-image network and filter compute, per-task
    driver cost, worker start, I/O bytes, fusion as the serial merge) and
 4. simulates a 2,000-photo survey on 1, 4, 16 and 64 nodes: wall time, scaling efficiency and
-   what bounds it (compute, driver, shared I/O bandwidth, fixed costs, the serial merge).
+   what bounds it (compute, driver, shared I/O bandwidth, fixed costs, the serial merge),
+   for one block (fusion on one machine) and for split-merge (``reconstruct --split``:
+   blocks' fusion and tiles side by side as Ray tasks, then the one serial step, merging the
+   tiles into one LAZ and one COG DSM). The per-image tile cost and the blocks' overlap come
+   from ``bench/split_merge.py``'s JSON (``--split-json``); the LAZ merge per point and the
+   raster merge per cell are measured here on this run's fused cloud.
+``--model-from JSON`` reuses an earlier run's measurements and only redoes parts 3-4.
 Prints JSON.
 """
 from __future__ import annotations
@@ -234,6 +240,116 @@ def simulate(m: dict, n_images: int, nodes: list[int], workers_per_node: int, ba
     return {"rows": rows}
 
 
+def simulate_split(m: dict, sm: dict, n_images: int, nodes: list[int], block: int, fusions_per_node: int,
+                   pixel_scale: float, densify_rows: list[dict]) -> dict:
+    """Split-merge of the survey: densify as in :func:`simulate`; the blocks' fusion and tiles
+    as Ray tasks (``fusions_per_node`` at once per node, whole waves), then the serial merge.
+
+    ``sm``: per-image figures from a split-merge run, at its own map size (scaled by
+    ``sm["pixel_scale"]`` to the survey's): tile seconds per block image, the blocks' overlap
+    (block images per photo), points per photo; the merge costs come from ``m``.
+    """
+    n_blocks = math.ceil(n_images / block)
+    block_images = block * sm["overlap"]
+    per_block = block_images * (m["merge_s_per_image"] * pixel_scale + sm["tile_s_per_block_image"] * sm["pixel_scale"])
+    points = n_images * sm["points_per_photo"] * sm["pixel_scale"]
+    cells = n_images * sm["cells_per_photo"]
+    cog_s = cells * m["raster_merge_s_per_cell"]
+    rows = []
+    for n, d in zip(nodes, densify_rows):
+        products = math.ceil(n_blocks / (n * fusions_per_node)) * per_block
+        for merged_laz in (True, False):  # reconstruct --split N [--no-merged-laz]
+            merge_s = cog_s + (points * m["laz_merge_s_per_point"] if merged_laz else 0.0)
+            rows.append({"nodes": n, "merged_laz": merged_laz, "densify_s": d["densify_s"], "blocks": n_blocks,
+                         "block_products_s": round(products, 1), "merge_s": round(merge_s, 1),
+                         "total_s": round(d["densify_s"] + products + merge_s, 1)})
+    for r in rows:
+        first = next(q for q in rows if q["merged_laz"] == r["merged_laz"])
+        k = r["nodes"] / first["nodes"]
+        r["efficiency_with_merge"] = round(first["total_s"] / (k * r["total_s"]), 3)
+        r["serial_merge_share"] = round(r["merge_s"] / r["total_s"], 3)
+    return {"block": block, "fusions_per_node": fusions_per_node, "merge_points": round(points),
+            "merge_cells": round(cells), "rows": rows}
+
+
+def merge_costs(ws: Path, work: Path) -> dict:
+    """Seconds per point of merging LAZ tiles (``split.merge_laz``) and per cell of merging
+    DSM tiles (``split.merge_rasters``), on this run's own fused cloud cut into two tiles."""
+    import rasterio
+    from rasterio.transform import from_origin
+
+    from sdlmvs_colmap.fusion import fuse_points, write_laz
+    from sdlmvs_colmap.georef import Georef
+    from sdlmvs_colmap.split import merge_laz, merge_rasters
+
+    pts = fuse_points(ws)
+    georef = Georef(crs="EPSG:32632", offset=[465000, 5246000, 400], method="bench")
+    tiles = work / "merge_tiles"
+    tiles.mkdir(parents=True, exist_ok=True)
+    half = pts.xyz[:, 0] < np.median(pts.xyz[:, 0])
+    laz = [write_laz(pts.subset(k), tiles / f"t{i}.laz", georef) for i, k in enumerate((half, ~half))]
+    t = time.perf_counter()
+    n = merge_laz(laz, work / "merged.laz")
+    laz_s = (time.perf_counter() - t) / n
+    side, rasters = 2000, []
+    for i in range(2):
+        p = tiles / f"t{i}.tif"
+        with rasterio.open(p, "w", driver="GTiff", width=side, height=side, count=1, dtype="float32",
+                           crs="EPSG:32632", nodata=-9999.0, tiled=True,
+                           transform=from_origin(465000 + i * side * 0.1, 5246200, 0.1, 0.1)) as ds:
+            ds.write(np.random.default_rng(i).normal(0, 1, (1, side, side)).astype(np.float32))
+        rasters.append(p)
+    t = time.perf_counter()
+    merge_rasters(rasters, work / "merged.tif", -9999.0)
+    return {"laz_merge_s_per_point": laz_s, "raster_merge_s_per_cell": (time.perf_counter() - t) / (2 * side * side),
+            "points": n}
+
+
+def split_figures(path: Path, survey_size: int) -> dict | None:
+    """Per-image figures of a ``bench/split_merge.py`` run (its JSON), None when absent."""
+    if not path.exists():
+        return None
+    d = json.loads(path.read_text())
+    run = d["runs"]["split"]
+    block_images = sum(b["images"] for b in d["blocks"])
+    return {"source": str(path), "overlap": block_images / d["photos"],
+            "tile_s_per_block_image": run["seconds_per_stage"]["tiles"] / block_images,
+            "points_per_photo": run["points"] / d["photos"],
+            "cells_per_photo": run["dsm"]["shape"][0] * run["dsm"]["shape"][1] / d["photos"],
+            "pixel_scale": (survey_size / d["max_size"]) ** 2, "measured_at_max_size": d["max_size"]}
+
+
+def report_survey(out: dict, model: dict, args) -> None:
+    scale = (args.survey_size / model["measured_at_max_size"]) ** 2
+    sim = simulate(model, args.survey_images, args.nodes, args.workers_per_node, args.bandwidth, scale)
+    rows = sim["rows"]
+    last_ok = max((r["nodes"] for r in rows if r["efficiency_densify"] >= 0.9), default=None)
+    out["survey"] = {"images": args.survey_images, "workers_per_node": args.workers_per_node,
+                     "bandwidth_bytes_s": args.bandwidth, "map_size": args.survey_size,
+                     "pixel_scale": scale, **sim,
+                     "densify_efficiency_ge_0.9_up_to_nodes": last_ok,
+                     "bottlenecks": [f"{r['nodes']} nodes: densify bound by {r['bound']}"
+                                     for r in rows if r["bound"] != "compute"]
+                     + [f"{r['nodes']} nodes: fixed costs (worker start, driver) are "
+                        f"{100 * r['fixed_s'] / r['densify_s']:.0f}% of densify" for r in rows
+                        if r["fixed_s"] > 0.1 * r["densify_s"]]
+                     + [f"{r['nodes']} nodes: serial fusion is {100 * r['merge_s'] / r['total_s']:.0f}% of the "
+                        "total" for r in rows if r["merge_s"] > 0.25 * r["total_s"]]}
+    sm = split_figures(args.split_json, args.survey_size)
+    if sm is None or "laz_merge_s_per_point" not in model:
+        out["survey_split"] = {"skipped": f"no {args.split_json} or no merge costs in the model"}
+        return
+    split = simulate_split(model, sm, args.survey_images, args.nodes, args.split, args.fusions_per_node, scale, rows)
+    out["survey_split"] = {"figures": sm, **split, "bottlenecks": [
+        f"{r['nodes']} nodes{'' if r['merged_laz'] else ', --no-merged-laz'}: the serial tile merge "
+        f"({'one LAZ and ' if r['merged_laz'] else ''}one COG) is {100 * r['serial_merge_share']:.0f}% of the total"
+        for r in split["rows"] if r["serial_merge_share"] > 0.25] + [
+        f"{r['nodes']} nodes{'' if r['merged_laz'] else ', --no-merged-laz'}: the blocks' fusion is "
+        f"{100 * r['block_products_s'] / r['total_s']:.0f}% of the total ({r['blocks']} blocks, fewer than "
+        "the fusion slots)" for r in split["rows"] if r["blocks"] < r["nodes"] * args.fusions_per_node
+        and r["block_products_s"] > 0.25 * r["total_s"]]}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--work", type=Path, required=True)
@@ -247,7 +363,25 @@ def main() -> None:
     ap.add_argument("--workers-per-node", type=int, default=8, help="one per core of a modelled node")
     ap.add_argument("--bandwidth", type=float, default=1.0e9, help="shared filesystem, bytes/s aggregate")
     ap.add_argument("--survey-size", type=int, default=800, help="map long side in the survey (CPU default)")
+    ap.add_argument("--split", type=int, default=40, help="photos per block in the split-merge survey")
+    ap.add_argument("--fusions-per-node", type=int, default=4, help="block fusions at once per node (memory)")
+    ap.add_argument("--split-json", type=Path, default=Path("docs/results/split_merge.json"))
+    ap.add_argument("--model-from", type=Path, default=None,
+                    help="an earlier run's JSON: keep its measurements (parts 1-3), redo the survey")
     args = ap.parse_args()
+    if args.model_from is not None:
+        out = json.loads(args.model_from.read_text())
+        if "laz_merge_s_per_point" not in out["cost_model"]:  # measured after that run: measure here
+            ws = args.work / "serial1"
+            if not (ws / "dense" / "stereo").exists():
+                w = out["workspace"]
+                src = build_workspace(args.work, w["images"], *w["photo"])
+                densify_run(fresh_copy(src, ws), None, dict(views=w["views"], max_size=w["max_size"],
+                                                            weights=w["weights"], device="cpu"), threads=1)
+            out["cost_model"].update(merge_costs(ws, args.work))
+        report_survey(out, out["cost_model"], args)
+        print(json.dumps(out, indent=1))
+        return
     os.environ.setdefault("GLOG_minloglevel", "1")
     import torch
 
@@ -322,22 +456,9 @@ def main() -> None:
              "driver_s_per_task": rt["driver_s_per_task_pipelined"], "worker_start_s": start_s,
              "driver_fixed_s_per_image": driver_fixed / args.images, "io": io, "merge_s_per_image": merge / args.images,
              "measured_at_max_size": args.max_size}
-    scale = (args.survey_size / args.max_size) ** 2
+    model.update(merge_costs(ref_ws, args.work))
     out["cost_model"] = model
-    sim = simulate(model, args.survey_images, args.nodes, args.workers_per_node, args.bandwidth, scale)
-    rows = sim["rows"]
-    last_ok = max((r["nodes"] for r in rows if r["efficiency_densify"] >= 0.9), default=None)
-    out["survey"] = {"images": args.survey_images, "workers_per_node": args.workers_per_node,
-                     "bandwidth_bytes_s": args.bandwidth, "map_size": args.survey_size,
-                     "pixel_scale": scale, **sim,
-                     "densify_efficiency_ge_0.9_up_to_nodes": last_ok,
-                     "bottlenecks": [f"{r['nodes']} nodes: densify bound by {r['bound']}"
-                                     for r in rows if r["bound"] != "compute"]
-                     + [f"{r['nodes']} nodes: fixed costs (worker start, driver) are "
-                        f"{100 * r['fixed_s'] / r['densify_s']:.0f}% of densify" for r in rows
-                        if r["fixed_s"] > 0.1 * r["densify_s"]]
-                     + [f"{r['nodes']} nodes: serial fusion is {100 * r['merge_s'] / r['total_s']:.0f}% of the "
-                        "total" for r in rows if r["merge_s"] > 0.25 * r["total_s"]]}
+    report_survey(out, model, args)
     print(json.dumps(out, indent=1))
 
 

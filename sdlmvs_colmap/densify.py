@@ -260,6 +260,10 @@ class DensifyJob:
     def stereo(self) -> Path:
         return self.dense / "stereo"
 
+    @property
+    def shared_dir(self) -> Path:  # what every Ray node must see (distributed.py)
+        return self.dense
+
     def load(self) -> None:
         """Load the network once (a filter-only run never needs it)."""
         if self.model is None:

@@ -1,10 +1,11 @@
-"""Densify on a Ray cluster: one actor per worker loads the network once, then takes images.
+"""Work on a Ray cluster: one actor per worker holds the job (densify's loads the network once).
 
 ``run_job(job, tasks, opts)`` calls ``job.<method>(name)`` for every (method, name, deps) task
 on a pool of Ray actors, each task once its deps are done, and returns the results. densify
 sends "depth" (network maps) for each image and "filter" (geometric maps) for each image
 after the depth of the image and of its sources: filters run while the network still works
 on other images, so the filter's compute and reads hide behind the network's.
+Split-merge runs its blocks' SfM the same way (method "sfm", one task per block).
 Workers write their maps straight into the workspace, which must therefore lie on a
 filesystem every node mounts at the same path; a task moves only a method name and an image
 name to the worker and a small summary back.
@@ -123,8 +124,8 @@ class _Worker:
         import torch
 
         torch.set_num_threads(threads)  # the same thread count gives the same floating-point sums
-        if not job.dense.is_dir():
-            raise SdlmvsError(f"{job.dense} is not visible on Ray node {socket.gethostname()}: the "
+        if not job.shared_dir.is_dir():
+            raise SdlmvsError(f"{job.shared_dir} is not visible on Ray node {socket.gethostname()}: the "
                               "workspace must be on a filesystem every node mounts at the same path")
         self.job = job
 
@@ -136,7 +137,7 @@ def _cluster_gone(gcs_address: str) -> bool:
     return _reachable(*_host_port(gcs_address)) is not None
 
 
-def start_workers(job, opts: RayOptions, max_needed: int):
+def start_workers(job, opts: RayOptions, max_needed: int, what: str = "densify"):
     """Actor handles of a pool sized by ``opts`` and the cluster (at most ``max_needed``)."""
     import ray
 
@@ -153,7 +154,7 @@ def start_workers(job, opts: RayOptions, max_needed: int):
     n = min(opts.workers or fit, fit, max_needed)
     cls = ray.remote(_Worker).options(num_cpus=opts.threads, num_gpus=gpus, max_restarts=opts.max_retries,
                                       max_task_retries=opts.max_retries)
-    logger.info("densify on Ray: %d workers x %d threads (%d CPUs in the cluster)", n, opts.threads, cpus)
+    logger.info("%s on Ray: %d workers x %d threads (%d CPUs in the cluster)", what, n, opts.threads, cpus)
     # the job inline (a few kB without a caller's model): a restarted worker gets it again
     return [cls.remote(job, opts.threads) for _ in range(n)]
 
@@ -231,9 +232,12 @@ def run_tasks(actors, tasks: list[tuple[str, str, tuple]], gcs_address: str, bar
     return results
 
 
-def run_job(job, tasks: list[tuple[str, str, tuple]], opts: RayOptions = RayOptions()) -> dict[str, dict]:
+def run_job(job, tasks: list[tuple[str, str, tuple]], opts: RayOptions = RayOptions(),
+            what: str = "densify") -> dict[str, dict]:
     """Run ``job.<method>(name)`` for each (method, name, deps) task on a Ray worker pool, each
-    after its deps; returns ``{method: {name: result}}``."""
+    after its deps; returns ``{method: {name: result}}``. ``job`` is picklable and has
+    ``shared_dir`` (the workspace every node must see) and ``device``; ``what`` names the
+    work in the log and on the progress bar."""
     from tqdm import tqdm
 
     out: dict[str, dict] = {m: {} for m, _, _ in tasks}
@@ -246,8 +250,8 @@ def run_job(job, tasks: list[tuple[str, str, tuple]], opts: RayOptions = RayOpti
     actors = []
     try:
         gcs = ray.get_runtime_context().gcs_address
-        actors = start_workers(job, opts, len(tasks))
-        with tqdm(total=len(tasks), desc="densify", unit="task", disable=None) as bar:
+        actors = start_workers(job, opts, len(tasks), what)
+        with tqdm(total=len(tasks), desc=what, unit="task", disable=None) as bar:
             for (method, name), res in run_tasks(actors, tasks, gcs, bar).items():
                 out[method][name] = res
         logger.debug("Ray: %d tasks in %.1f s", len(tasks), time.perf_counter() - t0)

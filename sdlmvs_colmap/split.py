@@ -10,7 +10,7 @@ path when the flight has more than N photos. Layout::
     OUT/georef.json            the merged frame: CRS and offset (the local frame = world - offset)
     OUT/tiles/tile_NN.laz      the fused points of block NN's core area (real CRS coordinates)
     OUT/tiles/tile_NN.tif      block NN's DSM inside its core area (+ _uncertainty, _mask)
-    OUT/fused.laz              all tiles in one file (streamed, never all in memory)
+    OUT/fused.laz              all tiles in one file (streamed, never all in memory; optional)
     OUT/dsm.tif                the tiles merged by rasterio into one COG with overviews
                                (+ dsm_uncertainty.tif, dsm_mask.tif, dsm_hillshade.png)
     OUT/report.json OUT/report.html   blocks, seams, products, timings (no mesh on this path)
@@ -38,8 +38,11 @@ points from both sides) on the common grid (one cell size, edges on multiples of
 ``dsm.rasterize`` does), and only the core cells go into the tile, so tiles abut exactly.
 One block's cloud is in memory at a time.
 
-Ray: with ``ray`` set each block's dense step runs on Ray through densify's own Ray path
-(the network is where the time goes); the blocks' SfM runs here, one block after the other.
+Ray: with ``ray`` set the blocks' SfM runs as Ray tasks, one block per worker at a time
+(:class:`BlockJob`; each worker's COLMAP gets the threads Ray reserved for it), then each
+block's dense step runs on Ray through densify's own Ray path (the network is where the
+time goes), then the blocks' fusions run side by side as Ray tasks. Without Ray the blocks
+run here one after the other.
 
 What pycolmap 4.2 offers: ``hierarchical_mapping`` (``HierarchicalPipelineOptions`` with
 ``SceneClusteringOptions``: branching, image_overlap, leaf_max_num_images) clusters the
@@ -62,7 +65,7 @@ import json
 import os
 import shutil
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -83,7 +86,10 @@ class SplitOptions:
     GPS); None: ``overlap_spacings`` x the median distance between neighbouring photos,
     about one photo footprint's half height at 75 % forward overlap, so a point at the core
     edge is seen by (nearly) all its photos within the block. ``graph_overlap``: without
-    GPS, extra photos per block as a fraction of its core.
+    GPS, extra photos per block as a fraction of its core. ``merged_laz``: also write one
+    ``fused.laz`` of all tiles; the merge is serial, about 3 us a point (``bench/scale_out.py``:
+    the bottleneck of a 2,000-photo survey beyond 4 nodes), so large surveys turn it off and
+    load ``tiles/tile_*.laz`` (QGIS and CloudCompare open several files as one cloud).
     """
 
     photos_per_block: int = 40
@@ -93,6 +99,7 @@ class SplitOptions:
     min_shared: int = 3  # shared camera centres / points for a block-to-block similarity
     align_iterations: int = 4  # robust re-fits (3 MAD-sigmas, at least align_min_threshold_m)
     align_min_threshold_m: float = 0.05
+    merged_laz: bool = True
 
 
 @dataclass
@@ -560,6 +567,51 @@ def _stage(marker: Path, fn, force: bool = False) -> dict:
     return res
 
 
+@dataclass
+class BlockJob:
+    """A block's SfM and fusion as a picklable job for :func:`distributed.run_job`:
+    ``sfm(name)`` / ``fuse(name)`` run (or, after a crash, resume) that stage of the block
+    in ``root/name`` and return its summary; the markers make reruns skip finished work."""
+
+    root: Path  # out/blocks: every Ray node must see it
+    sfm_options: object  # SfmOptions
+    fusion: object  # FusionOptions (no LAZ: a block's cloud is cut into its core tile later)
+    device: str = "cpu"
+
+    @property
+    def shared_dir(self) -> Path:
+        return self.root
+
+    def sfm(self, name: str) -> dict:
+        from .reconstruct import MIN_REGISTERED
+        from .sfm import run_sfm
+
+        ws = self.root / name
+
+        def checked():
+            res = run_sfm(ws / "photos", ws, self.sfm_options)
+            if res.n_registered < MIN_REGISTERED:
+                raise SdlmvsError(f"block {name}: only {res.n_registered} of {res.n_images} images registered")
+            return res
+
+        return _stage(ws / ".sdlmvs" / "sfm.json", checked)
+
+    def fuse(self, name: str) -> dict:
+        ws = self.root / name
+        return _stage(ws / ".sdlmvs" / "fuse.json", lambda: _fuse_block(ws, self.fusion))
+
+
+def _on_ray(job: BlockJob, method: str, names: list[str], opts) -> None:
+    """``job.<method>`` of these blocks as Ray tasks, one block per worker at a time."""
+    from .distributed import RayOptions, run_job
+
+    t0 = time.perf_counter()
+    run_job(job, [(method, name, ()) for name in names],
+            RayOptions(address=opts.ray, workers=opts.ray_workers, threads=max(1, opts.ray_threads)),
+            what=f"block {method}")
+    logger.info("split: %s of %d blocks on Ray in %.0f s", method, len(names), time.perf_counter() - t0)
+
+
 def _link_photos(files: dict[str, Path], names: list[str], folder: Path) -> Path:
     """A folder of links to the block's photos (the inputs are never copied or written)."""
     folder.mkdir(parents=True, exist_ok=True)
@@ -580,17 +632,15 @@ def _link_photos(files: dict[str, Path], names: list[str], folder: Path) -> Path
 def run_split(images: Path, out: Path, opts, device: str, state: Path) -> dict:
     """The split-merge flow for ``reconstruct`` (``opts``: ReconstructOptions with ``split``).
     Returns the report (also written to ``out/report.json``)."""
+    from .adapt import AdaptOptions, adapt
     from .densify import DensifyOptions, densify
     from .georef import Georef, read_georef, write_georef
     from .images import discover_images
-    from .reconstruct import CPU_DEPTH_SIZE, MIN_REGISTERED
-    from .sfm import run_sfm
+    from .reconstruct import CPU_DEPTH_SIZE
     from .undistort import UndistortOptions, undistort
 
     sopts: SplitOptions = opts.split_options or SplitOptions()
     sopts = SplitOptions(**{**asdict(sopts), "photos_per_block": opts.split})
-    if opts.adapt_minutes:
-        logger.warning("--adapt is not used with --split: blocks densify with %s weights", opts.weights)
     t_start = time.perf_counter()
     files = {p.name: p for p in discover_images(images)}
     if opts.force and (out / "blocks").exists():
@@ -622,28 +672,41 @@ def run_split(images: Path, out: Path, opts, device: str, state: Path) -> dict:
                 len(blocks), planned["method"], ", ".join(str(len(b.images)) for b in blocks))
 
     depth_size = opts.depth_size or (opts.max_size if device == "cuda" else min(opts.max_size, CPU_DEPTH_SIZE))
+    for b in blocks:
+        (out / "blocks" / b.name / ".sdlmvs").mkdir(parents=True, exist_ok=True)
+        _link_photos(files, b.images, out / "blocks" / b.name / "photos")
+    fusion = type(opts.fusion)(**{**asdict(opts.fusion), "write_laz": False})
+    job = BlockJob(out / "blocks", opts.sfm, fusion)
+
+    def todo(stage_name):
+        return [b.name for b in blocks if not (out / "blocks" / b.name / ".sdlmvs" / f"{stage_name}.json").exists()]
+
+    if opts.ray and len(todo("sfm")) > 1:
+        # each worker's COLMAP gets the threads Ray reserved for it, not the whole node
+        threads = max(1, opts.ray_threads)
+        _on_ray(replace(job, sfm_options=replace(opts.sfm, num_threads=threads)), "sfm", todo("sfm"), opts)
+    weights = str(out / "adapt" / "weights.pt") if opts.adapt_minutes else opts.weights
     results = []
     for k, b in enumerate(blocks):
         ws = out / "blocks" / b.name
         bstate = ws / ".sdlmvs"
-        bstate.mkdir(parents=True, exist_ok=True)
-        photos = _link_photos(files, b.images, ws / "photos")
         logger.info("[block %d/%d %s] %d photos (%d core)", k + 1, len(blocks), b.name, len(b.images), len(b.core))
-
-        def sfm_checked(photos=photos, ws=ws):
-            res = run_sfm(photos, ws, opts.sfm)
-            if res.n_registered < MIN_REGISTERED:
-                raise SdlmvsError(f"block {ws.name}: only {res.n_registered} of {res.n_images} images registered")
-            return res
-
-        r = {"sfm": _stage(bstate / "sfm.json", sfm_checked)}
+        r = {"sfm": job.sfm(b.name)}
         r["undistort"] = _stage(bstate / "undistort.json",
                                 lambda ws=ws: undistort(ws, UndistortOptions(max_size=opts.max_size, force=opts.force)))
+        if opts.adapt_minutes and k == 0:
+            # one adaptation, on the first block's photos and poses, serves every block: the
+            # photos of one flight share camera, light and scene type
+            r["adapt"] = _stage(bstate / "adapt.json", lambda ws=ws: adapt(ws, Path(weights), AdaptOptions(
+                minutes=opts.adapt_minutes, weights=opts.weights, max_size=depth_size, device=device)))
         r["densify"] = _stage(bstate / "densify.json", lambda ws=ws: densify(ws, DensifyOptions(
-            views=opts.views, max_size=depth_size, weights=opts.weights, device=device, force=opts.force, ray=opts.ray)))
-        fusion = type(opts.fusion)(**{**asdict(opts.fusion), "write_laz": False})
-        r["fuse"] = _stage(bstate / "fuse.json", lambda ws=ws: _fuse_block(ws, fusion))
+            views=opts.views, max_size=depth_size, weights=weights, device=device, force=opts.force, ray=opts.ray,
+            ray_workers=opts.ray_workers, ray_threads=opts.ray_threads)))
         results.append(r)
+    if opts.ray and len(todo("fuse")) > 1:  # fusion is serial per block: the blocks side by side
+        _on_ray(job, "fuse", todo("fuse"), opts)
+    for b, r in zip(blocks, results):
+        r["fuse"] = job.fuse(b.name)
     stages["blocks"] = time.perf_counter() - t_start
 
     # ---- one frame
@@ -720,7 +783,8 @@ def run_split(images: Path, out: Path, opts, device: str, state: Path) -> dict:
     stages["tiles"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    merged = _stage(state / "split_merge.json", lambda: _merge_products(out, blocks, tile_res, merged_georef, opts))
+    merged = _stage(state / "split_merge.json", lambda: _merge_products(out, blocks, tile_res, merged_georef, opts,
+                                                                              sopts.merged_laz))
     stages["merge"] = time.perf_counter() - t0
 
     seams = seam_errors(blocks, [out / "blocks" / b.name / "dsm_block.tif" for b in blocks])
@@ -818,7 +882,7 @@ def _make_tiles(out: Path, blocks: list[Block], sims: list[Sim3], georef, core_c
     return {"tiles": res, "gsd": gsd}
 
 
-def _merge_products(out: Path, blocks: list[Block], tile_res: dict, georef, opts) -> dict:
+def _merge_products(out: Path, blocks: list[Block], tile_res: dict, georef, opts, merged_laz: bool = True) -> dict:
     import rasterio
 
     from .dsm import FILLED, MEASURED, colour_relief, hillshade, write_png
@@ -833,7 +897,7 @@ def _merge_products(out: Path, blocks: list[Block], tile_res: dict, georef, opts
                   resampling="nearest")
     n_points = sum(t["points"] for t in tiles)
     laz = [out / t["laz"] for t in tiles if t["laz"]]
-    if laz:
+    if laz and merged_laz:
         n_points = merge_laz(laz, out / "fused.laz")
     with rasterio.open(out / "dsm.tif") as ds:
         h = ds.read(1, masked=True)
@@ -850,8 +914,9 @@ def _merge_products(out: Path, blocks: list[Block], tile_res: dict, georef, opts
         relief[m == FILLED, 3] = 150
         write_png(out / "dsm_relief.png", relief)
     total = max(n_meas + n_fill, 1)
-    logger.info("split: merged DSM %dx%d cells at %.3f m from %d tiles, %d points in fused.laz",
-                shape[0], shape[1], gsd, len(dsm_tiles), n_points)
+    logger.info("split: merged DSM %dx%d cells at %.3f m from %d tiles, %d points in %s",
+                shape[0], shape[1], gsd, len(dsm_tiles), n_points,
+                "fused.laz" if laz and merged_laz else "the LAZ tiles (no merged file)")
     return {"dsm": {"crs": georef.crs, "gsd": gsd, "bounds": bounds, "shape": shape, "completeness": n_meas / total,
                     "filled_fraction": n_fill / total}, "n_points": n_points}
 
@@ -871,7 +936,8 @@ def _report(images, out, opts, device, blocks_doc, merged, georef, stages, core_
         warnings.append("not georeferenced: products in a local frame, no CRS")
     report = {
         "input": str(Path(images).resolve()), "output": str(Path(out).resolve()), "device": device,
-        "weights": opts.weights, "options": _jsonable(opts), "split": True,
+        "weights": str(out / "adapt" / "weights.pt") if opts.adapt_minutes else opts.weights,
+        "options": _jsonable(opts), "split": True,
         "stages": {k: {"seconds": v} for k, v in stages.items()},
         "images": {"total": n_images, "registered": len(registered)},
         "blocks": [{"name": b["name"], "images": len(b["images"]), "core": len(b["core"]),

@@ -12,8 +12,12 @@ On nadir flights all axes are within a few degrees and nothing changes; on an ob
 survey (photos tilted forward, right, back, left in turn) sources tilted the same way are
 preferred, and the others only fill in.
 The depth range is the 1st-99th percentile of the reference's sparse point depths, widened
-by 0.75 / 1.25. An image that sees too few points takes its range from its sources
-(union of their ranges) and is flagged ``fallback``.
+by 0.75 / 1.25. Points seen in three or more images set it when the image has
+``min_points`` of them: a two-view point has no redundancy, and on repetitive texture
+(tiled roofs, fields, a mirror-tiled generator's ground) false matches that lie on their
+epipolar lines triangulate hundreds of metres below the ground and stretch the range five
+times (the network then spreads its planes over empty space). An image that sees too few
+points takes its range from its sources (union of their ranges) and is flagged ``fallback``.
 """
 from __future__ import annotations
 
@@ -36,6 +40,7 @@ class ViewOptions:
     depth_percentiles: tuple[float, float] = (1.0, 99.0)
     depth_widen: tuple[float, float] = (0.75, 1.25)
     min_points: int = 20
+    range_min_track: int = 3  # points in this many images set the depth range (when min_points have it)
     axis_angle_free_deg: float = 15.0  # optical axes this close count fully
     axis_angle_sigma_deg: float = 10.0  # beyond that, weight exp(-excess^2 / 2 sigma^2)
 
@@ -81,6 +86,7 @@ def select_views(rec, opts: ViewOptions = ViewOptions()) -> dict[str, ViewSelect
     ids = sorted(data)
     all_pids = np.array(sorted(rec.point3D_ids()), dtype=np.int64)
     xyz = np.array([rec.point3D(int(p)).xyz for p in all_pids]) if len(all_pids) else np.zeros((0, 3))
+    track = np.array([rec.point3D(int(p)).track.length() for p in all_pids], dtype=np.int64)
     min_angle = np.radians(opts.min_triangulation_angle_deg)
 
     # Co-visibility counts from the sparse image x point incidence matrix, so only pairs that
@@ -104,7 +110,11 @@ def select_views(rec, opts: ViewOptions = ViewOptions()) -> dict[str, ViewSelect
     for i in ids:
         pids = data[i][3]
         T = data[i][2]
-        z = (xyz[np.searchsorted(all_pids, pids)] @ T[:, :3].T + T[:, 3])[:, 2] if len(pids) else np.zeros(0)
+        k = np.searchsorted(all_pids, pids)
+        z = (xyz[k] @ T[:, :3].T + T[:, 3])[:, 2] if len(pids) else np.zeros(0)
+        long = track[k] >= opts.range_min_track
+        if (long & (z > 0)).sum() >= opts.min_points:
+            z = z[long]
         z = z[z > 0]
         if len(z) >= opts.min_points:
             lo, hi = np.percentile(z, opts.depth_percentiles)

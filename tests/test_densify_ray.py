@@ -115,3 +115,59 @@ def test_a_workspace_the_workers_cannot_see_is_one_clear_error(tmp_path, local_r
                      weights=None, model=None, min_consistent=2, max_reproj_px=1.0, max_rel_depth=0.01)
     with pytest.raises(SdlmvsError, match=r"elsewhere is not visible on Ray node .*: the workspace must be"):
         run_job(job, [("filter", "img_00.png", ())], RayOptions(max_retries=0))
+
+
+def test_split_blocks_sfm_and_fusion_as_ray_tasks_match_serial(tmp_path, local_ray):
+    """Split-merge's block SfM and fusion on two Ray workers: both blocks registered and
+    georeferenced as a serial run does it (COLMAP is not bit-reproducible across processes:
+    a few points differ), and the fused clouds identical to a serial fusion's."""
+    import dataclasses
+
+    import numpy as np
+    import pycolmap
+
+    from sdlmvs_colmap.distributed import RayOptions, run_job
+    from sdlmvs_colmap.sfm import SfmOptions
+    from sdlmvs_colmap.split import BlockJob, _link_photos
+    from sdlmvs_colmap.synth import FlightOptions, write_flight
+
+    write_flight(tmp_path / "flight", FlightOptions(n_images=8, width=400, height=300, seed=3))
+    files = {p.name: p for p in (tmp_path / "flight" / "images").iterdir()}
+    names = sorted(files)
+    blocks = {"b00": names[:6], "b01": names[2:]}
+    sfm = SfmOptions(refine_intrinsics=False, num_threads=1)
+    for root in ("serial", "ray"):
+        for b, imgs in blocks.items():
+            _link_photos(files, imgs, tmp_path / root / b / "photos")
+    serial = {b: BlockJob(tmp_path / "serial", sfm, None).sfm(b) for b in blocks}
+    done = run_job(BlockJob(tmp_path / "ray", sfm, None), [("sfm", b, ()) for b in blocks],
+                   RayOptions(address="local", workers=2), what="block sfm")["sfm"]
+    for b in blocks:
+        assert (tmp_path / "ray" / b / ".sdlmvs" / "sfm.json").exists()  # resumable: the block's marker
+        assert done[b]["n_registered"] == serial[b]["n_registered"] == len(blocks[b])
+        assert abs(done[b]["n_points"] - serial[b]["n_points"]) <= 0.05 * serial[b]["n_points"]
+        a, r = (pycolmap.Reconstruction(str(tmp_path / root / b / "sparse")) for root in ("serial", "ray"))
+        ca = np.array([a.image(i).projection_center() for i in sorted(a.reg_image_ids())])
+        cr = np.array([r.image(i).projection_center() for i in sorted(r.reg_image_ids())])
+        assert np.abs(cr - ca).max() < 0.25  # metres: the same registration (its GPS noise is metres)
+    # a rerun finds every block done and runs nothing
+    again = BlockJob(tmp_path / "ray", dataclasses.replace(sfm, seed=99), None).sfm("b00")
+    assert again["n_points"] == done["b00"]["n_points"]
+
+    # the blocks' fusions as Ray tasks: the clouds of a serial fusion, byte for byte
+    from sdlmvs_colmap.fusion import FusionOptions
+    from sdlmvs_colmap.undistort import UndistortOptions, undistort
+
+    for b in blocks:
+        ws = tmp_path / "serial" / b
+        undistort(ws, UndistortOptions(max_size=160))
+        densify(ws, DensifyOptions(views=3, max_size=160, device="cpu"))
+    shutil.copytree(tmp_path / "serial", tmp_path / "fuse_ray", symlinks=True)
+    fusion = FusionOptions(write_laz=False)
+    serial_fused = {b: BlockJob(tmp_path / "serial", sfm, fusion).fuse(b) for b in blocks}
+    ray_fused = run_job(BlockJob(tmp_path / "fuse_ray", sfm, fusion), [("fuse", b, ()) for b in blocks],
+                        RayOptions(address="local", workers=2), what="block fuse")["fuse"]
+    for b in blocks:
+        assert ray_fused[b]["n_points"] == serial_fused[b]["n_points"] > 100
+        ply = b + "/fused.ply"
+        assert (tmp_path / "fuse_ray" / ply).read_bytes() == (tmp_path / "serial" / ply).read_bytes()

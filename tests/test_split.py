@@ -462,6 +462,22 @@ def test_split_merge_of_exact_blocks_is_seamless(exact_flight, tmp_path, monkeyp
     assert doc["seams"]["n_cells"] > 500 and doc["seams"]["median_abs_dz_m"] < 0.02
 
 
+def test_split_merge_without_the_merged_laz_keeps_the_tiles(exact_flight, tmp_path, monkeypatch):
+    import laspy
+
+    from sdlmvs_colmap.reconstruct import ReconstructOptions, reconstruct
+
+    photos, centres = exact_flight
+    _fake_stages(monkeypatch, centres, {"b00": SHIFT_LEFT, "b01": np.zeros(3)})
+    out = tmp_path / "out"
+    report = reconstruct(photos, out, ReconstructOptions(weights=None, device="cpu", dsm_gsd=0.5, split=12,
+                         split_options=SplitOptions(overlap_m=15.0, merged_laz=False))).report
+    assert not (out / "fused.laz").exists() and "fused.laz" not in report["products"]
+    tiles = sorted((out / "tiles").glob("tile_*.laz"))
+    assert len(tiles) == 2 and sum(len(laspy.read(t).x) for t in tiles) == report["points"] > 2000
+    assert (out / "dsm.tif").exists()
+
+
 def test_split_merge_without_gps_uses_the_view_graph_and_one_local_frame(exact_flight, tmp_path, monkeypatch):
     """No GPS: blocks from the view graph, each block in its own frame, put into the
     reference block's by the similarity alone; products without CRS (PLY tiles, no LAZ)."""

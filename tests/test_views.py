@@ -69,6 +69,34 @@ def test_depth_range_brackets_the_scene(flight):
         assert s.depth_max == pytest.approx(1.25 * 104.7, abs=1.2)
 
 
+def test_two_view_false_matches_far_below_the_ground_do_not_stretch_the_range(flight):
+    """3 % of an image's points are two-view tracks 300-500 m below the ground (repetitive
+    texture): the range stays the scene's, set by the points seen in three or more images."""
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(flight[0])  # copy
+    ref, other = rec.find_image_with_name("L0_3.jpg"), rec.find_image_with_name("L0_4.jpg")
+    rng = np.random.default_rng(2)
+    before = select_views(rec)["L0_3.jpg"]
+    # turn 3 % of the reference's points into two-view tracks (reference + one more image)
+    # far below the ground, as false matches on the epipolar line triangulate
+    pids = [p.point3D_id for p in ref.points2D if p.has_point3D()]
+    for pid in rng.choice(pids, int(0.03 * len(pids)), replace=False):
+        pt = rec.points3D[int(pid)]
+        elems = [(e.image_id, e.point2D_idx) for e in pt.track.elements]
+        keep = [e for e in elems if e[0] == ref.image_id][:1] + [e for e in elems if e[0] != ref.image_id][:1]
+        for e in elems:
+            if e not in keep:
+                rec.delete_observation(*e)
+        C = ref.projection_center()
+        rec.points3D[int(pid)].xyz = C + rng.uniform(4, 6) * (rec.points3D[int(pid)].xyz - C)
+    polluted = select_views(rec, ViewOptions(range_min_track=2))["L0_3.jpg"]
+    assert polluted.depth_max > 3 * before.depth_max  # what every point would give
+    robust = select_views(rec)["L0_3.jpg"]
+    assert robust.depth_max == pytest.approx(before.depth_max, rel=0.02)
+    assert robust.depth_min == pytest.approx(before.depth_min, rel=0.02)
+
+
 def test_image_with_few_points_borrows_its_neighbours_range(flight):
     import pycolmap
 

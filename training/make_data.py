@@ -9,6 +9,9 @@
   terrain, taller buildings, more trees.
 * D ``whu_tall``   (seed 3100): 120 m, GSD 0.07 m, hilly towns (25 m relief) with tall
   buildings (up to 60 m) and dense trees: large disparities and occlusions.
+* E ``whu_oblique`` (seed 3200): stage 5, nadir reference and 35° oblique sources looking
+  back at it (Maltese cross, as an oblique rig shoots), 100 m, GSD 0.08 m, tall buildings
+  and trees: facades, strong perspective change between views, occlusions.
 
 Textures are the package's procedural ones only (no photo textures: those are held out).
 Complete scenes on disk are skipped, so a rerun resumes. ``--scenes-scale`` multiplies the
@@ -33,6 +36,10 @@ SETS = {
         altitude=120.0, gsd=0.07, samples_per_scene=8,
         town=TownOptions(size=280.0, terrain_relief=25.0, building_height=(8.0, 60.0),
                          building_fill=0.35, tree_density=0.02))),
+    "E": ("whu_oblique", 16, 3200, WhuOptions(
+        altitude=100.0, gsd=0.08, samples_per_scene=8, oblique_deg=35.0,
+        town=TownOptions(size=240.0, terrain_relief=15.0, building_height=(6.0, 45.0),
+                         building_fill=0.3, tree_density=0.02))),
 }
 
 

@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
-# Stage 4 on the CPU: both networks, the same recipe, alternating in chunks of CHUNK steps
-# in one process at a time (one core). Resumes from training/NAME/last.pt (the stage-3
+# Stages 4 and 5 on the CPU: both networks, the same recipe, alternating in chunks of CHUNK
+# steps in one process at a time (one core). Resumes from training/NAME/last.pt (the stage-3
 # checkpoints at step 3000 on the first run), so rerunning this script continues the run.
 #   nice -n 10 bash training/stage4_cpu.sh [END_STEP] [CHUNK]     (data: training/make_data.py)
+# Stage 5 (docs/MODEL_CARD.md) adds the oblique set E and stronger randomisation:
+#   STAGE=5 nice -n 10 bash training/stage4_cpu.sh 20000 250
 # Stop cleanly with `kill -TERM <pid of this script>`: the running chunk saves last.pt.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -11,7 +13,12 @@ CHUNK=${2:-500}
 LR=${LR:-1e-4}   # the run so far: 2e-4 to steps 4000 / 3659 (default / baseline), then 1e-4
 PY=${PY:-.venv/bin/python}
 DATA="data/whu_train data/whu_flight data/whu_fine data/whu_tall"
-AUG="--views 5 --min-views 3 --scale-range 0.5,1 --colmap-range-prob 0.5 --randomize 0.25"
+RANDOMIZE=0.25
+if [ "${STAGE:-4}" = 5 ]; then
+  DATA="$DATA data/whu_oblique"
+  RANDOMIZE=0.4
+fi
+AUG="--views 5 --min-views 3 --scale-range 0.5,1 --colmap-range-prob 0.5 --randomize $RANDOMIZE"
 declare -A FLAGS=(
   [default]="--pss both --pss-stages 1,2 --pss-points 2 --dhd-range on --interval clid"
   [baseline]="--pss off --dhd-range off --interval uniform"

@@ -27,10 +27,16 @@ def register(subparsers) -> None:
     p.add_argument("--adapt", type=float, default=None, metavar="MINUTES",
                    help="fine-tune the network on these photos (self-supervised) for MINUTES before densify")
     p.add_argument("--ray", metavar="ADDRESS|local", default=None,
-                   help="densify on Ray ('local' or a running cluster's HOST:PORT), see `sdlmvs densify --help`")
+                   help="densify (and with --split the blocks' SfM) on Ray ('local' or a running cluster's "
+                        "HOST:PORT), see `sdlmvs densify --help`")
+    p.add_argument("--ray-workers", type=int, default=None, help="Ray workers (default: one per CPU)")
+    p.add_argument("--ray-threads", type=int, default=1, help="threads per Ray worker")
     p.add_argument("--split", type=int, default=None, metavar="N",
                    help="large flights: overlapping blocks of about N photos each (SfM and densify per block, "
                         "products merged by area tile); flights of N photos or fewer run as one block")
+    p.add_argument("--no-merged-laz", action="store_true",
+                   help="with --split: LAZ per tile only, no merged fused.laz (its serial merge is what "
+                        "limits very large surveys)")
     add_gcp_arguments(p)
     p.add_argument("--force", action="store_true",
                    help="redo every stage; also allows writing into a folder that holds something else")
@@ -40,11 +46,13 @@ def register(subparsers) -> None:
 def run(args) -> int:
     from ..reconstruct import ReconstructOptions, reconstruct
     from ..sfm import SfmOptions
+    from ..split import SplitOptions
 
     reconstruct(args.images, args.output, ReconstructOptions(
         views=args.views, max_size=args.max_size, depth_size=args.depth_size, device=args.device, dsm_gsd=args.dsm_gsd,
         weights=args.weights, force=args.force, mesh_method=args.mesh, adapt_minutes=args.adapt, ray=args.ray,
-        split=args.split,
+        ray_workers=args.ray_workers, ray_threads=args.ray_threads, split=args.split,
+        split_options=SplitOptions(merged_laz=False) if args.no_merged_laz else None,
         sfm=SfmOptions(refine_intrinsics=not args.fixed_intrinsics, gcp_file=args.gcp,
                        georef=georef_options(args))))
     return 0
