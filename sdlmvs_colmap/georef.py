@@ -84,6 +84,9 @@ class GeorefOptions:
     max_gcp_reprojection_px: float = 8.0
     checkpoints: tuple[str, ...] = ()
     pose_prior_ba: bool = True  # survey-grade GPS: COLMAP's pose-prior BA after the similarity
+    # The projected CRS for GPS ("EPSG:32631"); None: the UTM zone of the photos' median fix.
+    # Split-merge sets the whole flight's zone, so blocks on both sides of a zone border share it.
+    crs: str | None = None
     pose_prior_ba_max_sigma: float = 0.1
     seed: int = 0
 
@@ -718,7 +721,8 @@ def georegister(rec, meta: dict, opts: GeorefOptions = GeorefOptions(), gcps=Non
         xyz = np.array([p.xyz for p in gcps.points])
         offset = [int(round(float(np.median(xyz[:, 0])))), int(round(float(np.median(xyz[:, 1])))), 0]
     elif len(fixes) >= opts.min_images:
-        crs = f"EPSG:{utm_epsg(float(np.median([f.lat for f in fixes])), float(np.median([f.lon for f in fixes])))}"
+        lat, lon = float(np.median([f.lat for f in fixes])), float(np.median([f.lon for f in fixes]))
+        crs = opts.crs or f"EPSG:{utm_epsg(lat, lon)}"
         utm = gps_to_utm(fixes, crs)
         offset = [int(round(float(np.median(utm[:, 0])))), int(round(float(np.median(utm[:, 1])))), 0]
     obs = collect_observations(rec, meta, crs, offset)

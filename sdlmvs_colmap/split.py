@@ -676,7 +676,10 @@ def run_split(images: Path, out: Path, opts, device: str, state: Path) -> dict:
         (out / "blocks" / b.name / ".sdlmvs").mkdir(parents=True, exist_ok=True)
         _link_photos(files, b.images, out / "blocks" / b.name / "photos")
     fusion = type(opts.fusion)(**{**asdict(opts.fusion), "write_laz": False})
-    job = BlockJob(out / "blocks", opts.sfm, fusion)
+    sfm_opts = opts.sfm
+    if planned["crs"] and not opts.sfm.georef.crs:  # one zone for all blocks, also across a zone border
+        sfm_opts = replace(opts.sfm, georef=replace(opts.sfm.georef, crs=planned["crs"]))
+    job = BlockJob(out / "blocks", sfm_opts, fusion)
 
     def todo(stage_name):
         return [b.name for b in blocks if not (out / "blocks" / b.name / ".sdlmvs" / f"{stage_name}.json").exists()]
@@ -684,7 +687,7 @@ def run_split(images: Path, out: Path, opts, device: str, state: Path) -> dict:
     if opts.ray and len(todo("sfm")) > 1:
         # each worker's COLMAP gets the threads Ray reserved for it, not the whole node
         threads = max(1, opts.ray_threads)
-        _on_ray(replace(job, sfm_options=replace(opts.sfm, num_threads=threads)), "sfm", todo("sfm"), opts)
+        _on_ray(replace(job, sfm_options=replace(sfm_opts, num_threads=threads)), "sfm", todo("sfm"), opts)
     weights = str(out / "adapt" / "weights.pt") if opts.adapt_minutes else opts.weights
     results = []
     for k, b in enumerate(blocks):
@@ -720,7 +723,7 @@ def run_split(images: Path, out: Path, opts, device: str, state: Path) -> dict:
     crs = georefs[0].crs
     if georeferenced and len({g.crs for g in georefs}) > 1:
         raise SdlmvsError(f"blocks fell into different CRSs ({sorted({g.crs for g in georefs})}): "
-                          "a flight across a UTM zone border is not supported with --split")
+                          "were some blocks registered by an earlier version? rerun with --force")
 
     def align():
         import pycolmap

@@ -129,6 +129,29 @@ def test_camera_centres_within_1m_despite_drift_and_a_bad_fix():
     assert "nadir" in georef.details["sources_used"] and georef.details["tilt_sigma_deg"] < 0.3
 
 
+def test_a_forced_crs_registers_in_the_neighbouring_zone():
+    """Split-merge forces the flight's zone on every block: a block in the next zone must
+    still come out right, in the forced CRS (centres then agree with pyproj's projection)."""
+    import pyproj
+
+    rec, gps, truth, _ = survey()
+    zone = int(EPSG) % 100
+    other = int(EPSG) + (1 if zone < 60 else -1)
+    georef = georegister(rec, gps, GeorefOptions(crs=f"EPSG:{other}"))
+    assert georef.crs == f"EPSG:{other}"
+    to_other = pyproj.Transformer.from_crs(f"EPSG:{EPSG}", f"EPSG:{other}", always_xy=True)
+    offset = np.array(georef.offset, float)
+    errs = []
+    for im in rec.images.values():
+        if im.name == "IMG_005.JPG":  # the survey's wild fix
+            continue
+        T = np.eye(4)
+        T[:3] = im.cam_from_world().matrix()
+        x, y = to_other.transform(*truth[im.name][:2])
+        errs.append(np.linalg.norm((camera_centre(T) + offset)[:2] - (x, y)))
+    assert max(errs) < 1.5
+
+
 def test_drifting_altitude_random_walk_stays_level():
     """Drift that is not linear in time (a random walk of 3 m per photo): the altitudes' own
     drift term cannot absorb it; their weight drops and the images keep the model level."""

@@ -304,6 +304,7 @@ def _fake_stages(monkeypatch, centres: dict[str, tuple[float, float]], shifts: d
     from sdlmvs_colmap.geometry import centre_to_colmap_K
     from sdlmvs_colmap.io.colmap_bin import write_array
 
+    sfm_crs: list = []  # the CRS each block's sfm was told to use
     width, height, focal = 160, 120, 120.0
     K = np.array([[focal, 0, (width - 1) / 2], [0, focal, (height - 1) / 2], [0, 0, 1]])
     off = np.array(OFFSET if gps else (0, 0, 0), float)
@@ -345,6 +346,7 @@ def _fake_stages(monkeypatch, centres: dict[str, tuple[float, float]], shifts: d
         return rec
 
     def fake_sfm(images, ws, opts):
+        sfm_crs.append(opts.georef.crs)
         names, offset_k, c = block_frame(ws)
         (ws / "sparse").mkdir(parents=True, exist_ok=True)
         model(names, c).write(str(ws / "sparse"))
@@ -376,6 +378,7 @@ def _fake_stages(monkeypatch, centres: dict[str, tuple[float, float]], shifts: d
     monkeypatch.setattr(sfm_mod, "run_sfm", fake_sfm)
     monkeypatch.setattr(undistort_mod, "undistort", fake_undistort)
     monkeypatch.setattr(densify_mod, "densify", lambda ws, opts: {"n_images": 0})
+    return sfm_crs
 
 
 @pytest.fixture
@@ -394,17 +397,18 @@ def exact_flight(tmp_path):
 def test_split_merge_of_exact_blocks_is_seamless(exact_flight, tmp_path, monkeypatch):
     import laspy
     import rasterio
-    from _dense_fixture import OFFSET, gt_height
+    from _dense_fixture import EPSG, OFFSET, gt_height
 
     from sdlmvs_colmap.reconstruct import ReconstructOptions, reconstruct
 
     photos, centres = exact_flight
     # Block b00 is the western one (plan order: north to south, then west to east).
-    _fake_stages(monkeypatch, centres, {"b00": SHIFT_LEFT, "b01": np.zeros(3)})
+    sfm_crs = _fake_stages(monkeypatch, centres, {"b00": SHIFT_LEFT, "b01": np.zeros(3)})
     out = tmp_path / "out"
     opts = ReconstructOptions(weights=None, device="cpu", dsm_gsd=0.5, split=12,
                               split_options=SplitOptions(overlap_m=15.0))
     report = reconstruct(photos, out, opts).report
+    assert sfm_crs == [f"EPSG:{EPSG}"] * 2  # the flight's zone for every block, even across a zone border
     doc = json.loads((out / "blocks.json").read_text())
     b0, b1 = doc["blocks"]
     assert b0["core_rect"][2] == pytest.approx(OFFSET[0] - 5.0) and b1["core_rect"][0] == b0["core_rect"][2]
