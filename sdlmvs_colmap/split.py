@@ -13,7 +13,9 @@ path when the flight has more than N photos. Layout::
     OUT/fused.laz              all tiles in one file (streamed, never all in memory; optional)
     OUT/dsm.tif                the tiles merged by rasterio into one COG with overviews
                                (+ dsm_uncertainty.tif, dsm_mask.tif, dsm_hillshade.png)
-    OUT/report.json OUT/report.html   blocks, seams, products, timings (no mesh on this path)
+    OUT/tiles/mesh_NN.ply      block NN's mesh (made from its own depth maps) cut to its core
+    OUT/mesh.ply OUT/mesh.glb  the mesh tiles in one (merged frame; up to MAX_MERGED_TRIANGLES)
+    OUT/report.json OUT/report.html   blocks, seams, products, timings
 
 Blocks (:func:`plan_blocks`): with GPS on every photo, recursive bisection of the GPS
 positions along the longer axis, cut in the widest gap near the balanced position (between
@@ -786,6 +788,16 @@ def run_split(images: Path, out: Path, opts, device: str, state: Path) -> dict:
     stages["tiles"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
+    t0 = time.perf_counter()
+    try:
+        meshed = _stage(state / "split_mesh.json", lambda: _mesh_tiles(out, blocks, sims, merged_georef, core_centres,
+                                                                        opts))
+    except SdlmvsError as e:  # the mesh is optional, as in the one-block flow
+        logger.warning("split: no mesh product: %s", e)
+        meshed = None
+    stages["mesh"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
     merged = _stage(state / "split_merge.json", lambda: _merge_products(out, blocks, tile_res, merged_georef, opts,
                                                                               sopts.merged_laz))
     stages["merge"] = time.perf_counter() - t0
@@ -804,7 +816,7 @@ def run_split(images: Path, out: Path, opts, device: str, state: Path) -> dict:
             "block_georef": georefs[k].to_json(), "to_merged": sims[k].to_json(),
             "alignment": aligned["alignment"][k], "tile": tile_res["tiles"][k]})
     write_json(out / "blocks.json", blocks_doc)
-    return _report(images, out, opts, device, blocks_doc, merged, merged_georef, stages, core_centres)
+    return _report(images, out, opts, device, blocks_doc, merged, merged_georef, stages, core_centres, meshed)
 
 
 def _block_json(b: Block) -> dict:
@@ -885,6 +897,57 @@ def _make_tiles(out: Path, blocks: list[Block], sims: list[Sim3], georef, core_c
     return {"tiles": res, "gsd": gsd}
 
 
+MAX_MERGED_TRIANGLES = 20_000_000  # larger surveys keep their mesh as tiles only (~1 GB in memory)
+
+
+def _mesh_tiles(out: Path, blocks: list[Block], sims: list[Sim3], georef, core_centres, opts) -> dict:
+    """Per block: a mesh from its own depth maps (``mesh.mesh``), moved into the merged
+    frame, cut to the triangles whose centre lies in the block's core area; then the tiles
+    in one ``mesh.ply`` / ``mesh.glb``. Tiles meet along the core edges (each cut there on
+    its own side: seams are not welded). One block's mesh is in memory at a time."""
+    import open3d as o3d
+
+    from .mesh import MeshOptions, export_mesh, mesh
+
+    offset = np.asarray(georef.offset, float)
+    entries, n_tri = [], 0
+    for k, b in enumerate(blocks):
+        ws = out / "blocks" / b.name
+        try:
+            mesh(ws, ws / "mesh_block.ply", MeshOptions(method=opts.mesh_method, fusion=opts.fusion, also_glb=False))
+        except SdlmvsError as e:
+            logger.warning("split: block %s has no mesh: %s", b.name, e)
+            entries.append({"mesh": None, "triangles": 0})
+            continue
+        tri = o3d.io.read_triangle_mesh(str(ws / "mesh_block.ply"))
+        v = sims[k].apply(np.asarray(tri.vertices))
+        tri.vertices = o3d.utility.Vector3dVector(v)
+        centres = v[np.asarray(tri.triangles)].mean(axis=1)
+        tri.remove_triangles_by_mask(_owners(centres[:, :2] + offset[:2], blocks, core_centres) != k)
+        tri.remove_unreferenced_vertices()
+        tri.compute_vertex_normals()
+        entry = {"mesh": None, "triangles": len(tri.triangles)}
+        if len(tri.triangles):
+            export_mesh(tri, out / "tiles" / f"mesh_{k:02d}.ply")
+            entry["mesh"] = f"tiles/mesh_{k:02d}.ply"
+        entries.append(entry)
+        n_tri += entry["triangles"]
+    if not n_tri:
+        raise SdlmvsError("no block made a mesh")
+    merged = None
+    if n_tri <= MAX_MERGED_TRIANGLES:
+        whole = o3d.geometry.TriangleMesh()
+        for e in entries:
+            if e["mesh"]:
+                whole += o3d.io.read_triangle_mesh(str(out / e["mesh"]))
+        export_mesh(whole, out / "mesh.ply")
+        export_mesh(whole, out / "mesh.glb")
+        merged = "mesh.ply"
+    else:
+        logger.warning("split: %d triangles: the mesh stays in tiles (tiles/mesh_*.ply)", n_tri)
+    return {"tiles": entries, "triangles": n_tri, "merged": merged}
+
+
 def _merge_products(out: Path, blocks: list[Block], tile_res: dict, georef, opts, merged_laz: bool = True) -> dict:
     import rasterio
 
@@ -924,7 +987,7 @@ def _merge_products(out: Path, blocks: list[Block], tile_res: dict, georef, opts
                     "filled_fraction": n_fill / total}, "n_points": n_points}
 
 
-def _report(images, out, opts, device, blocks_doc, merged, georef, stages, core_centres) -> dict:
+def _report(images, out, opts, device, blocks_doc, merged, georef, stages, core_centres, meshed=None) -> dict:
     from .reconstruct import _jsonable
     from .report import write_report
 
@@ -952,10 +1015,12 @@ def _report(images, out, opts, device, blocks_doc, merged, georef, stages, core_
         "dsm": {"crs": merged["dsm"]["crs"], "frame": georef.details.get("frame"), "gsd_m": merged["dsm"]["gsd"],
                 "extent": merged["dsm"]["bounds"], "shape": merged["dsm"]["shape"],
                 "completeness": merged["dsm"]["completeness"], "filled_fraction": merged["dsm"]["filled_fraction"]},
+        "mesh": None if meshed is None else {"triangles": meshed["triangles"], "merged": meshed["merged"]},
         "products": sorted(p for p in ("fused.laz", "dsm.tif", "dsm_uncertainty.tif", "dsm_mask.tif",
-                                       "dsm_hillshade.png", "blocks.json", "georef.json", "report.html")
+                                       "dsm_hillshade.png", "mesh.ply", "mesh.glb", "blocks.json", "georef.json",
+                                       "report.html")
                            if (out / p).exists() or p == "report.html")
-        + sorted(f"tiles/{p.name}" for p in (out / "tiles").glob("tile_*")),
+        + sorted(f"tiles/{p.name}" for p in (out / "tiles").glob("*_*.*")),
         "warnings": warnings,
     }
     seams = blocks_doc["seams"]
@@ -967,6 +1032,7 @@ def _report(images, out, opts, device, blocks_doc, merged, georef, stages, core_
         "seam |dz| median / p90": "n/a" if seams["median_abs_dz_m"] is None
         else f"{seams['median_abs_dz_m']:.3f} / {seams['p90_abs_dz_m']:.3f} m",
         "fused points": merged["n_points"],
+        "mesh triangles": "n/a" if meshed is None else meshed["triangles"],
         "DSM GSD": f"{merged['dsm']['gsd']:.3f} m",
         "DSM completeness": f"{100 * merged['dsm']['completeness']:.1f} %",
         "CRS": georef.crs or "none (local frame)",

@@ -456,6 +456,25 @@ def test_split_merge_of_exact_blocks_is_seamless(exact_flight, tmp_path, monkeyp
     merged = laspy.read(out / "fused.laz")
     assert len(merged.x) == n == report["points"] and merged.header.parse_crs() is not None
     assert report["split"] and [b["name"] for b in report["blocks"]] == ["b00", "b01"]
+
+    # Mesh tiles: each block's mesh cut to its core (triangle centres on its side of the seam),
+    # in the merged frame, and all of them in mesh.ply.
+    import open3d as o3d
+
+    offset = np.array(json.loads((out / "georef.json").read_text())["offset"], float)
+    n_tri = 0
+    for k, side in ((0, -1), (1, 1)):
+        tri = o3d.io.read_triangle_mesh(str(out / "tiles" / f"mesh_{k:02d}.ply"))
+        v = np.asarray(tri.vertices)
+        c = v[np.asarray(tri.triangles)].mean(axis=1) + offset
+        assert len(c) > 500 and np.all(side * (c[:, 0] - seam_world) >= -1e-6)
+        n_tri += len(c)
+        flat_c = c[np.abs(c[:, 1] - OFFSET[1]) < 15]
+        h = gt_height(flat_c[:, 0] - OFFSET[0] + e[0], flat_c[:, 1] - OFFSET[1] + e[1]) + OFFSET[2] - e[2]
+        assert np.median(np.abs(flat_c[:, 2] - h)) < 0.1  # on the true surface, in the merged datum
+    whole = o3d.io.read_triangle_mesh(str(out / "mesh.ply"))
+    assert len(whole.triangles) == n_tri == report["mesh"]["triangles"] and (out / "mesh.glb").exists()
+    assert "mesh.ply" in report["products"]
     assert "<svg" in (out / "report.html").read_text() and "report.html" in report["products"]
 
     # b01 (more photos) is the reference; b00 is moved onto it by its registration error.
