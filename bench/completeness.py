@@ -1,13 +1,15 @@
 """Fusion settings vs DSM completeness on a finished ``end_to_end.py`` run (no network rerun).
 
     nice -n 5 .venv/bin/python bench/completeness.py --work DIR [--depth-type geometric photometric]
-        [--min-views 2 3] [--min-confidence 0 0.2]
+        [--min-views 2 3] [--min-confidence 0 0.2] [--min-consistent 1]
 
 DIR is an ``end_to_end.py --work`` folder (``flight/`` with the truth, ``out/`` with the
 densified workspace). For every combination, the workspace's depth maps are fused in memory
 with those ``FusionOptions`` (outliers removed as ``fuse`` does) and scored against the
 truth over the inner footprint: the unfilled 90th-percentile grid (``grid90``:
 completeness@1 m and median |dz|, the yardstick's metric) and point by point (``cloud``).
+``--min-consistent N`` first redoes densify's geometric filter (not the network) with N
+consistent sources instead of the default on a copy of the workspace (``DIR/refilter_N``).
 Tune on a flight of the training family (A); report the held-out family (B) with the
 chosen settings only. Prints JSON.
 """
@@ -32,6 +34,7 @@ def main() -> None:
     ap.add_argument("--min-views", type=int, nargs="+", default=[2, 3])
     ap.add_argument("--min-confidence", type=float, nargs="+", default=[0.0, 0.2])
     ap.add_argument("--min-cover", type=int, default=3)
+    ap.add_argument("--min-consistent", type=int, default=None, help="refilter with this many consistent sources")
     args = ap.parse_args()
 
     from dsm_accuracy import inner_footprint_mask
@@ -44,6 +47,19 @@ def main() -> None:
     truth = json.loads((flight / "truth.json").read_text())
     gt = flight / "dsm_gt.tif"
     mask = inner_footprint_mask(truth, gt, args.work / "inner_mask.tif", args.min_cover)
+    if args.min_consistent is not None:
+        import shutil
+
+        from sdlmvs_colmap.densify import DensifyOptions, densify
+
+        copy = args.work / f"refilter_{args.min_consistent}" / "out"
+        if not copy.exists():
+            shutil.copytree(out, copy, symlinks=True)
+        done = json.loads((out / "dense" / "stereo" / "densify.json").read_text())
+        # the run's own settings, but the filter's threshold: densify refilters and keeps the network's maps
+        densify(copy, DensifyOptions(views=done.get("views", 5), max_size=done.get("max_size", 800),
+                                     min_consistent=args.min_consistent, device="cpu"))
+        out = copy
     rows = []
     for depth_type, min_views, min_conf in itertools.product(args.depth_type, args.min_views, args.min_confidence):
         opts = FusionOptions(depth_type=depth_type, min_views=min_views, min_confidence=min_conf)
@@ -56,7 +72,7 @@ def main() -> None:
                      "points": len(pts), "seconds": round(time.perf_counter() - t, 1),
                      "grid90": cloud_grid_vs_dsm(xyz, gt, mask=mask),
                      "cloud": cloud_vs_dsm(xyz, gt, mask=mask)})
-    print(json.dumps({"work": str(args.work), "runs": rows}, indent=1))
+    print(json.dumps({"work": str(args.work), "min_consistent": args.min_consistent, "runs": rows}, indent=1))
 
 
 if __name__ == "__main__":
