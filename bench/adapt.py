@@ -1,6 +1,7 @@
 """Depth with and without ``adapt`` on a synthetic flight, against ray-cast ground truth.
 
     nice -n 10 .venv/bin/python bench/adapt.py --work /tmp/sdlmvs_bench --minutes 3
+        [--family B --oblique --images 24 --size 800x600]   # the held-out hard flight
 
 Renders a flight (``write_flight``, seed 777, disjoint from the training seeds; ``--images``
 640 x 480 photos) and builds its COLMAP dense workspace from the *true* cameras, with tie
@@ -10,7 +11,9 @@ Then ``densify`` with the starting weights, ``adapt --minutes M`` on the same wo
 and ``densify`` with the adapted weights. For each it prints, over pixels whose true depth
 lies inside densify's range: MAE, median and the share within 0.6 m of the network's depth
 (``raw``), the same for the geometric-filtered maps (``filtered``) and ``completeness``:
-the share of those pixels with a filtered depth within 0.6 m of the truth. Prints JSON.
+the share of those pixels with a filtered depth within 0.6 m of the truth. ``--family B``
+renders the held-out generator's scenes (photo textures, cloud shadows, specular roofs),
+``--oblique`` tilts the photos 30 degrees in turn forward/right/back/left. Prints JSON.
 """
 from __future__ import annotations
 
@@ -103,7 +106,11 @@ def main() -> None:
     ap.add_argument("--w-photometric", type=float, default=None,
                     help="weight of the photometric loss (default: AdaptOptions'; 0 for the ablation)")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--family", choices=("A", "B"), default="A")
+    ap.add_argument("--oblique", action="store_true")
+    ap.add_argument("--size", default="640x480", help="photo WxH (densify and adapt run at its long side)")
     args = ap.parse_args()
+    width, height = (int(v) for v in args.size.lower().split("x"))
 
     import torch
 
@@ -112,27 +119,41 @@ def main() -> None:
     from sdlmvs_colmap.synth import FlightOptions, RenderOptions, flight_town, render_view, write_flight
 
     torch.set_num_threads(args.threads)
-    opts = FlightOptions(n_images=args.images, width=640, height=480, seed=SEED)
-    flight = args.work / f"adapt_flight_s{SEED}_{args.images}"
+    opts = FlightOptions(n_images=args.images, width=width, height=height, seed=SEED, family=args.family,
+                         oblique=args.oblique)
+    tag = "" if (args.family, args.oblique, width) == ("A", False, 640) else \
+        f"_{args.family}{'_obl' if args.oblique else ''}_{width}"
+    flight = args.work / f"adapt_flight_s{SEED}_{args.images}{tag}"
     if not (flight / "truth.json").exists():
         write_flight(flight, opts)
     truth = json.loads((flight / "truth.json").read_text())
     town = flight_town(opts)
-    quiet = RenderOptions(shadows=False, read_noise=0, shot_noise=0)
-    gts = [render_view(town, np.array(im["K"]), np.array(im["cam_from_world"]), im["width"], im["height"],
-                       quiet, i)[1] for i, im in enumerate(truth["images"])]
-    ws = args.work / "adapt_ws"
+    if args.family == "B":  # its renderer's depth is exact; the effects do not touch it
+        from sdlmvs_colmap.synth import family_b
+
+        def true_depth(K, T, w, h, i):
+            return family_b.render_view(town, K, T, w, h, None, i)[1]
+    else:
+        quiet = RenderOptions(shadows=False, read_noise=0, shot_noise=0)
+
+        def true_depth(K, T, w, h, i):
+            return render_view(town, K, T, w, h, quiet, i)[1]
+    gts = [true_depth(np.array(im["K"]), np.array(im["cam_from_world"]), im["width"], im["height"], i)
+           for i, im in enumerate(truth["images"])]
+    ws = args.work / f"adapt_ws{tag}"
     build_workspace(flight, ws, truth, gts, args.points, args.point_noise, SEED)
     by_name = {im["name"]: gt for im, gt in zip(truth["images"], gts)}
 
-    dens = DensifyOptions(views=args.views, max_size=640, device="cpu")
-    results = {"flight": {"images": args.images, "photo_size": [640, 480], "views": args.views, "seed": SEED,
+    size = max(width, height)
+    dens = DensifyOptions(views=args.views, max_size=size, device="cpu")
+    results = {"flight": {"images": args.images, "photo_size": [width, height], "views": args.views, "seed": SEED,
+                          "family": args.family, "oblique": args.oblique,
                           "tie_points": args.points, "point_noise_m": args.point_noise}}
     t = time.perf_counter()
     densify(ws, dataclasses.replace(dens, weights=args.weights))
     results[args.weights] = {**score(ws, by_name), "densify_seconds": time.perf_counter() - t}
-    adapted = args.work / "adapt_weights" / "adapted.pt"
-    a_opts = AdaptOptions(minutes=args.minutes, weights=args.weights, max_size=640, device="cpu")
+    adapted = args.work / f"adapt_weights{tag}" / "adapted.pt"
+    a_opts = AdaptOptions(minutes=args.minutes, weights=args.weights, max_size=size, device="cpu")
     changed = {"lr": args.lr, "w_photometric": args.w_photometric}
     a_opts = dataclasses.replace(a_opts, **{k: v for k, v in changed.items() if v is not None})
     res = adapt(ws, adapted, a_opts)

@@ -5,7 +5,7 @@ on a pool of Ray actors, each task once its deps are done, and returns the resul
 sends "depth" (network maps) for each image and "filter" (geometric maps) for each image
 after the depth of the image and of its sources: filters run while the network still works
 on other images, so the filter's compute and reads hide behind the network's.
-Split-merge runs its blocks' SfM the same way (method "sfm", one task per block).
+Split-merge runs its blocks' SfM and fusion the same way ("sfm", "fuse": one task per block).
 Workers write their maps straight into the workspace, which must therefore lie on a
 filesystem every node mounts at the same path; a task moves only a method name and an image
 name to the worker and a small summary back.

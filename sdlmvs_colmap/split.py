@@ -89,7 +89,7 @@ class SplitOptions:
     about one photo footprint's half height at 75 % forward overlap, so a point at the core
     edge is seen by (nearly) all its photos within the block. ``graph_overlap``: without
     GPS, extra photos per block as a fraction of its core. ``merged_laz``: also write one
-    ``fused.laz`` of all tiles; the merge is serial, about 3 us a point (``bench/scale_out.py``:
+    ``fused.laz`` of all tiles; the merge is serial, 2-3 us a point (``bench/scale_out.py``:
     the bottleneck of a 2,000-photo survey beyond 4 nodes), so large surveys turn it off and
     load ``tiles/tile_*.laz`` (QGIS and CloudCompare open several files as one cloud).
     """
@@ -788,18 +788,17 @@ def run_split(images: Path, out: Path, opts, device: str, state: Path) -> dict:
     stages["tiles"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    t0 = time.perf_counter()
     try:
-        meshed = _stage(state / "split_mesh.json", lambda: _mesh_tiles(out, blocks, sims, merged_georef, core_centres,
-                                                                        opts))
+        meshed = _stage(state / "split_mesh.json",
+                        lambda: _mesh_tiles(out, blocks, sims, merged_georef, core_centres, opts))
     except SdlmvsError as e:  # the mesh is optional, as in the one-block flow
         logger.warning("split: no mesh product: %s", e)
         meshed = None
     stages["mesh"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    merged = _stage(state / "split_merge.json", lambda: _merge_products(out, blocks, tile_res, merged_georef, opts,
-                                                                              sopts.merged_laz))
+    merged = _stage(state / "split_merge.json",
+                    lambda: _merge_products(out, blocks, tile_res, merged_georef, opts, sopts.merged_laz))
     stages["merge"] = time.perf_counter() - t0
 
     seams = seam_errors(blocks, [out / "blocks" / b.name / "dsm_block.tif" for b in blocks])
