@@ -68,7 +68,11 @@ def build_workspace(flight: Path, ws: Path, truth: dict, gts: list[np.ndarray], 
 
 
 def score(ws: Path, gts: dict[str, np.ndarray]) -> dict:
-    """Errors of the workspace's depth maps against the truth (maps at the photos' size)."""
+    """Errors of the workspace's depth maps against the truth. The network's input is the
+    photo resized to multiples of 16 (800 x 600 -> 800 x 592): the truth is resampled to it
+    (nearest), which is exact up to half a pixel."""
+    import cv2
+
     from sdlmvs_colmap.io.colmap_bin import read_array
 
     stereo = ws / "dense" / "stereo"
@@ -79,7 +83,7 @@ def score(ws: Path, gts: dict[str, np.ndarray]) -> dict:
         photo = read_array(stereo / "depth_maps" / f"{name}.photometric.bin")
         geo = read_array(stereo / "depth_maps" / f"{name}.geometric.bin")
         if photo.shape != gt.shape:
-            raise SystemExit(f"{name}: depth map {photo.shape} is not at the photo size {gt.shape}")
+            gt = cv2.resize(gt, photo.shape[::-1], interpolation=cv2.INTER_NEAREST)
         inside = (gt >= lo) & (gt <= hi)
         raw.append((photo, gt, inside & (photo > 0)))
         filt.append((geo, gt, inside & (geo > 0), inside))

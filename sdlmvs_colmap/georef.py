@@ -800,6 +800,7 @@ def georegister(rec, meta: dict, opts: GeorefOptions = GeorefOptions(), gcps=Non
     })
     if gcp_report is not None:
         details.update(_gcp_residuals(fit, gcp_report, check))
+    details["agl_check"] = _agl_check(rec, meta, obs.names, C)
     _warn(details, opts)
     method = "joint-" + "+".join(sorted(fit.sources))
     logger.info("georegistered to %s from %s: horizontal RMS %s, tilt sigma %.3f deg", crs,
@@ -860,6 +861,32 @@ def _rms(x) -> float | None:
     return float(np.sqrt(np.mean(x ** 2))) if len(x) else None
 
 
+def _agl_check(rec, meta: dict, names: list[str], centres: np.ndarray) -> dict | None:
+    """The model's flying height above its median tie point vs the photos' XMP
+    RelativeAltitude (height above take-off), None without 3 such tags or tie points.
+
+    On a nadir flight a self-calibrated focal length and the depth scale are one unknown:
+    GPS pins the cameras, not the ground, so a focal length off by x % puts the ground x % of
+    the flying height too deep. The drone's barometer knows its height above the take-off
+    point; where that point is at the survey's ground level the ratio is the depth scale's
+    error. Reported (and warned about in :func:`_warn`), not applied: a take-off from a
+    roof, a hill or a boat breaks the assumption.
+    """
+    rel = np.array([meta[n].relative_alt if n in meta and meta[n].relative_alt is not None else np.nan
+                    for n in names], float)
+    ok = np.isfinite(rel)
+    if ok.sum() < 3 or rec.num_points3D() < 20:
+        return None
+    z = np.array([p.xyz[2] for p in rec.points3D.values()])
+    ground = float(np.median(z))
+    model = float(np.median(centres[ok, 2]) - ground)
+    baro = float(np.median(rel[ok]))
+    if baro <= 1.0:
+        return None
+    return {"model_agl_m": model, "relative_altitude_m": baro, "ratio": model / baro,
+            "ground_relief_m": float(np.percentile(z, 90) - np.percentile(z, 10))}
+
+
 def _epsg_of(crs: str) -> int | None:
     return int(crs.split(":")[1]) if crs.upper().startswith("EPSG:") else None
 
@@ -903,6 +930,14 @@ def _warn(details: dict, opts: GeorefOptions) -> None:
     if details["tilt_sigma_deg"] > 0.5:
         logger.warning("the model's vertical is uncertain (tilt sigma %.2f deg): use XMP attitude, RTK or "
                        "ground control for an accurate DSM", details["tilt_sigma_deg"])
+    agl = details.get("agl_check")
+    if (agl and not details.get("n_gcp") and details["median_off_nadir_deg"] < 15
+            and agl["ground_relief_m"] < 0.25 * agl["relative_altitude_m"] and abs(agl["ratio"] - 1) > 0.05):
+        logger.warning("the model flies %.1f m above its median ground, the photos' RelativeAltitude says %.1f m: "
+                       "if the drone took off at ground level, depths and heights below the cameras are %+.0f %% "
+                       "off (a self-calibrated focal length on a nadir flight); use the calibrated focal length "
+                       "(--fixed-intrinsics) or ground control", agl["model_agl_m"], agl["relative_altitude_m"],
+                       100 * (agl["ratio"] - 1))
     cp = details.get("checkpoint_rms_m")
     if cp:
         logger.info("checkpoints: RMS %.3f m horizontal, %.3f m vertical", cp["horizontal"], cp["vertical"])

@@ -152,6 +152,26 @@ def test_a_forced_crs_registers_in_the_neighbouring_zone():
     assert max(errs) < 1.5
 
 
+def test_relative_altitude_checks_the_depth_scale(caplog):
+    """XMP RelativeAltitude (above take-off at ground level) vs the model's height above its
+    median ground: agree on a right model; a 15 % disagreement (what a focal length off by
+    15 % does to a nadir model) is reported and warned about."""
+    import dataclasses
+    import logging
+
+    rec, gps, truth, _ = survey(drift_m=0.0)
+    agl = 100.0  # survey(): cameras at 100 m over flat ground at 0 (plus roofs)
+    right = {n: dataclasses.replace(m, relative_alt=agl) for n, m in gps.items()}
+    check = georegister(rec, right).details["agl_check"]
+    assert check["relative_altitude_m"] == agl and abs(check["ratio"] - 1) < 0.02
+    rec, gps, truth, _ = survey(drift_m=0.0)
+    wrong = {n: dataclasses.replace(m, relative_alt=agl / 1.15) for n, m in gps.items()}
+    with caplog.at_level(logging.WARNING, logger="sdlmvs_colmap"):
+        check = georegister(rec, wrong).details["agl_check"]
+    assert check["ratio"] == pytest.approx(1.15, abs=0.03)
+    assert any("RelativeAltitude" in r.message and "+15 %" in r.message for r in caplog.records)
+
+
 def test_drifting_altitude_random_walk_stays_level():
     """Drift that is not linear in time (a random walk of 3 m per photo): the altitudes' own
     drift term cannot absorb it; their weight drops and the images keep the model level."""
