@@ -31,6 +31,7 @@ def truth_sparse_run(src: Path, flight: Path, dst: Path) -> dict:
     import numpy as np
     import pycolmap
 
+    from sdlmvs_colmap import __version__
     from sdlmvs_colmap.georef import Georef, utm_epsg, write_georef
     from sdlmvs_colmap.geometry import centre_to_colmap_K
     from sdlmvs_colmap.sfm import write_model
@@ -51,9 +52,9 @@ def truth_sparse_run(src: Path, flight: Path, dst: Path) -> dict:
         raise SystemExit("the flight's cameras differ: one shared camera expected")
     # one camera, as in the database (SfM's extraction made one per camera group)
     K = centre_to_colmap_K(np.asarray(cams[0]["K"], float))
-    rec = pycolmap.Reconstruction()
     if not np.isclose(K[0, 0], K[1, 1]):
         raise SystemExit("square pixels expected (the database's camera is SIMPLE_RADIAL)")
+    rec = pycolmap.Reconstruction()
     cam = pycolmap.Camera.create_from_model_name(1, "SIMPLE_RADIAL", float(K[0, 0]), cams[0]["width"],
                                                  cams[0]["height"])
     cam.params = [K[0, 0], K[0, 2], K[1, 2], 0.0]  # the synthetic lens is distortion-free
@@ -78,8 +79,7 @@ def truth_sparse_run(src: Path, flight: Path, dst: Path) -> dict:
                "n_points": rec.num_points3D(), "mean_reprojection_error_px": rec.compute_mean_reprojection_error(),
                "matcher": "truth", "seconds": {}, "focal_change_pct": 0.0, "poses": "truth"}
     (dst / ".sdlmvs").mkdir()
-    from sdlmvs_colmap import __version__  # the run's project record, as reconstruct writes it
-
+    # the run's project record, as reconstruct writes it
     (dst / ".sdlmvs" / "project.json").write_text(json.dumps(
         {"images": str((flight / "images").resolve()), "version": __version__}))
     (dst / ".sdlmvs" / "sfm.json").write_text(json.dumps(summary))
