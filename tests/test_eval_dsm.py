@@ -129,7 +129,6 @@ def test_cloud_vs_dsm_point_by_point(tmp_path):
 def test_cloud_grid_is_unfilled_and_takes_the_90th_percentile(tmp_path):
     h = _scene(n=20)  # 20 x 20 cells of 1 m, ground at 100 m (no box in this corner)
     gt = _write(tmp_path / "gt.tif", h)
-    rng = np.random.default_rng(0)
     cols, rows = np.meshgrid(np.arange(20), np.arange(10))  # points over the north half only
     xy = np.column_stack([X0 + cols.ravel() + 0.5, Y1 - rows.ravel() - 0.5])
     # per cell 10 points: nine on the truth, one 0.4 m above; the 90th percentile interpolates

@@ -127,7 +127,7 @@ def test_robust_similarity_recovers_a_block_offset_despite_outliers():
 def split_run(tmp_path_factory):
     """A 20-photo 400 x 300 flight (3 lines), reconstructed with --split 10: 2 blocks of
     10 core photos, each with a 30 m margin (about 1.5 photos along each line)."""
-    from sdlmvs_colmap.reconstruct import ReconstructOptions, reconstruct
+    from sdlmvs_colmap.reconstruct import reconstruct
     from sdlmvs_colmap.synth import FlightOptions, write_flight
 
     root = tmp_path_factory.mktemp("split")

@@ -75,7 +75,7 @@ def test_two_view_false_matches_far_below_the_ground_do_not_stretch_the_range(fl
     import pycolmap
 
     rec = pycolmap.Reconstruction(flight[0])  # copy
-    ref, other = rec.find_image_with_name("L0_3.jpg"), rec.find_image_with_name("L0_4.jpg")
+    ref = rec.find_image_with_name("L0_3.jpg")
     rng = np.random.default_rng(2)
     before = select_views(rec)["L0_3.jpg"]
     # turn 3 % of the reference's points into two-view tracks (reference + one more image)
