@@ -11,6 +11,7 @@
    georegistrations differ by GPS error).
 ``--adapt M`` runs ``reconstruct --adapt M``; with ``--from RUN`` it starts from that run's
 SfM and undistortion (same poses), so the two DSMs differ by the dense step alone.
+``--focal-from-relative-altitude`` passes that SfM option on (the drone took off on the beach).
 Prints one JSON object.
 """
 from __future__ import annotations
@@ -74,6 +75,7 @@ def main() -> None:
     ap.add_argument("--views", type=int, default=5)
     ap.add_argument("--adapt", type=float, default=None, metavar="MINUTES")
     ap.add_argument("--from", dest="base", type=Path, default=None, help="reuse this run's SfM and undistortion")
+    ap.add_argument("--focal-from-relative-altitude", action="store_true")
     args = ap.parse_args()
     t0 = time.perf_counter()
     if not (args.out / "report.json").exists():
@@ -84,6 +86,7 @@ def main() -> None:
         cmd = [sys.executable, "-m", "sdlmvs_colmap", "reconstruct", str(DATA / "images"), "-o", str(args.out),
                "--max-size", str(args.max_size), "--views", str(args.views)]
         cmd += ["--adapt", str(args.adapt)] if args.adapt else []
+        cmd += ["--focal-from-relative-altitude"] if args.focal_from_relative_altitude else []
         subprocess.run(cmd, check=True)
     report = json.loads((args.out / "report.json").read_text())
     print(json.dumps({
@@ -91,7 +94,8 @@ def main() -> None:
         "seconds_this_run": round(time.perf_counter() - t0, 1),
         "seconds_per_stage": {k: round(v["seconds"], 1) for k, v in report["stages"].items()},
         "registered": f"{report['images']['registered']}/{report['images']['total']}",
-        "georef": {k: report["georef"].get(k) for k in ("crs", "offset", "residual_m")},
+        "georef": {k: report["georef"].get(k) for k in ("crs", "offset", "residual_m", "agl_check",
+                                                         "focal_from_relative_altitude")},
         "points": report["points"], "dsm": report["dsm"],
         "dsm_vs_tie_points": tie_point_agreement(args.out),
         "dsm_vs_odm_cloud": odm_agreement(args.out, args.out),

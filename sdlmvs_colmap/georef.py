@@ -936,7 +936,8 @@ def _warn(details: dict, opts: GeorefOptions) -> None:
         logger.warning("the model flies %.1f m above its median ground, the photos' RelativeAltitude says %.1f m: "
                        "if the drone took off at ground level, depths and heights below the cameras are %+.0f %% "
                        "off (a self-calibrated focal length on a nadir flight); use the calibrated focal length "
-                       "(--fixed-intrinsics) or ground control", agl["model_agl_m"], agl["relative_altitude_m"],
+                       "(--fixed-intrinsics), ground control, or --focal-from-relative-altitude if it did",
+                       agl["model_agl_m"], agl["relative_altitude_m"],
                        100 * (agl["ratio"] - 1))
     cp = details.get("checkpoint_rms_m")
     if cp:

@@ -46,6 +46,12 @@ class SfmOptions:
     focal length by the same factor reprojects identically), so self-calibration can shift the
     surface by a fraction of a percent of the flying height even with RTK positions; a known
     calibration, oblique photos or ground control remove it.
+
+    ``focal_from_relative_altitude`` (opt-in): on a nadir flight, rescale the focal length
+    until the model flies as high above its median ground as the photos' XMP RelativeAltitude
+    says (the drone's barometric height above its take-off point), with the focal length held
+    fixed in a new bundle adjustment, then georegister again. Only right when the drone took
+    off at the survey's ground level (a beach, a field), not from a roof or a hill.
     """
 
     max_image_size: int = 2000
@@ -63,6 +69,7 @@ class SfmOptions:
     georef: GeorefOptions = field(default_factory=GeorefOptions)
     seed: int = 0
     num_threads: int = -1
+    focal_from_relative_altitude: bool = False
 
 
 @dataclass
@@ -227,11 +234,13 @@ def run_sfm(images: Path, ws: Path, opts: SfmOptions = SfmOptions()) -> SfmResul
         georef = georegister(rec, imset.meta(), opts.georef, gcps)
     else:
         georef = Georef(crs=None, method="none", details={"frame": "colmap", "reason": "georeferencing disabled"})
+    if opts.georeference and opts.focal_from_relative_altitude:
+        georef = focal_from_relative_altitude(rec, imset.meta(), opts.georef, gcps, georef)
     seconds["georef"] = time.perf_counter() - t3
     focal_change = _focal_change_pct(db, rec)
     off_nadir = georef.details.get("median_off_nadir_deg")
     if opts.refine_intrinsics and focal_change is not None and abs(focal_change) > 0.1 \
-            and off_nadir is not None and off_nadir < 15:
+            and off_nadir is not None and off_nadir < 15 and "focal_from_relative_altitude" not in georef.details:
         logger.warning("nadir flight with a self-calibrated focal length (%+.2f %% from its EXIF value): focal "
                        "length and vertical scale are not separable here, so absolute heights can be off by "
                        "the focal length's relative error times the flying height; use a calibrated camera "
@@ -249,6 +258,47 @@ def run_sfm(images: Path, ws: Path, opts: SfmOptions = SfmOptions()) -> SfmResul
     logger.info("registered %d of %d images, %d points, reprojection error %.2f px",
                 result.n_registered, result.n_images, result.n_points, result.mean_reprojection_error_px)
     return result
+
+
+def focal_from_relative_altitude(rec, meta: dict, georef_opts, gcps, georef, max_rounds: int = 3,
+                                 tolerance: float = 0.01):
+    """Scale the cameras' focal lengths by the depth-scale error that ``georef``'s
+    ``agl_check`` measured (model height above its median ground / XMP RelativeAltitude),
+    bundle-adjust with them fixed and georegister again, until the two heights agree within
+    ``tolerance``. Returns the new Georef (``details["focal_from_relative_altitude"]`` says
+    what changed); where the check does not apply it returns ``georef`` with a warning."""
+    import pycolmap
+
+    d = georef.details
+    agl = d.get("agl_check")
+    why = ("no RelativeAltitude in the photos' XMP" if not agl else "ground control sets the scale" if d.get("n_gcp")
+           else "not a nadir flight" if (d.get("median_off_nadir_deg") or 90.0) >= 15
+           else "the ground is not flat enough to stand for the take-off point"
+           if agl["ground_relief_m"] >= 0.25 * agl["relative_altitude_m"] else None)
+    if why:
+        logger.warning("focal length from the relative altitude not applied: %s", why)
+        return georef
+    focal = {cid: float(np.mean([cam.params[i] for i in cam.focal_length_idxs()])) for cid, cam in rec.cameras.items()}
+    ratios = [agl["ratio"]]
+    for _ in range(max_rounds):
+        if abs(ratios[-1] - 1.0) < tolerance:
+            break
+        for cam in rec.cameras.values():
+            p = np.array(cam.params)
+            p[cam.focal_length_idxs()] /= ratios[-1]
+            cam.params = p
+        ba = pycolmap.BundleAdjustmentOptions()
+        ba.refine_focal_length = False
+        pycolmap.bundle_adjustment(rec, ba)
+        georef = georegister(rec, meta, georef_opts, gcps)
+        ratios.append(georef.details["agl_check"]["ratio"])
+    after = {cid: float(np.mean([cam.params[i] for i in cam.focal_length_idxs()])) for cid, cam in rec.cameras.items()}
+    georef.details["focal_from_relative_altitude"] = {
+        "focal_px_before": focal, "focal_px_after": after, "agl_ratios": ratios}
+    logger.info("focal length from the relative altitude: %s px -> %s px (model/barometric height %s)",
+                ", ".join(f"{v:.0f}" for v in focal.values()), ", ".join(f"{v:.0f}" for v in after.values()),
+                " -> ".join(f"{r:.3f}" for r in ratios))
+    return georef
 
 
 def _database_cameras(db: Path) -> list:

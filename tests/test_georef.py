@@ -172,6 +172,38 @@ def test_relative_altitude_checks_the_depth_scale(caplog):
     assert any("RelativeAltitude" in r.message and "+15 %" in r.message for r in caplog.records)
 
 
+def test_focal_from_relative_altitude_undoes_a_wrong_self_calibration():
+    """A nadir model bundle-adjusted with its focal length 15 % too long (what nadir
+    self-calibration can drift to) flies too high above its ground; the opt-in correction
+    brings the height above ground back to RelativeAltitude's, and the focal length most of
+    the way back (the jittered attitudes and roofs make focal and depth scale not quite one
+    unknown, so BA had absorbed part of the error in the poses)."""
+    import dataclasses
+
+    import pycolmap
+
+    from sdlmvs_colmap.sfm import focal_from_relative_altitude
+
+    rec, gps, truth, _ = survey(drift_m=0.0)
+    meta = {n: dataclasses.replace(m, relative_alt=100.0) for n, m in gps.items()}  # take-off at ground level
+    cam = rec.cameras[1]
+    f_true = cam.params[0]
+    for c in rec.cameras.values():
+        c.params = [c.params[0] * 1.15, *c.params[1:]]
+    ba = pycolmap.BundleAdjustmentOptions()
+    ba.refine_focal_length = False
+    pycolmap.bundle_adjustment(rec, ba)  # the structure follows the wrong focal length
+    wrong = georegister(rec, meta)
+    assert wrong.details["agl_check"]["ratio"] > 1.05
+    fixed = focal_from_relative_altitude(rec, meta, GeorefOptions(), None, wrong)
+    assert abs(fixed.details["agl_check"]["ratio"] - 1) < 0.01
+    f_after = np.array([c.params[0] for c in rec.cameras.values()])
+    assert np.all(np.abs(f_after / f_true - 1) < 0.06)  # from +15 %
+    # no RelativeAltitude: nothing changes
+    assert focal_from_relative_altitude(rec, gps, GeorefOptions(), None, georegister(rec, gps)).details.get(
+        "focal_from_relative_altitude") is None
+
+
 def test_drifting_altitude_random_walk_stays_level():
     """Drift that is not linear in time (a random walk of 3 m per photo): the altitudes' own
     drift term cannot absorb it; their weight drops and the images keep the model level."""

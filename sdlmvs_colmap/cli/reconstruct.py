@@ -54,5 +54,5 @@ def run(args) -> int:
         ray_workers=args.ray_workers, ray_threads=args.ray_threads, split=args.split,
         split_options=SplitOptions(merged_laz=False) if args.no_merged_laz else None,
         sfm=SfmOptions(refine_intrinsics=not args.fixed_intrinsics, gcp_file=args.gcp,
-                       georef=georef_options(args))))
+                       georef=georef_options(args), focal_from_relative_altitude=args.focal_from_relative_altitude)))
     return 0

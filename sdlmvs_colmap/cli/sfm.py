@@ -33,6 +33,10 @@ def add_gcp_arguments(p) -> None:
                    help="ground control points in ODM's gcp_list.txt format (products in their CRS)")
     p.add_argument("--checkpoints", type=_names, default=(), metavar="NAME,NAME",
                    help="GCPs held out of the fit and only reported (needs --gcp)")
+    p.add_argument("--focal-from-relative-altitude", action="store_true",
+                   help="nadir flights without a calibrated camera: set the focal length so the model flies "
+                        "as high above the ground as the drone's XMP RelativeAltitude says (only right when "
+                        "it took off at the survey's ground level)")
 
 
 def _names(text: str) -> tuple[str, ...]:
@@ -56,7 +60,8 @@ def run(args) -> int:
     opts = SfmOptions(max_image_size=args.max_image_size, max_num_features=args.max_features,
                       camera_model=args.camera_model, matcher=args.matcher, mapper=args.mapper,
                       refine_intrinsics=not args.fixed_intrinsics, georeference=not args.no_georef,
-                      gcp_file=args.gcp, georef=georef_options(args), seed=args.seed)
+                      gcp_file=args.gcp, georef=georef_options(args), seed=args.seed,
+                      focal_from_relative_altitude=args.focal_from_relative_altitude)
     res = run_sfm(args.images, args.output, opts)
     logger.info("%d/%d images registered%s; georef: %s", res.n_registered, res.n_images,
                 f" (not: {', '.join(res.unregistered)})" if res.unregistered else "",
