@@ -135,6 +135,9 @@ def run_sfm(images: Path, ws: Path, opts: SfmOptions = SfmOptions()) -> SfmResul
         raise SdlmvsError(f"unknown mapper {opts.mapper!r}; choose one of {', '.join(MAPPERS)}")
     if opts.camera_model not in _camera_models():
         raise SdlmvsError(f"unknown COLMAP camera model {opts.camera_model!r}")
+    if opts.focal_from_relative_altitude and not opts.refine_intrinsics:
+        raise SdlmvsError("--focal-from-relative-altitude replaces the focal length that --fixed-intrinsics keeps: "
+                          "use one of them")
     ws = Path(ws)
     gcps = load_gcps(opts.gcp_file, opts.georef.checkpoints)  # a bad file fails before any work
     ws.mkdir(parents=True, exist_ok=True)

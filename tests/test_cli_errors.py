@@ -174,3 +174,10 @@ def test_bad_gcp_file_fails_before_any_work(tmp_path):
     assert not (tmp_path / "ws").exists()
     proc = sdlmvs("reconstruct", photos, "-o", tmp_path / "out", "--checkpoints", "A,B")
     assert_clean_error(proc, "checkpoints need a GCP file")
+
+
+def test_focal_from_relative_altitude_contradicts_fixed_intrinsics(tmp_path):
+    photos = _noise_images(tmp_path / "photos", 3)
+    proc = sdlmvs("sfm", photos, "-o", tmp_path / "ws", "--fixed-intrinsics", "--focal-from-relative-altitude")
+    assert_clean_error(proc, "--fixed-intrinsics", "one of them")
+    assert not (tmp_path / "ws").exists()
