@@ -253,7 +253,7 @@ def simulate_split(m: dict, sm: dict, n_images: int, nodes: list[int], block: in
     block_images = block * sm["overlap"]
     per_block = block_images * (m["merge_s_per_image"] * pixel_scale + sm["tile_s_per_block_image"] * sm["pixel_scale"])
     points = n_images * sm["points_per_photo"] * sm["pixel_scale"]
-    cells = n_images * sm["cells_per_photo"]
+    cells = n_images * sm["cells_per_photo"] * sm["pixel_scale"]  # the DSM cell follows the map GSD
     cog_s = cells * m["raster_merge_s_per_cell"]
     rows = []
     for n, d in zip(nodes, densify_rows):
