@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Stage 4 of the recipe (docs/MODEL_CARD.md) for both networks on one GPU machine in about
+# Stages 4-5 of the recipe (docs/MODEL_CARD.md) for both networks on one GPU machine in about
 # 10 minutes: data on the machine's cores, then both nets side by side on the one GPU.
 #
 # Here, once:   bash training/gpu_wheels.sh            (Open3D for the renderer -> .whl/)
@@ -7,7 +7,7 @@
 # Dry run here: GPU_DRY=1 OUT=/tmp/gpu_out bash training/gpu.sh   (CPU, tiny settings)
 #
 # 1. Open3D from .whl/ (training/gpu_wheels.sh) when python lacks it.
-# 2. training/make_data.py: sets A-D with all cores (B-D scaled by DATA_SCALE).
+# 2. training/make_data.py: sets A-E with all cores (B-E scaled by DATA_SCALE; E: oblique).
 # 3. both nets at once, each from training/NAME/last.pt (the committed checkpoint) into
 #    runs/gpu/NAME: STEPS1 steps at LR1, then STEPS2 at LR2, DataLoader workers, bf16
 #    autocast; --time-limit keeps each phase inside the lease (then it saves and stops).
@@ -19,6 +19,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 START=$(date +%s)
 OUT=${OUT:?set OUT (the device tool sets it)}
+mkdir -p "$OUT"
 PY=${PY:-python3}
 BUDGET=${BUDGET:-570}        # seconds for the whole script (the device limit is 600)
 DATA_SCALE=${DATA_SCALE:-2}
@@ -54,6 +55,9 @@ from sdlmvs_colmap.synth import TownOptions, WhuOptions, write_whu_dataset
 small = WhuOptions(width=256, height=128, samples_per_scene=2, town=TownOptions(size=140.0))
 for name, seed in (("whu_train", 1000), ("whu_flight", 2000), ("whu_fine", 3000), ("whu_tall", 3100)):
     write_whu_dataset(f"{sys.argv[1]}/{name}", scenes=3, views=5, seed=seed, options=small)
+oblique = WhuOptions(width=256, height=128, samples_per_scene=2, oblique_deg=35.0, altitude=100.0, gsd=0.08,
+                     town=TownOptions(size=140.0))
+write_whu_dataset(f"{sys.argv[1]}/whu_oblique", scenes=3, views=5, seed=3200, options=oblique)
 EOF
 else
   "$PY" training/make_data.py "$DATA" --workers 14 --scenes-scale "$DATA_SCALE"
@@ -69,7 +73,8 @@ step_of() { "$PY" -c "import torch,sys; print(torch.load(sys.argv[1], map_locati
 train() {  # NAME TOTAL_STEPS LR TIME_LIMIT
   # shellcheck disable=SC2086
   "$PY" -m sdlmvs_colmap train --data $DATA/whu_train $DATA/whu_flight $DATA/whu_fine $DATA/whu_tall \
-    --format whu --views 5 --min-views 3 --scale-range 0.5,1 --colmap-range-prob 0.5 --randomize 0.25 \
+    $DATA/whu_oblique --format whu --views 5 --min-views 3 --scale-range 0.5,1 --colmap-range-prob 0.5 \
+    --randomize 0.4 \
     ${FLAGS[$1]} --crop 256x128 --threads 2 --device "$DEVICE" --precision auto --workers "$WORKERS" \
     --steps "$2" --lr "$3" --time-limit "$4" --checkpoint-every 60 --val-crop "$VAL_CROP" \
     --init "runs/gpu/$1.init.pt" \
