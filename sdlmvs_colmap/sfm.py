@@ -281,7 +281,11 @@ def focal_from_relative_altitude(rec, meta: dict, georef_opts, gcps, georef, max
     if why:
         logger.warning("focal length from the relative altitude not applied: %s", why)
         return georef
-    focal = {cid: float(np.mean([cam.params[i] for i in cam.focal_length_idxs()])) for cid, cam in rec.cameras.items()}
+    def focals() -> dict[int, float]:
+        return {cid: float(np.mean([cam.params[i] for i in cam.focal_length_idxs()]))
+                for cid, cam in rec.cameras.items()}
+
+    focal = focals()
     ratios = [agl["ratio"]]
     for _ in range(max_rounds):
         if abs(ratios[-1] - 1.0) < tolerance:
@@ -295,7 +299,7 @@ def focal_from_relative_altitude(rec, meta: dict, georef_opts, gcps, georef, max
         pycolmap.bundle_adjustment(rec, ba)
         georef = georegister(rec, meta, georef_opts, gcps)
         ratios.append(georef.details["agl_check"]["ratio"])
-    after = {cid: float(np.mean([cam.params[i] for i in cam.focal_length_idxs()])) for cid, cam in rec.cameras.items()}
+    after = focals()
     georef.details["focal_from_relative_altitude"] = {
         "focal_px_before": focal, "focal_px_after": after, "agl_ratios": ratios}
     logger.info("focal length from the relative altitude: %s px -> %s px (model/barometric height %s)",

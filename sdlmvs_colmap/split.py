@@ -313,10 +313,6 @@ class Sim3:
     def apply(self, x: np.ndarray) -> np.ndarray:
         return self.s * np.asarray(x, np.float64) @ self.R.T + self.t
 
-    def then(self, other: "Sim3") -> "Sim3":
-        """``other`` applied after ``self``."""
-        return Sim3(other.s * self.s, other.R @ self.R, other.s * other.R @ self.t + other.t)
-
     def to_json(self) -> dict:
         return {"scale": float(self.s), "rotation": self.R.tolist(), "translation": self.t.tolist()}
 
@@ -686,10 +682,11 @@ def run_split(images: Path, out: Path, opts, device: str, state: Path) -> dict:
     def todo(stage_name):
         return [b.name for b in blocks if not (out / "blocks" / b.name / ".sdlmvs" / f"{stage_name}.json").exists()]
 
-    if opts.ray and len(todo("sfm")) > 1:
+    sfm_todo = todo("sfm")
+    if opts.ray and len(sfm_todo) > 1:
         # each worker's COLMAP gets the threads Ray reserved for it, not the whole node
         threads = max(1, opts.ray_threads)
-        _on_ray(replace(job, sfm_options=replace(sfm_opts, num_threads=threads)), "sfm", todo("sfm"), opts)
+        _on_ray(replace(job, sfm_options=replace(sfm_opts, num_threads=threads)), "sfm", sfm_todo, opts)
     weights = str(out / "adapt" / "weights.pt") if opts.adapt_minutes else opts.weights
     results = []
     for k, b in enumerate(blocks):
@@ -708,8 +705,9 @@ def run_split(images: Path, out: Path, opts, device: str, state: Path) -> dict:
             views=opts.views, max_size=depth_size, weights=weights, device=device, force=opts.force, ray=opts.ray,
             ray_workers=opts.ray_workers, ray_threads=opts.ray_threads)))
         results.append(r)
-    if opts.ray and len(todo("fuse")) > 1:  # fusion is serial per block: the blocks side by side
-        _on_ray(job, "fuse", todo("fuse"), opts)
+    fuse_todo = todo("fuse")
+    if opts.ray and len(fuse_todo) > 1:  # fusion is serial per block: the blocks side by side
+        _on_ray(job, "fuse", fuse_todo, opts)
     for b, r in zip(blocks, results):
         r["fuse"] = job.fuse(b.name)
     stages["blocks"] = time.perf_counter() - t_start
