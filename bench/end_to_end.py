@@ -49,6 +49,7 @@ def main() -> None:
     ap.add_argument("--gps", choices=("consumer", "rtk"), default="consumer")
     ap.add_argument("--poses", choices=("sfm", "truth"), default="sfm",
                     help="truth: the dense step on the flight's true cameras (SfM for its matches only)")
+    ap.add_argument("--no-slab", action="store_true", help="reconstruct --no-slab (one depth range per image)")
     ap.add_argument("--adapt", type=float, default=None, help="reconstruct --adapt MINUTES")
     ap.add_argument("--from", dest="base", type=Path, default=None,
                     help="an earlier --work of the same flight: reuse its flight, SfM and undistortion")
@@ -89,6 +90,7 @@ def main() -> None:
                "--views", str(args.views), "--max-size", str(args.max_size), "--weights", args.weights]
         cmd += [] if args.base is not None or args.poses == "truth" else ["--force"]
         cmd += ["--adapt", str(args.adapt)] if args.adapt else []
+        cmd += ["--no-slab"] if args.no_slab else []
         proc = subprocess.run(cmd, capture_output=True, text=True)
         wall = time.perf_counter() - t0
         if proc.returncode != 0:
@@ -111,7 +113,7 @@ def main() -> None:
     print(json.dumps({
         "flight": {"family": args.family, "oblique": args.oblique, "gps": args.gps, "seed": args.seed},
         "poses": args.poses,
-        "adapt_minutes": args.adapt, "images": args.images, "size": [width, height], "max_size": args.max_size, "views": args.views,
+        "slab": not args.no_slab, "adapt_minutes": args.adapt, "images": args.images, "size": [width, height], "max_size": args.max_size, "views": args.views,
         "weights": args.weights, "weights_sha256": report["weights_sha256"],
         "seconds_total": None if wall is None else round(wall, 1),
         "seconds_per_stage": {k: round(v["seconds"], 1) for k, v in report["stages"].items()},

@@ -38,7 +38,7 @@ from . import logger
 from .atomic import atomic_path, write_json
 from .densify import _read_rgb, _views_from_model, find_dense_workspace, network_size, resolve_device
 from .errors import SdlmvsError
-from .geometry import invert_rigid, project, rotate_180, scale_centre_K
+from .geometry import invert_rigid, project, rotate_180, scale_centre_K, slab_depth_range
 from .model.network import STAGE_SCALES
 from .model.warping import pixel_grid, ref_to_src, sample
 from .model.warping import project as project_h
@@ -256,8 +256,9 @@ class _Scene:
 
     def draw(self, rng: np.random.Generator, views: int) -> list[tuple[list[_Frame], tuple[float, float], np.ndarray]]:
         """Two samples around one random world point: a random reference with its sources, and
-        its best source as the reference of the others. Each: (frames, depth range, (m, 3)
-        tie points as (u, v, z) in the crop)."""
+        its best source as the reference of the others. Each: (frames, per-pixel depth range
+        (2, h, w) of the crop as densify hands it to the network, (m, 3) tie points as (u, v, z)
+        in the crop)."""
         ref = self.names[int(rng.integers(len(self.names)))]
         sel = self.selections[ref]
         f = self.frame(ref)
@@ -269,9 +270,15 @@ class _Scene:
         out = []
         for order in (group, [group[1], group[0]] + group[2:]):
             frames = crop_around(orient([self.frame(n) for n in order]), point, self.crop)
-            s = self.selections[order[0]]
-            out.append((frames, (s.depth_min, s.depth_max), self._crop_points(frames[0])))
+            out.append((frames, self._depth_range(frames[0]), self._crop_points(frames[0])))
         return out
+
+    def _depth_range(self, f: _Frame) -> np.ndarray:
+        s = self.selections[f.name]
+        h, w = f.rgb.shape[:2]
+        if s.slab is None:
+            return np.array([np.full((h, w), s.depth_min), np.full((h, w), s.depth_max)], np.float32)
+        return np.array(slab_depth_range(f.K, f.T, s.slab, (w, h), (s.depth_min, s.depth_max)))
 
     def _crop_points(self, f: _Frame) -> np.ndarray:
         """Tie points the reference observes, as (u, v, z) inside its crop."""
@@ -288,8 +295,8 @@ def _batch(samples, device) -> dict:
         "images": torch.from_numpy(images).permute(0, 1, 4, 2, 3).float().div(255.0).to(device),
         "intrinsics": torch.from_numpy(np.stack([[f.K for f in fr] for fr, _, _ in samples])).float().to(device),
         "cam_from_world": torch.from_numpy(np.stack([[f.T for f in fr] for fr, _, _ in samples])).float().to(device),
-        "depth_min": torch.tensor([r[0] for _, r, _ in samples], dtype=torch.float32, device=device),
-        "depth_max": torch.tensor([r[1] for _, r, _ in samples], dtype=torch.float32, device=device),
+        "depth_min": torch.from_numpy(np.stack([r[0] for _, r, _ in samples])).to(device),
+        "depth_max": torch.from_numpy(np.stack([r[1] for _, r, _ in samples])).to(device),
         "points": [torch.from_numpy(p).float().to(device) for _, _, p in samples],
     }
 

@@ -33,7 +33,8 @@ import numpy as np
 from . import logger
 from .atomic import sweep_temporaries, write_json, write_text
 from .errors import SdlmvsError
-from .geometry import backproject, colmap_to_centre_K, invert_rigid, project, rotate_180, scale_centre_K
+from .geometry import (backproject, colmap_to_centre_K, invert_rigid, project, rotate_180, scale_centre_K,
+                       slab_depth_range)
 from .io.colmap_bin import read_array, write_array
 from .views import ViewOptions, ViewSelection, select_views
 
@@ -278,7 +279,8 @@ class DensifyJob:
         sel = self.selections[name]
         group = [self.views[name]] + [self.views[s] for s in sel.sources]
         depth, conf, sigma, size = _run_network(self.model, self.device, group, self.dense, self.max_size,
-                                                (sel.depth_min, sel.depth_max), self.precision, self.volume_mb)
+                                                (sel.depth_min, sel.depth_max), self.precision, self.volume_mb,
+                                                sel.slab)
         p = _paths(self.stereo, name)
         # the depth map last: once it exists, the image's other maps do too
         write_array(p["normal_photometric"], normals_from_depth(depth, _map_K(self.views[name], depth.shape)))
@@ -315,7 +317,8 @@ class DensifyJob:
 
 
 def _run_network(model, device: str, views: list[_View], dense: Path, max_size: int,
-                 depth_range: tuple[float, float], precision: str = "fp32", volume_mb: float | None = None):
+                 depth_range: tuple[float, float], precision: str = "fp32", volume_mb: float | None = None,
+                 slab: tuple | None = None):
     """One network call: returns depth, confidence, sigma (h, w) and the input size (w, h)."""
     ref = views[0]
     size = network_size(ref.width, ref.height, max_size, model.stride)
@@ -326,13 +329,14 @@ def _run_network(model, device: str, views: list[_View], dense: Path, max_size: 
             raise SdlmvsError(f"{v.name}: image is {rgb.shape[1]}x{rgb.shape[0]}, model says {v.width}x{v.height}")
         rgbs.append(rgb)
     depth, conf, sigma = infer_depth(model, device, rgbs, [v.K for v in views],
-                                     [v.cam_from_world for v in views], size, depth_range, precision, volume_mb)
+                                     [v.cam_from_world for v in views], size, depth_range, precision, volume_mb,
+                                     slab)
     return depth, conf, sigma, size
 
 
 def infer_depth(model, device: str, rgbs: list[np.ndarray], Ks: list[np.ndarray], Ts: list[np.ndarray],
                 size: tuple[int, int], depth_range: tuple[float, float], precision: str = "fp32",
-                volume_mb: float | None = None):
+                volume_mb: float | None = None, slab: tuple | None = None):
     """Depth, confidence and sigma maps (h, w) of the reference ``rgbs[0]``.
 
     rgbs: (H_i, W_i, 3) uint8 RGB per view (reference first); Ks: pixel-centre K at each
@@ -341,7 +345,8 @@ def infer_depth(model, device: str, rgbs: list[np.ndarray], Ks: list[np.ndarray]
     against the reference's are turned by 180 degrees first; every view is resized to
     ``size`` and its K follows its own resize factors. Invalid depths are 0. precision:
     "fp32" or "bf16" (autocast; the outputs are float32 either way). volume_mb: the
-    network's band budget (``SDLMVS.forward``).
+    network's band budget (``SDLMVS.forward``). slab: the reference's scene slab
+    (:class:`~sdlmvs_colmap.views.ViewSelection`): per-pixel depth ranges inside ``depth_range``.
     """
     import torch
 
@@ -358,8 +363,12 @@ def infer_depth(model, device: str, rgbs: list[np.ndarray], Ks: list[np.ndarray]
     images = torch.from_numpy(np.stack(imgs)).permute(0, 3, 1, 2).float().div(255.0)[None]
     intr = torch.from_numpy(np.stack(Ks)).float()[None]
     cfw = torch.from_numpy(np.stack(Ts)).float()[None]
-    dmin = torch.tensor([depth_range[0]], dtype=torch.float32)
-    dmax = torch.tensor([depth_range[1]], dtype=torch.float32)
+    if slab is None:
+        dmin = torch.tensor([depth_range[0]], dtype=torch.float32)
+        dmax = torch.tensor([depth_range[1]], dtype=torch.float32)
+    else:
+        near, far = slab_depth_range(Ks[0], Ts[0], slab, size, depth_range)
+        dmin, dmax = torch.from_numpy(near)[None], torch.from_numpy(far)[None]
     if precision not in ("fp32", "bf16"):
         raise SdlmvsError(f"precision must be fp32 or bf16, got {precision!r}")
     with torch.inference_mode(), torch.autocast(torch.device(device).type, dtype=torch.bfloat16,
@@ -414,7 +423,7 @@ def densify(ws: Path, opts: DensifyOptions = DensifyOptions(), model=None) -> De
     settings = {"weights": None if weights_used is None else str(weights_used),
                 # the file's checksum too: retrained "default" weights must not reuse old maps
                 "weights_sha256": weights_checksum(opts.weights) if model is None else None,
-                "views": opts.views, "max_size": opts.max_size}
+                "views": opts.views, "max_size": opts.max_size, "slab": opts.view_options.slab}
     if opts.precision != "fp32":  # only then: fp32 workspaces of earlier versions stay valid
         settings["precision"] = opts.precision
     for sub in _MAP_DIRS:
@@ -476,7 +485,7 @@ def densify(ws: Path, opts: DensifyOptions = DensifyOptions(), model=None) -> De
         **settings, "device": device, **filters,
         "images": {n: {"sources": selections[n].sources, "depth_range": [selections[n].depth_min,
                                                                           selections[n].depth_max],
-                       "fallback_range": selections[n].fallback} for n in names},
+                       "slab": selections[n].slab, "fallback_range": selections[n].fallback} for n in names},
         "no_sources": no_sources})
     logger.info("densified %d images (%d computed, %d reused) in %.1f s; %.0f%% pixels kept by the "
                 "geometric filter", len(names), len(todo), len(reused), result.seconds,

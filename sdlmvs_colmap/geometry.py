@@ -91,3 +91,29 @@ def project(points: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray):
         u = (K[0, 0] * pc[..., 0] + K[0, 1] * pc[..., 1]) / z + K[0, 2]
         v = K[1, 1] * pc[..., 1] / z + K[1, 2]
     return u, v, z
+
+
+def slab_depth_range(K: np.ndarray, cam_from_world: np.ndarray, slab: tuple, size: tuple[int, int],
+                     depth_range: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
+    """Per-pixel z-depth range (near, far), each (h, w) float32, of the scene slab.
+
+    slab: ``(n_x, n_y, n_z, h_min, h_max)``, the scene lies where ``h_min <= n . X <= h_max``
+    (unit ``n``, world frame); size: (w, h) of the map ``K`` (pixel-centre) belongs to;
+    depth_range: (min, max) z of the whole image. Each pixel's ray enters and leaves the slab
+    at two depths; the range is that interval clipped to ``depth_range``. Rays that miss the
+    slab within ``depth_range`` (above the horizon, or parallel to it) keep ``depth_range``, so
+    the slab only ever narrows it.
+    """
+    w, h = size
+    dmin, dmax = depth_range
+    n = np.asarray(slab[:3], dtype=np.float64)
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K).T @ cam_from_world[:3, :3]  # per unit z
+    denom = rays @ n
+    c = float(n @ camera_centre(cam_from_world))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t0, t1 = (slab[3] - c) / denom, (slab[4] - c) / denom
+    near = np.maximum(np.minimum(t0, t1), dmin)
+    far = np.minimum(np.maximum(t0, t1), dmax)
+    ok = np.isfinite(near) & np.isfinite(far) & (np.abs(denom) > 1e-9) & (far > near * (1 + 1e-3))
+    return (np.where(ok, near, dmin).astype(np.float32), np.where(ok, far, dmax).astype(np.float32))

@@ -18,6 +18,18 @@ by 0.75 / 1.25. Points seen in three or more images set it when the image has
 epipolar lines triangulate hundreds of metres below the ground and stretch the range five
 times (the network then spreads its planes over empty space). An image that sees too few
 points takes its range from its sources (union of their ranges) and is flagged ``fallback``.
+
+Each image also gets a **scene slab**: the scene's dominant plane (normal from a PCA of the
+same tie points, oriented towards the cameras: the local vertical on an aerial survey) and the
+range of heights above it that the image's points span, widened. Densify turns it into a
+per-pixel depth range (:func:`~sdlmvs_colmap.geometry.slab_depth_range`), so stage 1's planes
+sweep heights rather than camera depths: planes parallel to the ground, as in Gallup et al.,
+"Real-time plane-sweeping stereo with multiple sweeping directions" (CVPR 2007). On an oblique
+photo the ground then lies on one plane of the cost volume (as on the nadir photos the
+network learned from) and each pixel's planes cover only the heights where the scene can be,
+instead of the whole image's depth span. The paper samples one [d_min, d_max] per image;
+this per-pixel range is our interpretation for oblique views (nadir views get fronto-parallel
+planes either way). No slab when the points are not plane-like (``slab_planarity``).
 """
 from __future__ import annotations
 
@@ -43,6 +55,12 @@ class ViewOptions:
     range_min_track: int = 3  # points in this many images set the depth range (when min_points have it)
     axis_angle_free_deg: float = 15.0  # optical axes this close count fully
     axis_angle_sigma_deg: float = 10.0  # beyond that, weight exp(-excess^2 / 2 sigma^2)
+    slab: bool = True  # per-pixel depth ranges from the scene slab (module docstring)
+    # below / above the points' 1st-99th percentile heights: this fraction of the camera's height
+    # over them, plus a quarter of their own spread. Generous above: towers and trees often have
+    # no tie points on top (on the held-out family-B flight, 3+-view points reach 22 m, roofs 46 m).
+    slab_margin: tuple[float, float] = (0.05, 0.25)
+    slab_planarity: float = 0.1  # smallest / middle PCA variance above which there is no slab
 
 
 @dataclass
@@ -53,6 +71,8 @@ class ViewSelection:
     fallback: bool  # depth range borrowed from neighbours (too few own points)
     n_points: int  # sparse points seen by the reference
     scores: list[float]  # shared 3D points per source, weighted by the optical-axis angle
+    # (n_x, n_y, n_z, h_min, h_max): the reference's scene lies where h_min <= n . X <= h_max
+    slab: tuple[float, float, float, float, float] | None = None
 
 
 def _pose_data(rec):
@@ -70,6 +90,37 @@ def _axis_weight(Ti: np.ndarray, Tj: np.ndarray, opts: ViewOptions) -> float:
     cos = float(np.clip(np.dot(Ti[2, :3], Tj[2, :3]), -1.0, 1.0))
     excess = max(0.0, np.degrees(np.arccos(cos)) - opts.axis_angle_free_deg)
     return float(np.exp(-0.5 * (excess / opts.axis_angle_sigma_deg) ** 2))
+
+
+def scene_normal(xyz: np.ndarray, centres: np.ndarray, planarity: float) -> np.ndarray | None:
+    """Unit normal (3,) of the points' best-fit plane, on the cameras' side; None when the
+    points are not plane-like (smallest / middle PCA variance above ``planarity``)."""
+    for _ in range(3):
+        if len(xyz) < 3:
+            return None
+        evals, evecs = np.linalg.eigh(np.cov((xyz - xyz.mean(0)).T))
+        # the thinnest axis by interquartile range: a few false matches hundreds of metres below
+        # the ground can make the variance along it the largest
+        h = xyz @ evecs
+        q1, q3 = np.percentile(h, (25, 75), axis=0)
+        n = evecs[:, int(np.argmin(q3 - q1))]
+        lo, hi = np.percentile(xyz @ n, (2, 98))
+        xyz = xyz[(xyz @ n >= lo) & (xyz @ n <= hi)]  # refit without the points far off the plane
+    evals, evecs = np.linalg.eigh(np.cov((xyz - xyz.mean(0)).T))
+    n = evecs[:, 0]
+    if evals[1] <= 0 or evals[0] > planarity * evals[1]:
+        return None
+    return n if n @ (centres.mean(0) - xyz.mean(0)) > 0 else -n
+
+
+def _slab(heights: np.ndarray, camera_height: float, opts: ViewOptions) -> tuple[float, float]:
+    """Height range (lo, hi) of one image's slab from its points' heights along the normal."""
+    a, q1, q3, b = np.percentile(heights, (opts.depth_percentiles[0], 25, 75, opts.depth_percentiles[1]))
+    # false matches lie below the ground (behind it, seen from above); tall objects are real
+    a = max(a, q1 - 1.5 * (q3 - q1))  # Tukey's lower fence
+    above = abs(camera_height - b)
+    spread = 0.25 * (b - a)
+    return float(a - spread - opts.slab_margin[0] * above), float(b + spread + opts.slab_margin[1] * above)
 
 
 def select_views(rec, opts: ViewOptions = ViewOptions()) -> dict[str, ViewSelection]:
@@ -106,21 +157,32 @@ def select_views(rec, opts: ViewOptions = ViewOptions()) -> dict[str, ViewSelect
             if np.percentile(np.arccos(np.clip(cos, -1, 1)), opts.angle_percentile) >= min_angle:
                 score[i][j] = score[j][i] = len(shared) * _axis_weight(data[i][2], data[j][2], opts)
 
+    centres = np.array([data[i][1] for i in ids])
+    long_pts = track >= opts.range_min_track
+    normal = None
+    if opts.slab:
+        normal = scene_normal(xyz[long_pts] if long_pts.sum() >= opts.min_points else xyz, centres,
+                              opts.slab_planarity)
+        if normal is None:
+            logger.info("the tie points are not plane-like; depth ranges without a scene slab")
+
     own: dict[int, tuple[float, float] | None] = {}
+    slabs: dict[int, tuple[float, float] | None] = {}
     for i in ids:
         pids = data[i][3]
         T = data[i][2]
         k = np.searchsorted(all_pids, pids)
         z = (xyz[k] @ T[:, :3].T + T[:, 3])[:, 2] if len(pids) else np.zeros(0)
-        long = track[k] >= opts.range_min_track
-        if (long & (z > 0)).sum() >= opts.min_points:
-            z = z[long]
-        z = z[z > 0]
+        keep = z > 0
+        if (keep & long_pts[k]).sum() >= opts.min_points:
+            keep &= long_pts[k]
+        z = z[keep]
+        own[i] = slabs[i] = None
         if len(z) >= opts.min_points:
             lo, hi = np.percentile(z, opts.depth_percentiles)
             own[i] = (float(lo * opts.depth_widen[0]), float(hi * opts.depth_widen[1]))
-        else:
-            own[i] = None
+            if normal is not None:
+                slabs[i] = _slab(xyz[k[keep]] @ normal, float(data[i][1] @ normal), opts)
     valid_ranges = [r for r in own.values() if r is not None]
     if not valid_ranges:
         raise SdlmvsError(f"no image sees {opts.min_points} sparse points; cannot set depth ranges")
@@ -129,15 +191,18 @@ def select_views(rec, opts: ViewOptions = ViewOptions()) -> dict[str, ViewSelect
     fallbacks = []
     for i in ids:
         ranked = sorted(score[i].items(), key=lambda kv: (-kv[1], kv[0]))[: opts.num_views - 1]
-        rng = own[i]
+        rng, slab = own[i], slabs[i]
         fallback = rng is None
         if fallback:
             borrowed = [own[j] for j, _ in ranked if own[j] is not None] or valid_ranges
             rng = (min(r[0] for r in borrowed), max(r[1] for r in borrowed))
+            theirs = [slabs[j] for j, _ in ranked if slabs[j] is not None]
+            slab = (min(r[0] for r in theirs), max(r[1] for r in theirs)) if theirs else None
             fallbacks.append(data[i][0])
         out[data[i][0]] = ViewSelection(
             sources=[data[j][0] for j, _ in ranked], depth_min=rng[0], depth_max=rng[1],
-            fallback=fallback, n_points=len(data[i][3]), scores=[s for _, s in ranked])
+            fallback=fallback, n_points=len(data[i][3]), scores=[s for _, s in ranked],
+            slab=None if slab is None else (*map(float, normal), *slab))
     if fallbacks:
         logger.warning("%d images see fewer than %d sparse points; depth range taken from neighbours: %s",
                        len(fallbacks), opts.min_points, ", ".join(fallbacks))

@@ -4,6 +4,8 @@ The network is replaced by an *oracle* with the same interface that ray-casts th
 depth for the intrinsics and pose it is given: whatever densify passes to the network and
 writes must then agree with the scene when read back the way COLMAP reads it.
 """
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -49,13 +51,15 @@ class OracleModel(torch.nn.Module):
         super().__init__()
         self.depth_fn = depth_fn
         self.calls = []
+        self.ranges = []  # (depth_min, depth_max, true depth) per call
 
     def forward(self, images, intrinsics, cam_from_world, depth_min, depth_max, volume_mb=None):
         B, N, _, H, W = images.shape
-        self.calls.append((N, H, W, float(depth_min[0]), float(depth_max[0])))
+        self.calls.append((N, H, W, float(depth_min[0].min()), float(depth_max[0].max())))
         K = intrinsics[0, 0].double().numpy()
         T = cam_from_world[0, 0].double().numpy()
         depth = torch.from_numpy(self.depth_fn(K, T, W, H))[None].float()
+        self.ranges.append((depth_min, depth_max, depth))
         return {"depth": depth, "confidence": torch.full_like(depth, 0.9),
                 "sigma": torch.full_like(depth, 0.05), "stages": []}
 
@@ -137,8 +141,31 @@ def test_depth_maps_agree_with_the_scene_in_colmap_convention(plane_ws):
     pm = (stereo / "patch-match.cfg").read_text().splitlines()
     assert pm[0] == cams[0]["name"] and len(pm[1].split(", ")) == 2
     assert (stereo / "fusion.cfg").read_text().split() == [c["name"] for c in cams]
-    # the depth range handed to the network brackets the true depths (about 45-70 m)
+    # the depth range handed to the network brackets the true depths (about 45-70 m), per pixel
     assert all(lo < 45 and hi > 72 for *_, lo, hi in model.calls)
+    for lo, hi, true in model.ranges:
+        assert lo.shape == hi.shape == (1, 64, 96)
+        assert ((lo <= true) & (true <= hi)).all()
+    slab = json.loads((stereo / "densify.json").read_text())["images"][cams[0]["name"]]["slab"]
+    n = np.array([-SLOPE[0], -SLOPE[1], 1.0]) / np.linalg.norm([-SLOPE[0], -SLOPE[1], 1.0])
+    assert np.dot(slab[:3], n) > 0.9999  # the tie points' plane is the ground's
+
+
+def test_scene_slab_narrows_each_pixels_range(plane_ws):
+    """On the sloping ground the slab's per-pixel ranges are several times narrower than the
+    image's one range; --no-slab (ViewOptions(slab=False)) hands the network that one range."""
+    from sdlmvs_colmap.views import ViewOptions
+
+    root, cams = plane_ws
+    slab = OracleModel(plane_raycast)
+    densify(root, DensifyOptions(views=3, max_size=96, device="cpu"), model=slab)
+    flat = OracleModel(plane_raycast)
+    res = densify(root, DensifyOptions(views=3, max_size=96, device="cpu",
+                                       view_options=ViewOptions(slab=False)), model=flat)
+    assert len(res.computed) == len(cams)  # a different setting: recomputed, not reused
+    for (lo, hi, _), (flo, fhi, _) in zip(slab.ranges, flat.ranges):
+        assert flo.shape == (1,) and fhi.shape == (1,)
+        assert float((hi - lo).mean()) < 0.5 * float(fhi - flo)
 
 
 def test_rerun_skips_finished_images_and_force_redoes(plane_ws):

@@ -133,3 +133,25 @@ def test_freed_cpu_buffers_are_reused_unless_disabled(tuning):
         assert applied == "True" and int(faults) < 1000
     else:               # glibc maps and zeroes 8 192 fresh pages
         assert applied == "False" and int(faults) > 6000
+
+
+def test_per_pixel_depth_ranges():
+    """(B, H, W) ranges: constant maps give the (B,) result exactly; per-pixel ones bound every
+    stage-1 hypothesis of a cell by the min / max of its pixels' ranges."""
+    model = load_model(None, config=SDLMVSConfig(**SMALL))
+    images, K, T, dmin, dmax = _inputs()
+    with torch.no_grad():
+        flat = model(images, K, T, dmin, dmax)
+        maps = model(images, K, T, dmin[:, None, None].expand(1, 32, 48), dmax[:, None, None].expand(1, 32, 48))
+    assert torch.equal(flat["depth"], maps["depth"])
+    lo = torch.linspace(6.0, 12.0, 32)[None, :, None].expand(1, 32, 48).contiguous()
+    hi = lo + torch.linspace(2.0, 5.0, 48)[None, None, :]
+    with torch.no_grad():
+        out = model(images, K, T, lo, hi)
+    hyps = out["stages"][0]["hypotheses"]  # (1, 8, 8, 12): cells of 4 x 4 pixels
+    cell_lo = lo.unflatten(1, (8, 4)).unflatten(3, (12, 4)).amin((2, 4))
+    cell_hi = hi.unflatten(1, (8, 4)).unflatten(3, (12, 4)).amax((2, 4))
+    assert torch.allclose(hyps[:, 0], cell_lo) and torch.allclose(hyps[:, -1], cell_hi)
+    assert ((out["depth"] >= lo.min() - 1e-4) & (out["depth"] <= hi.max() + 1e-4)).all()
+    with pytest.raises(SdlmvsError, match=r"\(B,\) or \(B, H, W\)"):
+        model(images, K, T, lo[:, :16], hi[:, :16])

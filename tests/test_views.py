@@ -3,6 +3,7 @@ import numpy as np
 import pytest
 
 from sdlmvs_colmap.errors import SdlmvsError
+from sdlmvs_colmap.geometry import camera_centre
 from sdlmvs_colmap.sfm import reconstruction_from_poses
 from sdlmvs_colmap.views import ViewOptions, select_views
 
@@ -145,3 +146,56 @@ def test_oblique_sources_tilted_the_same_way_are_preferred():
     sel = select_views(rec, ViewOptions(num_views=2))
     assert flat["ref.jpg"].sources == ["facing.jpg"]  # the count alone picks the opposite tilt
     assert sel["ref.jpg"].sources == ["same.jpg"]
+
+
+def test_scene_slab_of_a_sloping_survey():
+    """Tie points on ground sloping 10 degrees with 2 % false matches far below it: the slab's
+    normal is the terrain's (towards the cameras), and it spans the reference's heights."""
+    from sdlmvs_colmap.views import scene_normal
+
+    rng = np.random.default_rng(3)
+    slope = np.tan(np.radians(10.0))
+    K = np.array([[800.0, 0, 399.5], [0, 800.0, 299.5], [0, 0, 1]])
+    cams = [{"name": f"c{i}.jpg", "K": K, "cam_from_world": _tilted((x, 0, ALT + slope * x), 30),
+             "width": 800, "height": 600} for i, x in enumerate((0.0, 20.0, 40.0))]
+    xy = np.c_[rng.uniform(-20, 160, 20000), rng.uniform(-60, 60, 20000)]
+    z = slope * xy[:, 0] + rng.uniform(0, 12, len(xy))  # buildings up to 12 m
+    z[:400] -= rng.uniform(200, 400, 400)
+    pts = np.c_[xy, z]
+    true_n = np.array([-slope, 0, 1]) / np.hypot(slope, 1)
+    n = scene_normal(pts, np.array([camera_centre(c["cam_from_world"]) for c in cams]), 0.1)
+    assert np.degrees(np.arccos(n @ true_n)) < 1.0
+    rec = reconstruction_from_poses(cams, pts)
+    s = select_views(rec, ViewOptions(num_views=2))["c0.jpg"]
+    assert np.degrees(np.arccos(np.dot(s.slab[:3], true_n))) < 3.0  # fitted to the points they see
+    lo, hi = s.slab[3:]
+    # the scene is 0-12 m above the ground; the false matches (200-400 m below) are left out
+    assert -30 < lo < -1 and 20 < hi < 50
+    assert select_views(rec, ViewOptions(num_views=2, slab=False))["c0.jpg"].slab is None
+    # a blob is no slab
+    blob = rng.normal(0, 30, (5000, 3))
+    assert scene_normal(blob, np.array([[0.0, 0, 100]]), 0.1) is None
+
+
+def test_slab_depth_range_is_exact_and_only_narrows():
+    """Oblique camera over the slab 0 <= z <= 10: every pixel's range is where its ray is inside
+    the slab (clipped to the image's range); rays above the horizon keep the image's range."""
+    from sdlmvs_colmap.geometry import slab_depth_range
+
+    K = np.array([[100.0, 0, 49.5], [0, 100.0, 39.5], [0, 0, 1]])
+    T = _tilted((0, 0, 50.0), 70)  # the top rows look above the horizon
+    near, far = slab_depth_range(K, T, (0, 0, 1, 0.0, 10.0), (100, 80), (20.0, 400.0))
+    assert near.shape == far.shape == (80, 100) and near.dtype == np.float32
+    assert (near >= 20.0).all() and (far <= 400.0).all() and (far > near).all()
+    u, v = np.meshgrid(np.arange(100.0), np.arange(80.0))
+    rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K).T @ T[:3, :3]  # world, per unit z
+    C = camera_centre(T)
+    down = rays[..., 2] < 0
+    exact_near = (10.0 - C[2]) / rays[..., 2]
+    exact_far = (0.0 - C[2]) / rays[..., 2]
+    inside = down & (exact_near >= 20) & (exact_far <= 400)
+    assert inside.mean() > 0.3
+    np.testing.assert_allclose(near[inside], exact_near[inside], rtol=1e-5)
+    np.testing.assert_allclose(far[inside], exact_far[inside], rtol=1e-5)
+    assert (~down).any() and (near[~down] == 20.0).all() and (far[~down] == 400.0).all()
+    assert (far - near)[inside].mean() < 0.5 * (400 - 20)

@@ -28,6 +28,9 @@ def register(subparsers) -> None:
     p.add_argument("--volume-mb", type=float, default=d.volume_mb,
                    help="memory bound: cost volumes are built in bands of at most this many MiB "
                         "(0: whole maps, the most memory)")
+    p.add_argument("--no-slab", action="store_true",
+                   help="one depth range per image, not per pixel from the scene slab (planes facing the "
+                        "camera instead of parallel to the ground)")
     p.set_defaults(func=run)
 
 
@@ -37,9 +40,10 @@ def run(args) -> int:
     if not args.debug:  # COLMAP's own per-image log lines; ours summarise them
         pycolmap.logging.minloglevel = int(pycolmap.logging.WARNING)
     from ..densify import DensifyOptions, densify
+    from ..views import ViewOptions
 
     densify(args.ws, DensifyOptions(views=args.views, max_size=args.max_size, weights=args.weights,
                                     device=args.device, force=args.force, precision=args.precision,
                                     volume_mb=args.volume_mb or None, ray=args.ray, ray_workers=args.ray_workers,
-                                    ray_threads=args.ray_threads))
+                                    ray_threads=args.ray_threads, view_options=ViewOptions(slab=not args.no_slab)))
     return 0

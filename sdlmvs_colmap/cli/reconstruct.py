@@ -38,6 +38,7 @@ def register(subparsers) -> None:
                    help="with --split: LAZ per tile only, no merged fused.laz (its serial merge is what "
                         "limits very large surveys)")
     add_gcp_arguments(p)
+    p.add_argument("--no-slab", action="store_true", help="densify with one depth range per image (`sdlmvs densify --help`)")
     p.add_argument("--force", action="store_true",
                    help="redo every stage; also allows writing into a folder that holds something else")
     p.set_defaults(func=run)
@@ -51,7 +52,7 @@ def run(args) -> int:
     reconstruct(args.images, args.output, ReconstructOptions(
         views=args.views, max_size=args.max_size, depth_size=args.depth_size, device=args.device, dsm_gsd=args.dsm_gsd,
         weights=args.weights, force=args.force, mesh_method=args.mesh, adapt_minutes=args.adapt, ray=args.ray,
-        ray_workers=args.ray_workers, ray_threads=args.ray_threads, split=args.split,
+        ray_workers=args.ray_workers, ray_threads=args.ray_threads, split=args.split, slab=not args.no_slab,
         split_options=SplitOptions(merged_laz=False) if args.no_merged_laz else None,
         sfm=SfmOptions(refine_intrinsics=not args.fixed_intrinsics, gcp_file=args.gcp,
                        georef=georef_options(args), focal_from_relative_altitude=args.focal_from_relative_altitude)))

@@ -1,6 +1,7 @@
 """Depth Hypothesis deformable Discretization (DHD), paper Section III-C.
 
-Stage 1 samples ``[depth_min, depth_max]`` uniformly. Stages 2 and 3 centre their hypotheses
+Stage 1 samples ``[depth_min, depth_max]`` uniformly: one range per image as in the paper, or
+one per pixel (densify's scene slab, ``views.py``: then the planes sweep heights). Stages 2 and 3 centre their hypotheses
 on the previous stage's expected depth ``D`` (upsampled x2) and choose
 
 * the **range**: deformable ``D +- eta * sigma`` with ``sigma = sqrt(sum_i P_i (R_i - D)^2)``,
@@ -82,26 +83,38 @@ class DHD:
                  prev_sigma: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Hypotheses (B, planes[stage], h, w) for stage 0, 1 or 2 and their centre (B, h, w).
 
-        depth_min, depth_max: (B,) metres. prev_depth, prev_sigma: (B, h/2, w/2) of the
+        depth_min, depth_max: (B,) metres, or (B, H, W) per-pixel ranges at the input
+        resolution (pooled to each stage's size so that a cell's range covers its pixels'). prev_depth, prev_sigma: (B, h/2, w/2) of the
         previous stage (ignored for stage 0); they are treated as constants (no gradient).
         """
         cfg = self.config
         planes = cfg.planes[stage]
         h, w = size
-        span = (depth_max - depth_min)[:, None, None]
+        lo, hi = range_maps(depth_min, depth_max, size)
+        span = hi - lo
         if stage == 0:
-            centre = ((depth_min + depth_max) / 2)[:, None, None].expand(-1, h, w)
-            return uniform_hypotheses(centre, (span / 2).expand(-1, h, w), planes), centre
+            centre = (lo + hi) / 2
+            return uniform_hypotheses(centre, span / 2, planes), centre
         centre = _upsample(prev_depth.detach(), size)
-        centre = torch.maximum(torch.minimum(centre, depth_max[:, None, None]), depth_min[:, None, None])
+        centre = torch.maximum(torch.minimum(centre, hi), lo)
         if cfg.dhd_range:
             sigma = _upsample(prev_sigma.detach(), size)
             half = torch.maximum(cfg.eta * sigma, span * cfg.range_floor[stage - 1])
         else:
-            half = (span * cfg.fixed_range[stage - 1]).expand(-1, h, w)
+            half = span * cfg.fixed_range[stage - 1]
         hyps = _INTERVALS[cfg.interval](centre, half, planes)
         # keep every hypothesis in front of the camera (projection divides by depth)
         return hyps.clamp(min=1e-3), centre
+
+
+def range_maps(depth_min: torch.Tensor, depth_max: torch.Tensor, size: tuple[int, int]):
+    """Depth range (lo, hi), each (B, h, w), of a stage of size ``size`` from (B,) ranges or
+    (B, H, W) per-pixel ones (H, W multiples of h, w): min- and max-pooled over each cell."""
+    h, w = size
+    if depth_min.dim() == 1:
+        return depth_min[:, None, None].expand(-1, h, w), depth_max[:, None, None].expand(-1, h, w)
+    k = (depth_min.shape[1] // h, depth_min.shape[2] // w)
+    return -F.max_pool2d(-depth_min[:, None], k)[:, 0], F.max_pool2d(depth_max[:, None], k)[:, 0]
 
 
 def _upsample(x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:

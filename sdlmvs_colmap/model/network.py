@@ -78,7 +78,8 @@ class SDLMVS(nn.Module):
       H and W multiples of :attr:`stride`.
     * intrinsics: (B, N, 3, 3) pixel-centre K at H x W; cam_from_world: (B, N, 4, 4),
       OpenCV axes, world -> camera.
-    * depth_min, depth_max: (B,) metres, the reference camera's z range.
+    * depth_min, depth_max: (B,) metres, the reference camera's z range; or (B, H, W), one
+      range per pixel (densify's scene slab, :func:`~sdlmvs_colmap.geometry.slab_depth_range`).
     * volume_mb: inference memory bound. Each stage builds, regularises and reduces its cost
       volume in horizontal bands whose (C, D, rows, w) feature volume is at most this many
       MiB (plus :data:`BAND_HALO` context rows on each side, so a band sees what the whole
@@ -165,7 +166,8 @@ class SDLMVS(nn.Module):
         if tuple(intrinsics.shape) != (B, N, 3, 3) or tuple(cam_from_world.shape) != (B, N, 4, 4):
             raise SdlmvsError(f"intrinsics must be (B, N, 3, 3) and cam_from_world (B, N, 4, 4), got "
                               f"{tuple(intrinsics.shape)} and {tuple(cam_from_world.shape)}")
-        if depth_min.shape != (B,) or depth_max.shape != (B,):
-            raise SdlmvsError("depth_min and depth_max must be (B,) tensors")
+        if depth_min.shape != depth_max.shape or tuple(depth_min.shape) not in ((B,), (B, H, W)):
+            raise SdlmvsError(f"depth_min and depth_max must be (B,) or (B, H, W) tensors, got "
+                              f"{tuple(depth_min.shape)} and {tuple(depth_max.shape)}")
         if not bool(((depth_min > 0) & (depth_max > depth_min)).all()):
             raise SdlmvsError("depth range must satisfy 0 < depth_min < depth_max")
