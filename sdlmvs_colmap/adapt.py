@@ -254,7 +254,7 @@ class _Scene:
             self._cache[name] = _Frame(name, rgb, scale_centre_K(v.K, w / v.width, h / v.height), v.cam_from_world)
         return self._cache[name]
 
-    def draw(self, rng: np.random.Generator, views: int) -> list[tuple[list[_Frame], tuple[float, float], np.ndarray]]:
+    def draw(self, rng: np.random.Generator, views: int) -> list[tuple[list[_Frame], np.ndarray, np.ndarray]]:
         """Two samples around one random world point: a random reference with its sources, and
         its best source as the reference of the others. Each: (frames, per-pixel depth range
         (2, h, w) of the crop as densify hands it to the network, (m, 3) tie points as (u, v, z)

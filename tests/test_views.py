@@ -112,6 +112,7 @@ def test_image_with_few_points_borrows_its_neighbours_range(flight):
     lo = min(sel[n].depth_min for n in s.sources)
     hi = max(sel[n].depth_max for n in s.sources)
     assert (s.depth_min, s.depth_max) == (lo, hi)
+    assert s.slab[3:] == (min(sel[n].slab[3] for n in s.sources), max(sel[n].slab[4] for n in s.sources))
 
 
 def test_bad_view_count_is_a_user_error(flight):

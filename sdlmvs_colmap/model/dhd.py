@@ -1,8 +1,9 @@
 """Depth Hypothesis deformable Discretization (DHD), paper Section III-C.
 
 Stage 1 samples ``[depth_min, depth_max]`` uniformly: one range per image as in the paper, or
-one per pixel (densify's scene slab, ``views.py``: then the planes sweep heights). Stages 2 and 3 centre their hypotheses
-on the previous stage's expected depth ``D`` (upsampled x2) and choose
+one per pixel (densify's scene slab, ``views.py``: then the planes sweep heights). Stages 2
+and 3 centre their hypotheses on the previous stage's expected depth ``D`` (upsampled x2) and
+choose
 
 * the **range**: deformable ``D +- eta * sigma`` with ``sigma = sqrt(sum_i P_i (R_i - D)^2)``,
   the standard deviation of the previous stage's depth distribution (the paper's equation
@@ -84,12 +85,12 @@ class DHD:
         """Hypotheses (B, planes[stage], h, w) for stage 0, 1 or 2 and their centre (B, h, w).
 
         depth_min, depth_max: (B,) metres, or (B, H, W) per-pixel ranges at the input
-        resolution (pooled to each stage's size so that a cell's range covers its pixels'). prev_depth, prev_sigma: (B, h/2, w/2) of the
-        previous stage (ignored for stage 0); they are treated as constants (no gradient).
+        resolution (pooled to each stage's size so that a cell's range covers its pixels').
+        prev_depth, prev_sigma: (B, h/2, w/2) of the previous stage (ignored for stage 0);
+        they are treated as constants (no gradient).
         """
         cfg = self.config
         planes = cfg.planes[stage]
-        h, w = size
         lo, hi = range_maps(depth_min, depth_max, size)
         span = hi - lo
         if stage == 0:
