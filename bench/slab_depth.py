@@ -97,10 +97,7 @@ def main() -> None:
             depth, _, _ = infer_depth(model, "cpu", [_read_rgb(dense / "images" / g) for g in group],
                                       [views[g].K for g in group], [views[g].cam_from_world for g in group],
                                       (w, h), (s.depth_min, s.depth_max), slab=s.slab)
-            if s.slab is None:
-                lo, hi = np.full((h, w), s.depth_min), np.full((h, w), s.depth_max)
-            else:
-                lo, hi = slab_depth_range(K, T, s.slab, (w, h), (s.depth_min, s.depth_max))
+            lo, hi = slab_depth_range(K, T, s.slab, (w, h), (s.depth_min, s.depth_max))
             rows[name] = errors(depth, truth[name], lo, hi)
             pooled.append((depth, truth[name], lo, hi))
         results["settings"][key] = {

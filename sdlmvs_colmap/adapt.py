@@ -276,8 +276,6 @@ class _Scene:
     def _depth_range(self, f: _Frame) -> np.ndarray:
         s = self.selections[f.name]
         h, w = f.rgb.shape[:2]
-        if s.slab is None:
-            return np.array([np.full((h, w), s.depth_min), np.full((h, w), s.depth_max)], np.float32)
         return np.array(slab_depth_range(f.K, f.T, s.slab, (w, h), (s.depth_min, s.depth_max)))
 
     def _crop_points(self, f: _Frame) -> np.ndarray:

@@ -93,12 +93,13 @@ def project(points: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray):
     return u, v, z
 
 
-def slab_depth_range(K: np.ndarray, cam_from_world: np.ndarray, slab: tuple, size: tuple[int, int],
+def slab_depth_range(K: np.ndarray, cam_from_world: np.ndarray, slab: tuple | None, size: tuple[int, int],
                      depth_range: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
     """Per-pixel z-depth range (near, far), each (h, w) float32, of the scene slab.
 
     slab: ``(n_x, n_y, n_z, h_min, h_max)``, the scene lies where ``h_min <= n . X <= h_max``
-    (unit ``n``, world frame); size: (w, h) of the map ``K`` (pixel-centre) belongs to;
+    (unit ``n``, world frame), or None (every pixel gets ``depth_range``); size: (w, h) of
+    the map ``K`` (pixel-centre) belongs to;
     depth_range: (min, max) z of the whole image. Each pixel's ray enters and leaves the slab
     at two depths; the range is that interval clipped to ``depth_range``. Rays that miss the
     slab within ``depth_range`` (above the horizon, or parallel to it) keep ``depth_range``, so
@@ -106,6 +107,8 @@ def slab_depth_range(K: np.ndarray, cam_from_world: np.ndarray, slab: tuple, siz
     """
     w, h = size
     dmin, dmax = depth_range
+    if slab is None:
+        return np.full((h, w), dmin, np.float32), np.full((h, w), dmax, np.float32)
     n = np.asarray(slab[:3], dtype=np.float64)
     u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
     rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K).T @ cam_from_world[:3, :3]  # per unit z

@@ -281,6 +281,7 @@ def focal_from_relative_altitude(rec, meta: dict, georef_opts, gcps, georef, max
     if why:
         logger.warning("focal length from the relative altitude not applied: %s", why)
         return georef
+
     def focals() -> dict[int, float]:
         return {cid: float(np.mean([cam.params[i] for i in cam.focal_length_idxs()]))
                 for cid, cam in rec.cameras.items()}

@@ -200,3 +200,5 @@ def test_slab_depth_range_is_exact_and_only_narrows():
     np.testing.assert_allclose(far[inside], exact_far[inside], rtol=1e-5)
     assert (~down).any() and (near[~down] == 20.0).all() and (far[~down] == 400.0).all()
     assert (far - near)[inside].mean() < 0.5 * (400 - 20)
+    lo, hi = slab_depth_range(K, T, None, (100, 80), (20.0, 400.0))  # no slab: the image's range
+    assert (lo == 20.0).all() and (hi == 400.0).all() and lo.shape == (80, 100)
