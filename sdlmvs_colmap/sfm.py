@@ -183,18 +183,19 @@ def run_sfm(images: Path, ws: Path, opts: SfmOptions = SfmOptions()) -> SfmResul
 
     t1 = time.perf_counter()
     logger.info("matching (%s)", matcher)
+    common = matching_kwargs(opts)
     if matcher == "exhaustive":
-        pycolmap.match_exhaustive(db, device=pycolmap.Device.auto)
+        pycolmap.match_exhaustive(db, **common)
     elif matcher == "spatial":
         pairing = pycolmap.SpatialPairingOptions()
         pairing.ignore_z = True  # GPS altitude is the unreliable coordinate
         pairing.max_num_neighbors = opts.spatial_max_neighbors
         pairing.max_distance = opts.spatial_max_distance_m
-        pycolmap.match_spatial(db, pairing_options=pairing, device=pycolmap.Device.auto)
+        pycolmap.match_spatial(db, pairing_options=pairing, **common)
     else:
         pairing = pycolmap.SequentialPairingOptions()
         pairing.overlap = opts.sequential_overlap
-        pycolmap.match_sequential(db, pairing_options=pairing, device=pycolmap.Device.auto)
+        pycolmap.match_sequential(db, pairing_options=pairing, **common)
     seconds["matching"] = time.perf_counter() - t1
 
     t2 = time.perf_counter()
@@ -261,6 +262,19 @@ def run_sfm(images: Path, ws: Path, opts: SfmOptions = SfmOptions()) -> SfmResul
     logger.info("registered %d of %d images, %d points, reprojection error %.2f px",
                 result.n_registered, result.n_images, result.n_points, result.mean_reprojection_error_px)
     return result
+
+
+def matching_kwargs(opts: SfmOptions) -> dict:
+    """Keyword arguments of pycolmap's ``match_*`` for ``opts``: its threads and a seeded
+    geometric verification (its RANSAC runs on the matcher's worker threads, which
+    ``set_random_seed`` does not reach: unseeded, a rerun verifies other inliers)."""
+    import pycolmap
+
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = opts.num_threads
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.ransac.random_seed = opts.seed
+    return {"matching_options": matching, "verification_options": verification, "device": pycolmap.Device.auto}
 
 
 def focal_from_relative_altitude(rec, meta: dict, georef_opts, gcps, georef, max_rounds: int = 3,

@@ -240,7 +240,7 @@ def view_graph(images: Path, work: Path, sfm_opts) -> tuple[list[str], np.ndarra
     import pycolmap
 
     from .images import prepare_images
-    from .sfm import _matcher_for
+    from .sfm import _matcher_for, matching_kwargs
 
     work.mkdir(parents=True, exist_ok=True)
     imset = prepare_images(images, work / "images")
@@ -256,11 +256,11 @@ def view_graph(images: Path, work: Path, sfm_opts) -> tuple[list[str], np.ndarra
     pycolmap.extract_features(db, imset.root, image_names=names, camera_mode=pycolmap.CameraMode.PER_FOLDER,
                               reader_options=reader, extraction_options=extraction, device=pycolmap.Device.auto)
     if _matcher_for(sfm_opts, len(names), False) == "exhaustive":
-        pycolmap.match_exhaustive(db, device=pycolmap.Device.auto)
+        pycolmap.match_exhaustive(db, **matching_kwargs(sfm_opts))
     else:
         pairing = pycolmap.SequentialPairingOptions()
         pairing.overlap = sfm_opts.sequential_overlap
-        pycolmap.match_sequential(db, pairing_options=pairing, device=pycolmap.Device.auto)
+        pycolmap.match_sequential(db, pairing_options=pairing, **matching_kwargs(sfm_opts))
     database = pycolmap.Database.open(str(db))
     try:
         id_to_name = {im.image_id: im.name for im in database.read_all_images()}
