@@ -46,6 +46,8 @@ def main() -> None:
     ap.add_argument("--min-cover", type=int, default=3, help="inner footprint: GT cells seen by this many images")
     ap.add_argument("--family", choices=("A", "B"), default="A")
     ap.add_argument("--oblique", action="store_true", help="photos tilted 30 deg in turn (an oblique survey)")
+    ap.add_argument("--rig", action="store_true",
+                    help="a 5-camera oblique rig: nadir + 4 photos tilted 30 deg at each station (implies --oblique)")
     ap.add_argument("--gps", choices=("consumer", "rtk"), default="consumer")
     ap.add_argument("--poses", choices=("sfm", "truth"), default="sfm",
                     help="truth: the dense step on the flight's true cameras (SfM for its matches only)")
@@ -71,7 +73,8 @@ def main() -> None:
         from sdlmvs_colmap.synth import FlightOptions, write_flight
 
         write_flight(flight, FlightOptions(n_images=args.images, width=width, height=height, seed=args.seed,
-                                           family=args.family, oblique=args.oblique, gps=args.gps))
+                                           family=args.family, oblique=args.oblique or args.rig,
+                                           rig=args.rig, gps=args.gps))
     marker = out / ".sdlmvs" / "sfm.json"
     if args.poses == "truth" and not (marker.exists() and json.loads(marker.read_text()).get("poses") == "truth"):
         from _reuse import truth_sparse_run  # bench/ sibling
@@ -111,7 +114,8 @@ def main() -> None:
     cloud_eval = cloud_vs_dsm(cloud, flight / "dsm_gt.tif", mask=mask)
     grid_eval = cloud_grid_vs_dsm(cloud, flight / "dsm_gt.tif", mask=mask)
     print(json.dumps({
-        "flight": {"family": args.family, "oblique": args.oblique, "gps": args.gps, "seed": args.seed},
+        "flight": {"family": args.family, "oblique": args.oblique or args.rig, "rig": args.rig,
+                   "gps": args.gps, "seed": args.seed},
         "poses": args.poses,
         "slab": not args.no_slab, "adapt_minutes": args.adapt, "images": args.images, "size": [width, height], "max_size": args.max_size, "views": args.views,
         "weights": args.weights, "weights_sha256": report["weights_sha256"],

@@ -53,6 +53,7 @@ class TrainOptions:
     min_views: int | None = None
     scale_range: tuple[float, float] | None = None
     colmap_range_prob: float = 0.0
+    slab_range_prob: float = 0.0     # per-pixel scene-slab ranges (model/data.py)
     randomize: float = 0.0           # per-view effect probability of model/augment.py (0 = off)
     # autocast: "auto" = bf16 where the hardware has it (CPU AMX/AVX-512-BF16, CUDA), else fp32;
     # "fp16" = CUDA AMP with a gradient scaler
@@ -66,16 +67,19 @@ def cascade_loss(outputs: dict, depth_gt: torch.Tensor, depth_min: torch.Tensor,
                  weights: tuple[float, float, float]) -> tuple[torch.Tensor, list[float]]:
     """sum_k lambda_k * mean |D_k - D_gt| over valid pixels of each stage.
 
-    depth_gt: (B, H, W) metres, valid where inside [depth_min, depth_max] (B,). The ground
-    truth of a stage is its nearest-neighbour downsampling. Returns the loss and the
-    per-stage L1 values.
+    depth_gt: (B, H, W) metres, valid where inside [depth_min, depth_max], (B,) or per pixel
+    (B, H, W). The ground truth of a stage is its nearest-neighbour downsampling. Returns the
+    loss and the per-stage L1 values.
     """
+    if depth_min.dim() == 1:
+        depth_min, depth_max = depth_min[:, None, None], depth_max[:, None, None]
+    depth_gt = torch.where((depth_gt >= depth_min) & (depth_gt <= depth_max), depth_gt, 0)
     total = depth_gt.new_zeros(())
     per_stage = []
     for w, stage in zip(weights, outputs["stages"]):
         pred = stage["depth"]
         gt = F.interpolate(depth_gt[:, None], size=pred.shape[-2:], mode="nearest")[:, 0]
-        valid = (gt > 0) & (gt >= depth_min[:, None, None]) & (gt <= depth_max[:, None, None])
+        valid = gt > 0
         if valid.any():
             l1 = (pred - gt).abs()[valid].mean()
         else:
@@ -268,7 +272,8 @@ def train(data: str | os.PathLike | list, out_dir: str | os.PathLike, options: T
     train_set = WhuDataset(roots[0], DataOptions(
         o.views, tuple(o.crop), True, True, o.seed, min_views=o.min_views,
         scale_range=tuple(o.scale_range) if o.scale_range else None,
-        colmap_range_prob=o.colmap_range_prob, randomize=o.randomize, cache_mb=o.cache_mb), train_samples)
+        colmap_range_prob=o.colmap_range_prob, randomize=o.randomize, slab_range_prob=o.slab_range_prob,
+        cache_mb=o.cache_mb), train_samples)
     # validation stays at the WHU setting (fewest views, camera-file ranges) so runs compare
     val_set = WhuDataset(roots[0], DataOptions(o.min_views or o.views, tuple(o.val_crop), False, False, o.seed),
                          val_samples) if val_samples else None

@@ -10,7 +10,12 @@ alike); PatchMatch picks its sources per pixel and copes, but a whole-image netw
 oblique photo and one tilted the other way sees two different pictures of the same facade.
 On nadir flights all axes are within a few degrees and nothing changes; on an oblique
 survey (photos tilted forward, right, back, left in turn) sources tilted the same way are
-preferred, and the others only fill in.
+preferred, and the others only fill in. A second change: sources are picked one at a time,
+each scoring its shared tie points by ``coverage_decay`` to the power of the picked sources
+that already see them, so later picks cover the parts of the reference that the earlier ones
+miss (the far field of an oblique photo is often in one source or none, and a pixel's depth
+is only as good as the sources that see it: on three family-A oblique photos, 4-37 % of the
+pixels in 0-1 sources are within 0.5 m against 60-90 % of those in all four).
 The depth range is the 1st-99th percentile of the reference's sparse point depths, widened
 by 0.75 / 1.25. Points seen in three or more images set it when the image has
 ``min_points`` of them: a two-view point has no redundancy, and on repetitive texture
@@ -61,6 +66,9 @@ class ViewOptions:
     # no tie points on top (on the held-out family-B flight, 3+-view points reach 22 m, roofs 46 m).
     slab_margin: tuple[float, float] = (0.05, 0.25)
     slab_planarity: float = 0.1  # smallest / middle PCA variance above which there is no slab
+    # Sources are picked one at a time; a tie point already seen by c picked sources counts
+    # coverage_decay ** c towards the next pick (1: COLMAP's plain shared-point ranking).
+    coverage_decay: float = 0.5
 
 
 @dataclass
@@ -92,6 +100,30 @@ def _axis_weight(Ti: np.ndarray, Tj: np.ndarray, opts: ViewOptions) -> float:
     return float(np.exp(-0.5 * (excess / opts.axis_angle_sigma_deg) ** 2))
 
 
+def _pick_sources(i: int, scores: dict[int, float], shared_ids: dict, own_ids: np.ndarray,
+                  opts: ViewOptions) -> list[tuple[int, float]]:
+    """``num_views - 1`` (source, score) pairs of reference ``i``, best first, picked greedily.
+
+    A whole-image network compares each pixel with the sources that see it, and a pixel no
+    source sees gets no depth (on an oblique survey the far field of a photo is often in one
+    source or none): each pick scores its shared tie points by ``coverage_decay ** c`` (c: picked
+    sources that already see the point) times the pair's axis weight, so later picks fill in
+    the parts of the reference the earlier ones miss. The first pick is COLMAP's best pair.
+    """
+    seen = np.zeros(len(own_ids), np.int32)
+    where = {j: np.searchsorted(own_ids, shared_ids[min(i, j), max(i, j)]) for j in scores}
+    weight = {j: scores[j] / max(len(where[j]), 1) for j in scores}  # the axis weight
+    picked: list[tuple[int, float]] = []
+    left = dict(scores)
+    while left and len(picked) < opts.num_views - 1:
+        gains = {j: weight[j] * float(np.sum(opts.coverage_decay ** seen[where[j]])) for j in left}
+        j = min(gains, key=lambda k: (-gains[k], k))
+        picked.append((j, scores[j]))
+        seen[where[j]] += 1
+        del left[j]
+    return picked
+
+
 def scene_normal(xyz: np.ndarray, centres: np.ndarray, planarity: float) -> np.ndarray | None:
     """Unit normal (3,) of the points' best-fit plane, on the cameras' side; None when the
     points are not plane-like (smallest / middle PCA variance above ``planarity``)."""
@@ -113,14 +145,20 @@ def scene_normal(xyz: np.ndarray, centres: np.ndarray, planarity: float) -> np.n
     return n if n @ (centres.mean(0) - xyz.mean(0)) > 0 else -n
 
 
-def _slab(heights: np.ndarray, camera_height: float, opts: ViewOptions) -> tuple[float, float]:
-    """Height range (lo, hi) of one image's slab from its points' heights along the normal."""
-    a, q1, q3, b = np.percentile(heights, (opts.depth_percentiles[0], 25, 75, opts.depth_percentiles[1]))
+def slab_heights(heights: np.ndarray, camera_height: float, margin: tuple[float, float] = (0.05, 0.25),
+                 percentiles: tuple[float, float] = (1.0, 99.0)) -> tuple[float, float]:
+    """Height range (lo, hi) of one image's slab from its points' heights along the normal.
+
+    margin: below / above the points' percentile heights, this fraction of the camera's
+    height over them (plus a quarter of their own spread). Training draws slabs with it too
+    (``model/data.py``), so the network sees the ranges densify hands it.
+    """
+    a, q1, q3, b = np.percentile(heights, (percentiles[0], 25, 75, percentiles[1]))
     # false matches lie below the ground (behind it, seen from above); tall objects are real
     a = max(a, q1 - 1.5 * (q3 - q1))  # Tukey's lower fence
     above = abs(camera_height - b)
     spread = 0.25 * (b - a)
-    return float(a - spread - opts.slab_margin[0] * above), float(b + spread + opts.slab_margin[1] * above)
+    return float(a - spread - margin[0] * above), float(b + spread + margin[1] * above)
 
 
 def select_views(rec, opts: ViewOptions = ViewOptions()) -> dict[str, ViewSelection]:
@@ -147,6 +185,7 @@ def select_views(rec, opts: ViewOptions = ViewOptions()) -> dict[str, ViewSelect
     A = csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(len(ids), len(all_pids)))
     covis = (A @ A.T).tocoo()
     score = {i: {} for i in ids}
+    shared_ids: dict[tuple[int, int], np.ndarray] = {}
     for a, b in zip(covis.row, covis.col):
         if a < b:
             i, j = ids[a], ids[b]
@@ -156,6 +195,7 @@ def select_views(rec, opts: ViewOptions = ViewOptions()) -> dict[str, ViewSelect
             cos = np.sum(ri * rj, 1) / (np.linalg.norm(ri, axis=1) * np.linalg.norm(rj, axis=1) + 1e-12)
             if np.percentile(np.arccos(np.clip(cos, -1, 1)), opts.angle_percentile) >= min_angle:
                 score[i][j] = score[j][i] = len(shared) * _axis_weight(data[i][2], data[j][2], opts)
+                shared_ids[i, j] = shared
 
     centres = np.array([data[i][1] for i in ids])
     long_pts = track >= opts.range_min_track
@@ -182,7 +222,8 @@ def select_views(rec, opts: ViewOptions = ViewOptions()) -> dict[str, ViewSelect
             lo, hi = np.percentile(z, opts.depth_percentiles)
             own[i] = (float(lo * opts.depth_widen[0]), float(hi * opts.depth_widen[1]))
             if normal is not None:
-                slabs[i] = _slab(xyz[k[keep]] @ normal, float(data[i][1] @ normal), opts)
+                slabs[i] = slab_heights(xyz[k[keep]] @ normal, float(data[i][1] @ normal),
+                                        opts.slab_margin, opts.depth_percentiles)
     valid_ranges = [r for r in own.values() if r is not None]
     if not valid_ranges:
         raise SdlmvsError(f"no image sees {opts.min_points} sparse points; cannot set depth ranges")
@@ -190,7 +231,7 @@ def select_views(rec, opts: ViewOptions = ViewOptions()) -> dict[str, ViewSelect
     out: dict[str, ViewSelection] = {}
     fallbacks = []
     for i in ids:
-        ranked = sorted(score[i].items(), key=lambda kv: (-kv[1], kv[0]))[: opts.num_views - 1]
+        ranked = _pick_sources(i, score[i], shared_ids, data[i][3], opts)
         rng, slab = own[i], slabs[i]
         fallback = rng is None
         if fallback:

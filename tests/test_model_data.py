@@ -124,3 +124,39 @@ def test_decoded_cache_returns_the_same_items(tiny_whu):
             assert (cached[i]["images"] == plain[i]["images"]).all()
             assert (cached[i]["depth"] == plain[i]["depth"]).all()
     assert cached._cache and not plain._cache
+
+
+def test_slab_ranges_hold_the_true_depth_per_pixel_and_narrow_it(tiny_whu):
+    """``slab_range_prob``: per-pixel (H, W) ranges that contain the reference's true depths
+    (bar the percentile tails) and are narrower than the COLMAP-like range they cut; items
+    without a slab carry constant maps, so a batch can mix both."""
+    import torch
+
+    common = dict(views=3, crop=(128, 64), random_crop=True, scale_range=(0.6, 1.0), colmap_range_prob=1.0, seed=2)
+    ds = WhuDataset(tiny_whu, DataOptions(slab_range_prob=0.5, **common))
+    plain = WhuDataset(tiny_whu, DataOptions(**common))
+    kinds = set()
+    for i in range(len(ds)):
+        item, ref = ds[i], plain[i]
+        lo, hi, gt = item["depth_min"].numpy(), item["depth_max"].numpy(), item["depth"].numpy()
+        assert lo.shape == hi.shape == gt.shape and (hi > lo).all()
+        assert torch.equal(item["depth"], ref["depth"])  # the slab draws change nothing else
+        assert (lo >= float(ref["depth_min"]) - 1e-3).all() and (hi <= float(ref["depth_max"]) + 1e-3).all()
+        if np.ptp(lo) == 0 and np.ptp(hi) == 0:
+            kinds.add("constant")
+            continue
+        kinds.add("slab")
+        m = gt > 0
+        inside = (gt[m] >= lo[m]) & (gt[m] <= hi[m])
+        assert inside.mean() > 0.97
+        assert (hi - lo).mean() < 0.8 * (float(ref["depth_max"]) - float(ref["depth_min"]))
+    assert kinds == {"constant", "slab"}
+    batch = torch.utils.data.default_collate([ds[0], ds[1]])
+    assert batch["depth_min"].shape == (2, 64, 128)
+
+
+def test_slab_like_needs_depth():
+    from sdlmvs_colmap.model.data import slab_like
+
+    assert slab_like(np.zeros((8, 8), np.float32), np.eye(3), np.eye(4), np.random.default_rng(0),
+                     (0.1, 0.4), 2.0) is None

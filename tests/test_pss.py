@@ -132,8 +132,9 @@ def test_hand_written_backwards_match_autograd():
     assert torch.autograd.gradcheck(_ViewMix.apply, (torch.rand(1, 3, 5, 6, **d), torch.randn(1, 2, 5, 6, **d), *ys))
 
 
-@pytest.mark.parametrize("mode", ["both", "3d", "2d"])
-def test_streamed_inference_volume_equals_the_autograd_path(mode):
+@pytest.mark.parametrize("mode,visibility", [("both", False), ("3d", False), ("2d", False),
+                                             ("both", True), ("off", True)])
+def test_streamed_inference_volume_equals_the_autograd_path(mode, visibility):
     """Without autograd, PSS accumulates the volume one source and one point at a time
     (memory); it must give the training path's cost volume."""
     torch.manual_seed(2)
@@ -142,10 +143,11 @@ def test_streamed_inference_volume_equals_the_autograd_path(mode):
     T2 = T_src.clone()
     T2[1, 3] = 1.0
     Hs = [ref_to_src(K[None], T_ref[None], K[None], T[None]) for T in (T_src, T2, T_src)]
-    pss = PSS(C, mode=mode, points=3, seed=4)
-    with torch.no_grad():  # non-zero offsets and weights, so every term is exercised
-        pss.head[-1].weight.normal_(0, 0.3)
-        pss.head[-1].bias.normal_(0, 0.3)
+    pss = PSS(C, mode=mode, points=3, seed=4, visibility=visibility)
+    if mode != "off":
+        with torch.no_grad():  # non-zero offsets and weights, so every term is exercised
+            pss.head[-1].weight.normal_(0, 0.3)
+            pss.head[-1].bias.normal_(0, 0.3)
     ref, srcs = torch.randn(1, C, h, w), [torch.randn(1, C, h, w) for _ in Hs]
     hyps = torch.linspace(8.0, 14.0, D).view(1, D, 1, 1).expand(1, D, h, w).contiguous()
     centre = hyps.mean(1)
@@ -153,5 +155,28 @@ def test_streamed_inference_volume_equals_the_autograd_path(mode):
         reference = pss(ref, srcs, Hs, hyps, centre).detach()
     with torch.no_grad():
         streamed = pss(ref, srcs, Hs, hyps, centre)
-    assert reference.abs().mean() > 0.1
+    assert reference.abs().mean() > 0.05  # unseen (plane, pixel)s are 0 with visibility
     torch.testing.assert_close(streamed, reference, atol=1e-5, rtol=1e-4)
+
+
+@pytest.mark.parametrize("mode", ["off", "both"])
+def test_visibility_ignores_a_source_that_sees_nothing(mode):
+    """With ``visibility`` a source whose frustum points all fall outside it leaves the cost
+    volume as if it were not there (without it, its zero samples count as features)."""
+    torch.manual_seed(5)
+    h, w, C, D = 16, 24, 6, 5
+    K, T_ref, T_src = _stereo_pair(h, w)
+    T_away = T_src.clone()
+    T_away[0, 3] = -500.0  # 500 m to the side: nothing of the reference lands in its image
+    H_src, H_away = (ref_to_src(K[None], T_ref[None], K[None], T[None]) for T in (T_src, T_away))
+    ref, src, other = torch.randn(1, C, h, w), torch.randn(1, C, h, w), torch.randn(1, C, h, w)
+    hyps = torch.linspace(8.0, 14.0, D).view(1, D, 1, 1).expand(1, D, h, w).contiguous()
+    centre = hyps.mean(1)
+    for grad in (True, False):
+        with torch.set_grad_enabled(grad):
+            pss = PSS(C, mode=mode, points=2, seed=1, visibility=True)
+            alone = pss(ref, [src], [H_src], hyps, centre)
+            with_away = pss(ref, [src, other], [H_src, H_away], hyps, centre)
+            torch.testing.assert_close(with_away, alone, atol=1e-5, rtol=1e-4)
+            pss.visibility = False
+            assert (pss(ref, [src, other], [H_src, H_away], hyps, centre) - alone).abs().max() > 0.1

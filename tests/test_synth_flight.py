@@ -131,6 +131,26 @@ def test_altitude_drift_and_oblique(tmp_path):
         assert np.degrees(np.arccos(-T[2, 2])) == pytest.approx(30.0, abs=5.0)
 
 
+def test_oblique_rig_shoots_nadir_and_four_tilts_per_station():
+    """rig: 5 photos a station from one centre, nadir then forward/right/back/left tilted."""
+    from sdlmvs_colmap.geometry import camera_centre
+    from sdlmvs_colmap.synth.flight import _cameras
+
+    o = FlightOptions(n_images=12, rig=True, oblique_deg=30.0, attitude_jitter_deg=0.0, seed=2)
+    _, cams, _ = _cameras(o)
+    assert len(cams) == 12
+    centres = np.array([camera_centre(T) for T in cams])
+    tilts = [np.degrees(np.arccos(-T[2, 2])) for T in cams]
+    for s in range(0, 12, 5):
+        assert np.allclose(centres[s:s + 5], centres[s], atol=1e-9)
+        assert tilts[s] == pytest.approx(0.0, abs=1e-6)
+        assert tilts[s + 1:s + 5] == pytest.approx([30.0] * len(tilts[s + 1:s + 5]), abs=1e-6)
+    # the four obliques look four different ways (optical axes' horizontal parts 90 deg apart)
+    axes = np.array([T[2, :2] / np.linalg.norm(T[2, :2]) for T in cams[1:5]])
+    assert np.allclose(np.abs(axes @ axes.T)[[0, 1, 2], [1, 2, 3]], 0.0, atol=1e-6)
+    assert len({tuple(np.round(c, 6)) for c in centres}) == 3
+
+
 @pytest.mark.slow
 def test_pycolmap_registers_every_image_from_exif(tmp_path):
     import pycolmap

@@ -15,6 +15,10 @@ def test_cascade_loss_weights_valid_pixels_only():
     loss, per = cascade_loss({"stages": stages}, gt, torch.tensor([5.0]), torch.tensor([25.0]), (2.0,))
     # valid: 10 and 20 (0 is invalid, 30 is beyond depth_max) -> mean(|12-10|, |12-20|) = 5
     assert per == [5.0] and loss.item() == pytest.approx(10.0)
+    # per-pixel ranges (the scene slab): 20 falls below its pixel's range, 30 is inside its own
+    lo, hi = torch.tensor([[[5.0, 21.0], [5.0, 5.0]]]), torch.tensor([[[25.0, 25.0], [25.0, 35.0]]])
+    _, per = cascade_loss({"stages": stages}, gt, lo, hi, (2.0,))
+    assert per == [10.0]
 
 
 def test_overfits_one_tiny_sample(tiny_whu):
@@ -61,6 +65,7 @@ def test_train_cli_with_flight_augmentations(tiny_whu, tmp_path):
 
     rc = main(["train", "--data", str(tiny_whu), "--out", str(tmp_path / "run"), "--views", "5",
                "--min-views", "3", "--scale-range", "0.5,1", "--colmap-range-prob", "0.5", "--steps", "2",
+               "--slab-range-prob", "0.5",
                "--crop", "64x32", "--pss", "off", "--dhd-range", "off", "--interval", "uniform",
                "--val-every", "100", "--val-scenes", "1",
                "--val-crop", "64x32"])
@@ -68,7 +73,7 @@ def test_train_cli_with_flight_augmentations(tiny_whu, tmp_path):
     ckpt = read_checkpoint(tmp_path / "run" / "last.pt")
     assert ckpt["step"] == 2
     assert ckpt["train"]["min_views"] == 3 and tuple(ckpt["train"]["scale_range"]) == (0.5, 1.0)
-    assert ckpt["train"]["colmap_range_prob"] == 0.5
+    assert ckpt["train"]["colmap_range_prob"] == 0.5 and ckpt["train"]["slab_range_prob"] == 0.5
     # the shipped default's cheaper PSS layout is a CLI choice, stored in the config
     rc = main(["train", "--data", str(tiny_whu), "--out", str(tmp_path / "pss"), "--views", "3", "--steps", "1",
                "--crop", "64x32", "--pss-stages", "1,2", "--pss-points", "2", "--val-every", "100",

@@ -202,3 +202,20 @@ def test_slab_depth_range_is_exact_and_only_narrows():
     assert (far - near)[inside].mean() < 0.5 * (400 - 20)
     lo, hi = slab_depth_range(K, T, None, (100, 80), (20.0, 400.0))  # no slab: the image's range
     assert (lo == 20.0).all() and (hi == 400.0).all() and lo.shape == (80, 100)
+
+
+def test_sources_fill_in_what_the_first_picks_miss():
+    """The second source covers the reference's other half rather than repeating the first;
+    coverage_decay=1 is COLMAP's plain shared-point ranking."""
+    from sdlmvs_colmap.views import _pick_sources
+
+    own = np.arange(100)
+    shared = {(0, 1): np.arange(60), (0, 2): np.arange(55), (0, 3): np.arange(60, 100)}
+    scores = {1: 60.0, 2: 55.0, 3: 40.0}
+    picked = _pick_sources(0, scores, shared, own, ViewOptions(num_views=3))
+    assert [j for j, _ in picked] == [1, 3] and [s for _, s in picked] == [60.0, 40.0]
+    plain = _pick_sources(0, scores, shared, own, ViewOptions(num_views=3, coverage_decay=1.0))
+    assert [j for j, _ in plain] == [1, 2]
+    # the axis weight still counts: a complementary source tilted away scores less
+    picked = _pick_sources(0, {1: 60.0, 2: 55.0, 3: 40.0 * 0.1}, shared, own, ViewOptions(num_views=3))
+    assert [j for j, _ in picked] == [1, 2]

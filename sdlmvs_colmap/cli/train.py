@@ -35,6 +35,8 @@ def register(subparsers) -> None:
     p.add_argument("--pss-points", type=int, default=4, help="2D sampling points per frustum point")
     p.add_argument("--dhd-range", choices=("on", "off"), default="on", help="deformable (on) or fixed range")
     p.add_argument("--interval", choices=("clid", "sid", "uniform"), default="clid")
+    p.add_argument("--visibility", choices=("on", "off"), default="off",
+                   help="cost over the views that see each point (SDLMVSConfig.visibility)")
     p.add_argument("--steps", type=int, default=None, help="total steps (batch 1)")
     p.add_argument("--lr", type=float, default=None)
     p.add_argument("--crop", type=_size, default=None, help="training crop WxH, multiples of 16")
@@ -52,6 +54,8 @@ def register(subparsers) -> None:
                    help="random resize of each sample before cropping, e.g. 0.5,1")
     p.add_argument("--colmap-range-prob", type=float, default=None,
                    help="probability of a COLMAP-style (widened sparse-percentile) depth range")
+    p.add_argument("--slab-range-prob", type=float, default=None,
+                   help="probability of per-pixel depth ranges from a scene slab, as densify hands them")
     p.add_argument("--randomize", type=float, default=None,
                    help="probability of each per-view radiometric/optical effect (shadows, glints, blur, "
                         "noise, JPEG, vignetting, white balance); 0 = off")
@@ -68,11 +72,13 @@ def run(args) -> int:
     from ..train import TrainOptions, train
 
     config = SDLMVSConfig(pss=args.pss, pss_stages=args.pss_stages, pss_points=args.pss_points,
-                          dhd_range=args.dhd_range == "on", interval=args.interval, seed=args.seed or 0)
+                          dhd_range=args.dhd_range == "on", interval=args.interval, seed=args.seed or 0,
+                          visibility=args.visibility == "on")
     given = dict(views=args.views, steps=args.steps, lr=args.lr, crop=args.crop, val_every=args.val_every,
                  val_scenes=args.val_scenes, val_crop=args.val_crop, checkpoint_every_s=args.checkpoint_every, seed=args.seed, threads=args.threads,
                  device=args.device, init=args.init, min_views=args.min_views,
                  scale_range=args.scale_range, colmap_range_prob=args.colmap_range_prob,
+                 slab_range_prob=args.slab_range_prob,
                  randomize=args.randomize, precision=args.precision, cache_mb=args.cache_mb,
                  workers=args.workers, time_limit_s=args.time_limit)
     options = TrainOptions(**{k: v for k, v in given.items() if v is not None})

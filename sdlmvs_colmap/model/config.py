@@ -30,6 +30,7 @@ class SDLMVSConfig:
     pss_max_shift_planes: float = 1.0   # bound of the 3D depth offset, in local plane spacings
     pss_max_offset_px: float = 2.0      # bound of the 2D per-point offsets, pixels of the source
     pss_point_init_px: float = 1.0      # 2D points start at fixed random spots within this radius
+    visibility: bool = False            # cost over the views that see each point (pss.py; ours)
     # DHD: range of stages 2 and 3 ("deformable" = D +- eta * sigma, else a fixed width).
     dhd_range: bool = True
     interval: str = "clid"

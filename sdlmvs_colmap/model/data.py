@@ -13,7 +13,14 @@ Three augmentations close the gap between WHU-style training sets and drone flig
   percentile of the reference depth, widened by random factors up to x0.75 / x1.25)
   instead of the camera file's tight WHU range.
 
-A fourth, ``randomize``, draws per-view radiometric and optical effects (shadows, glints,
+* ``slab_range_prob``: with this probability the range becomes per pixel, the way densify's
+  scene slab makes it (:func:`~sdlmvs_colmap.geometry.slab_depth_range`): heights of the
+  reference's true surface along a near-vertical normal (tilted by up to ``slab_tilt_deg``,
+  as a PCA of tie points is off), spread into a slab with random margins up to
+  ``slab_margin`` (:func:`~sdlmvs_colmap.views.slab_heights`). Without it an oblique
+  training reference sweeps camera-facing planes while densify sweeps ground-parallel ones.
+
+A fifth, ``randomize``, draws per-view radiometric and optical effects (shadows, glints,
 blur, noise, JPEG, vignetting, white balance; :mod:`sdlmvs_colmap.model.augment`).
 """
 from __future__ import annotations
@@ -27,8 +34,9 @@ import numpy as np
 import torch
 
 from ..errors import SdlmvsError
-from ..geometry import scale_centre_K
+from ..geometry import camera_centre, scale_centre_K, slab_depth_range
 from ..io import whu
+from ..views import slab_heights
 from .augment import randomize_views
 
 
@@ -42,7 +50,9 @@ class DataOptions:
     drawn from [colmap_widen[0], 1] for the near end and [1, colmap_widen[1]] for the far end.
     randomize: probability of each per-view effect of :func:`~.augment.randomize_views`
     (0 = off), applied after the jitter. cache_mb: decoded files kept in memory (PNG
-    decoding is most of an item's cost); first come, first kept."""
+    decoding is most of an item's cost); first come, first kept. With ``slab_range_prob`` > 0
+    every item's ``depth_min`` / ``depth_max`` are (H, W) maps (constant without a slab), so
+    items still batch."""
 
     views: int = 3
     crop: tuple[int, int] | None = None
@@ -54,6 +64,9 @@ class DataOptions:
     colmap_range_prob: float = 0.0
     colmap_widen: tuple[float, float] = (0.75, 1.25)
     randomize: float = 0.0
+    slab_range_prob: float = 0.0
+    slab_margin: tuple[float, float] = (0.1, 0.4)  # margins drawn from [0, lo] and [0, hi]
+    slab_tilt_deg: float = 2.0
     cache_mb: float = 0.0    # keep decoded images and depths in memory up to this size
 
 
@@ -100,6 +113,11 @@ class WhuDataset(torch.utils.data.Dataset):
         depth_min, depth_max = ref.depth_min, ref.depth_max
         if o.colmap_range_prob > 0 and rng.random() < o.colmap_range_prob:
             depth_min, depth_max = colmap_like_range(depth, rng, o.colmap_widen, (depth_min, depth_max))
+        slab = None
+        if o.slab_range_prob > 0:  # its own stream, as randomize's below
+            srng = np.random.default_rng([o.seed, self.epoch, index, 0x51AB])
+            if srng.random() < o.slab_range_prob:
+                slab = slab_like(depth, ref.K, ref.cam_from_world, srng, o.slab_margin, o.slab_tilt_deg)
         if o.scale_range is not None:
             scale = float(rng.uniform(*o.scale_range))
             if o.crop is not None:  # never below the crop
@@ -133,6 +151,11 @@ class WhuDataset(torch.utils.data.Dataset):
             for K, (x, y) in zip(Ks, windows):
                 K[0, 2] -= x
                 K[1, 2] -= y
+        range_min, range_max = torch.tensor(depth_min), torch.tensor(depth_max)
+        if o.slab_range_prob > 0:
+            h, w = depth.shape
+            near, far = slab_depth_range(Ks[0], ref.cam_from_world, slab, (w, h), (depth_min, depth_max))
+            range_min, range_max = torch.from_numpy(near), torch.from_numpy(far)
         stack = np.stack(images).astype(np.float32) / 255.0  # (N, H, W, 3)
         if o.jitter:
             gain = rng.uniform(0.75, 1.25, (n, 1, 1, 1)) * rng.uniform(0.92, 1.08, (n, 1, 1, 3))
@@ -147,8 +170,8 @@ class WhuDataset(torch.utils.data.Dataset):
             "intrinsics": torch.from_numpy(np.stack(Ks).astype(np.float32)),
             "cam_from_world": torch.from_numpy(np.stack([c.cam_from_world for c in cams]).astype(np.float32)),
             "depth": torch.from_numpy(np.array(depth, dtype=np.float32)),  # a copy: cached arrays are read-only
-            "depth_min": torch.tensor(depth_min, dtype=torch.float32),
-            "depth_max": torch.tensor(depth_max, dtype=torch.float32),
+            "depth_min": range_min.float(),  # () or (H, W), see DataOptions
+            "depth_max": range_max.float(),
             "depth_interval": torch.tensor(ref.depth_interval, dtype=torch.float32),
             "name": f"{s.scene}/{s.name}",
         }
@@ -177,6 +200,29 @@ def colmap_like_range(depth: np.ndarray, rng: np.random.Generator, widen: tuple[
     lo *= rng.uniform(widen[0], 1.0)
     hi *= rng.uniform(1.0, widen[1])
     return float(lo), float(max(hi, lo * 1.01))
+
+
+def slab_like(depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray, rng: np.random.Generator,
+              margin: tuple[float, float], tilt_deg: float) -> tuple | None:
+    """A scene slab ``(n_x, n_y, n_z, h_min, h_max)`` drawn from a reference depth map (H, W),
+    0 = invalid, with its pixel-centre K and 4x4 cam_from_world; None with too few pixels.
+
+    The normal is the world's z axis (WHU and LuoJia frames are projected coordinates with
+    z up) tilted by U(0, ``tilt_deg``) in a random direction; the margins are U(0, margin[i]).
+    """
+    v, u = np.nonzero(depth > 0)
+    if u.size < 100:
+        return None
+    pick = rng.choice(u.size, min(u.size, 20000), replace=False)
+    u, v = u[pick].astype(np.float64), v[pick].astype(np.float64)
+    X_cam = np.stack([u, v, np.ones_like(u)], 1) @ np.linalg.inv(K).T * depth[v.astype(int), u.astype(int)][:, None]
+    R, t = cam_from_world[:3, :3], cam_from_world[:3, 3]
+    X = (X_cam - t) @ R  # world
+    tilt, azimuth = np.radians(rng.uniform(0.0, tilt_deg)), rng.uniform(0.0, 2 * np.pi)
+    n = np.array([np.sin(tilt) * np.cos(azimuth), np.sin(tilt) * np.sin(azimuth), np.cos(tilt)])
+    lo, hi = slab_heights(X @ n, float(n @ camera_centre(cam_from_world)),
+                          (rng.uniform(0.0, margin[0]), rng.uniform(0.0, margin[1])))
+    return (*n.tolist(), lo, hi)
 
 
 def _resize(images: list[np.ndarray], depth: np.ndarray, Ks: list[np.ndarray], scale: float):

@@ -101,7 +101,7 @@ class SDLMVS(nn.Module):
         self.pss = nn.ModuleList(
             PSS(c, config.pss if k + 1 in config.pss_stages else "off", config.pss_points,
                 config.pss_max_shift_px, config.pss_max_shift_planes, config.pss_max_offset_px,
-                config.pss_point_init_px, seed=config.seed + k)
+                config.pss_point_init_px, seed=config.seed + k, visibility=config.visibility)
             for k, c in enumerate(config.feature_channels))
         self.regularization = nn.ModuleList(
             CostRegularization(c, r) for c, r in zip(config.feature_channels, config.reg_channels))

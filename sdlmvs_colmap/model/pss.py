@@ -16,6 +16,14 @@ Reading of the paper used here (its equations leave the tensor shapes open):
    weights ``w`` (softmax over the views). The cost volume is the variance of
    ``{F^_1, Y_2, ..., Y_N}``.
 
+Visibility (``SDLMVSConfig.visibility``, our addition; off in the paper and in the stage-1-5
+weights): a source counts only where the frustum point projects inside it. The variance and
+the view weights of ``F^_1`` are then taken over the views that see each (plane, pixel),
+instead of treating a zero-padded sample as a feature: on an oblique survey a quarter of a
+photo's pixels lie in one source or none, and the in/out boundary of a source moves with the
+plane, which a zero-padded variance turns into false minima. Flipping it on a network trained
+without it makes depth worse (the 3D U-Net learned the zero-padded statistics): it is trained.
+
 Where it runs: ``SDLMVSConfig.pss_stages`` lists the cascade stages with PSS, the others
 warp plainly. The paper uses it at every stage and leaves the number of 2D points open; the
 shipped ``default`` runs 2 points at stages 1 and 2 only, for CPU speed: at full resolution
@@ -43,9 +51,10 @@ class PSS(nn.Module):
 
     def __init__(self, channels: int, mode: str = "both", points: int = 4, max_shift_px: float = 2.0,
                  max_shift_planes: float = 1.0, max_offset_px: float = 2.0, point_init_px: float = 1.0,
-                 seed: int = 0):
+                 seed: int = 0, visibility: bool = False):
         super().__init__()
         self.mode = mode
+        self.visibility = visibility
         self.use_3d = mode in ("3d", "both")
         self.use_2d = mode in ("2d", "both")
         self.points = points if self.use_2d else 1
@@ -79,11 +88,13 @@ class PSS(nn.Module):
         predicted at.
         """
         n_views = len(srcs) + 1
+        if not torch.is_grad_enabled():
+            return self._streamed(ref, srcs, Hs, hyps, centre)
+        if self.visibility:
+            return self._visible(ref, srcs, Hs, hyps, centre)
         if self.mode == "off":
             ys = (homography_warp(src, H, hyps) for src, H in zip(srcs, Hs))
             return _variance(ref[:, :, None], ys, n_views)
-        if not torch.is_grad_enabled():
-            return self._streamed(ref, srcs, Hs, hyps, centre)
         logits = [self.ref_logit(ref)[:, 0]]
         ys = []
         for src, H in zip(srcs, Hs):
@@ -93,32 +104,87 @@ class PSS(nn.Module):
         fused = _ViewMix.apply(torch.softmax(torch.stack(logits, 1), 1), ref, *ys)
         return _variance(fused, ys, n_views)
 
+    def _source(self, ref, src, H, hyps, centre, raw=None):
+        """``Y_i`` (B, C, D, h, w), its view logit (B, h, w) or None (plain warping), and with
+        ``visibility`` where the frustum points land inside the source (B, 1, D, h, w), 1.0 /
+        0.0 (else None). ``raw``: the head's output if already predicted."""
+        if self.mode == "off":
+            u, v = pixel_grid(*hyps.shape[-2:], hyps.device)
+            x, y = project(H, u[:, None], v[:, None], hyps.float())
+            off = None
+        else:
+            raw = self.predict(ref, src, H, centre) if raw is None else raw
+            x, y, off, pw = self.sample_points(raw, H, hyps)
+        if off is None:
+            vol = sample(src, x, y)
+        else:  # one 2D point at a time: their stack would be the largest tensor here
+            grad, vol = torch.is_grad_enabled(), None
+            for p in range(self.points):
+                s, wp = sample(src, x + off[:, p, 0, None], y + off[:, p, 1, None]), pw[:, p, None, None]
+                if vol is None:
+                    vol = s * wp if grad else s.mul_(wp)
+                else:
+                    vol = vol + s * wp if grad else vol.addcmul_(s, wp)
+                del s
+        seen = None
+        if self.visibility:
+            h, w = src.shape[-2:]
+            seen = ((x >= 0) & (x <= w - 1) & (y >= 0) & (y <= h - 1)).to(vol.dtype)[:, None]
+        return vol, None if raw is None else raw[:, -1], seen
+
+    def _weights(self, ref, logits):
+        """Softmax view weights (B, N, h, w) of ``F^_1``, or None for plain warping."""
+        if logits[0] is None:
+            return None
+        return torch.softmax(torch.stack([self.ref_logit(ref)[:, 0]] + logits, 1), 1)
+
+    def _visible(self, ref, srcs, Hs, hyps, centre) -> torch.Tensor:
+        """The training path with ``visibility`` (plain autograd: masks, renormalised weights)."""
+        vols, logits, seens = zip(*(self._source(ref, src, H, hyps, centre) for src, H in zip(srcs, Hs)))
+        w = self._weights(ref, list(logits))
+        ys = [v * m for v, m in zip(vols, seens)]
+        count = 1 + sum(seens)
+        if w is None:
+            fused = ref[:, :, None]
+        else:
+            ws = [w[:, i + 1, None, None] * m for i, m in enumerate(seens)]
+            fused = (ref[:, :, None] * w[:, 0, None, None] + sum(y * wi for y, wi in zip(ys, ws))) \
+                / (w[:, 0, None, None] + sum(ws))
+        mean = (fused + sum(ys)) / count
+        return (fused * fused + sum(y * y for y in ys)) / count - mean * mean
+
     def _streamed(self, ref, srcs, Hs, hyps, centre) -> torch.Tensor:
         """:meth:`forward` without autograd, holding 5 volumes instead of N + 3: the view
         weights need only the (2D) heads, so ``F^_1``, the sum and the sum of squares of the
-        ``Y_i`` are accumulated one source, and one 2D point, at a time."""
-        raws = [self.predict(ref, src, H, centre) for src, H in zip(srcs, Hs)]
-        w = torch.softmax(torch.stack([self.ref_logit(ref)[:, 0]] + [r[:, -1] for r in raws], 1), 1)
-        fused = total = sq = None
-        for i, (src, H, raw) in enumerate(zip(srcs, Hs, raws), start=1):
-            x, y, off, pw = self.sample_points(raw, H, hyps)
-            if off is None:
-                vol = sample(src, x, y)
-            else:
-                vol = None
-                for p in range(self.points):
-                    s = sample(src, x + off[:, p, 0, None], y + off[:, p, 1, None])
-                    vol = s.mul_(pw[:, p, None, None]) if vol is None else vol.addcmul_(s, pw[:, p, None, None])
-                    del s
+        ``Y_i`` are accumulated one source at a time (with ``visibility``, the count of the
+        views that see each point and the sum of their weights too)."""
+        if self.mode == "off" and not self.visibility:  # plain warping: nothing to stream
+            return _variance(ref[:, :, None], (homography_warp(src, H, hyps) for src, H in zip(srcs, Hs)),
+                             len(srcs) + 1)
+        raws = [None if self.mode == "off" else self.predict(ref, src, H, centre) for src, H in zip(srcs, Hs)]
+        w = self._weights(ref, [None if r is None else r[:, -1] for r in raws])
+        fused = total = sq = count = wsum = None
+        for i, (src, H) in enumerate(zip(srcs, Hs), start=1):
+            vol, _, seen = self._source(ref, src, H, hyps, centre, raws[i - 1])
+            if self.visibility:
+                vol.mul_(seen)
+                count = seen + 1 if count is None else count.add_(seen)
+                if w is not None:
+                    wi = seen * w[:, i, None, None]
+                    wsum = wi.add_(w[:, 0, None, None]) if wsum is None else wsum.add_(wi)
             if fused is None:
-                fused = (vol * w[:, 1, None, None]).addcmul_(ref[:, :, None], w[:, 0, None, None])
+                fused = ref[:, :, None].expand_as(vol).clone() if w is None else \
+                    (vol * w[:, i, None, None]).addcmul_(ref[:, :, None], w[:, 0, None, None])
                 total, sq = vol.clone(), vol * vol
             else:
-                fused.addcmul_(vol, w[:, i, None, None])
+                if w is not None:
+                    fused.addcmul_(vol, w[:, i, None, None])
                 total.add_(vol)
                 sq.addcmul_(vol, vol)
             del vol
-        n = len(srcs) + 1
+        if wsum is not None:
+            fused.div_(wsum)  # renormalised over the views that see the point
+        n = count if count is not None else len(srcs) + 1
         mean = total.add_(fused).div_(n)
         return sq.addcmul_(fused, fused).div_(n).addcmul_(mean, mean, value=-1)
 

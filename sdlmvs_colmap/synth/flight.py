@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import datetime as dt
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -54,6 +54,9 @@ class FlightOptions:
     heading_deg: float = 0.0            # direction of the first line, clockwise from north
     oblique: bool = False               # tilt images in turn forward, right, back and left
     oblique_deg: float = 30.0
+    rig: bool = False                   # a 5-camera oblique rig: each station shoots nadir, then
+    #                                     forward, right, back and left at oblique_deg (n_images
+    #                                     photos from n_images / 5 stations; overlaps are the nadir camera's)
     attitude_jitter_deg: float = 1.5
     mission: str = "constant"           # "constant" altitude or "terrain-following" (altitude_agl above ground)
     terrain_slope_deg: float = 0.0      # planar slope of the town's terrain...
@@ -168,13 +171,19 @@ def _cameras(o: FlightOptions, town: Town | None = None):
     rng = np.random.default_rng(np.random.SeedSequence([int(o.seed), 0xF117]))
     cams = []
     tilt_dirs = (0.0, 90.0, 180.0, 270.0)
-    for i, (pos, heading) in enumerate(flight_plan(o)):
+    if o.rig:
+        stations = flight_plan(replace(o, n_images=max(2, -(-o.n_images // 5))))
+        shots = [(pos, heading, tilt, d) for pos, heading in stations
+                 for tilt, d in [(0.0, 0.0)] + [(o.oblique_deg, d) for d in tilt_dirs]][:o.n_images]
+    else:
+        shots = [(pos, heading, o.oblique_deg if o.oblique else 0.0, tilt_dirs[i % 4])
+                 for i, (pos, heading) in enumerate(flight_plan(o))]
+    for pos, heading, tilt, tilt_dir in shots:
         if town is not None and o.mission == "terrain-following":
             pos = pos.copy()
             pos[2] = o.altitude_agl + float(town.ground_height(pos[0], pos[1]))
-        tilt = o.oblique_deg if o.oblique else 0.0
         jitter = rng.normal(0, np.radians(o.attitude_jitter_deg), 3)
-        cams.append(aerial_camera(pos, heading, tilt, tilt_dirs[i % 4], jitter))
+        cams.append(aerial_camera(pos, heading, tilt, tilt_dir, jitter))
     return K, cams, rng
 
 
