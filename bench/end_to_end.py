@@ -2,6 +2,7 @@
 
     nice -n 5 .venv/bin/python bench/end_to_end.py [--images 20] [--size 1600x1200] [--seed 4242] [--work DIR]
         [--family B --oblique --gps rtk]      # the held-out hard flight of issue #12
+        [--family B --rig --gps rtk]          # the same from a 5-camera oblique rig
         [--poses truth]                       # dense step on the true cameras (yardsticks' setting)
 
 Generates the flight (seed disjoint from training, kept in --work for reruns), runs
@@ -10,7 +11,9 @@ generator's ground truth with eval-dsm over the inner footprint, and the fused c
 by point against the same truth (``cloud_vs_truth``) and as the yardstick's unfilled DSM, a
 90th-percentile grid of the cloud on the truth's cells (``grid90_vs_truth``), and prints one
 JSON object. ``--family B`` renders the held-out scenes (photo textures, cloud shadows,
-specular roofs), ``--oblique`` tilts the photos in turn forward/right/back/left, ``--gps rtk``
+specular roofs), ``--oblique`` tilts the photos in turn forward/right/back/left, ``--rig``
+shoots from a 5-camera oblique rig instead (nadir plus four 30° tilts at each station, as the
+issue's hard flight), ``--gps rtk``
 gives centimetre camera positions (georegistration then aligns the SfM to the true camera centres).
 ``--poses truth`` runs SfM for its matches only and replaces its model with the true cameras
 (tie points triangulated from those matches with the true poses), the yardsticks' "SfM

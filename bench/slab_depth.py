@@ -10,7 +10,11 @@ photo (``--no-slab``) and once per upper slab margin (``ViewOptions.slab_margin[
 each pixel's ray marched through the true DSM (a height field: facades are walls, no
 overhangs) in 0.1 m steps. Prints, per setting and photo and pooled: median and mean |error|,
 the fractions within 0.5 m and 2 m, and the fraction of true depths outside the range the
-network was given. No geometric filter: this is what the cost volume sees.
+network was given, and the fraction within 0.5 m by how many of the photo's sources see the
+pixel (its true surface point inside the source's frame; occlusions not counted).
+``--visibility`` switches the visibility-aware cost on in weights trained without it
+(``SDLMVSConfig.visibility``), to show what training with it has to undo. No geometric
+filter: this is what the cost volume sees.
 """
 from __future__ import annotations
 
@@ -53,6 +57,32 @@ def errors(pred, gt, lo, hi) -> dict:
             "outside_range": float(((gt < lo) | (gt > hi))[m].mean())}
 
 
+def sources_seeing(K, T, depth_gt, sources) -> np.ndarray:
+    """Per pixel (h, w), how many of ``sources`` ((K, cam_from_world, (w, h)) each) have the
+    pixel's true surface point (depth ``depth_gt`` > 0) inside their frame."""
+    h, w = depth_gt.shape
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    X = (np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K).T * depth_gt[..., None] - T[:3, 3]) @ T[:3, :3]
+    count = np.zeros((h, w), np.int32)
+    for Ks, Ts, (ws, hs) in sources:
+        p = (X @ Ts[:3, :3].T + Ts[:3, 3]) @ Ks.T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x, y = p[..., 0] / p[..., 2], p[..., 1] / p[..., 2]
+            count += (p[..., 2] > 0) & (x >= -0.5) & (y >= -0.5) & (x < ws - 0.5) & (y < hs - 0.5)
+    return np.where(depth_gt > 0, count, -1)
+
+
+def by_sources(pred, gt, seen) -> dict:
+    """Fraction within 0.5 m and pixel share per number of sources that see the pixel."""
+    m = gt > 0
+    out = {}
+    for k in range(int(seen.max()) + 1):
+        sel = m & (seen == k)
+        if sel.any():
+            out[str(k)] = {"share": float(sel.sum() / m.sum()), "within_0.5m": float((np.abs(pred - gt)[sel] < 0.5).mean())}
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--work", type=Path, required=True)
@@ -61,6 +91,7 @@ def main() -> None:
     ap.add_argument("--weights", default="default")
     ap.add_argument("--size", type=int, nargs=2, default=(784, 592), metavar=("W", "H"))
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--visibility", action="store_true", help="force the visibility-aware cost on")
     args = ap.parse_args()
 
     import pycolmap
@@ -80,10 +111,14 @@ def main() -> None:
     rec = pycolmap.Reconstruction(dense / "sparse")
     views = _views_from_model(rec)
     model = load_model(args.weights)
+    if args.visibility:
+        for pss in model.pss:
+            pss.visibility = True
     w, h = args.size
     settings = [("no_slab", ViewOptions(slab=False))]
     settings += [(f"slab_{m:g}", ViewOptions(slab_margin=(ViewOptions.slab_margin[0], m))) for m in args.margins]
-    truth, results = {}, {"work": str(args.work), "weights": args.weights, "size": [w, h], "settings": {}}
+    truth, results = {}, {"work": str(args.work), "weights": args.weights, "size": [w, h],
+                          "visibility": bool(model.pss[0].visibility), "settings": {}}
     for key, vopts in settings:
         sel = select_views(rec, vopts)
         rows, pooled, t0 = {}, [], time.perf_counter()
@@ -99,10 +134,14 @@ def main() -> None:
                                       (w, h), (s.depth_min, s.depth_max), slab=s.slab)
             lo, hi = slab_depth_range(K, T, s.slab, (w, h), (s.depth_min, s.depth_max))
             rows[name] = errors(depth, truth[name], lo, hi)
-            pooled.append((depth, truth[name], lo, hi))
+            seen = sources_seeing(K, T, truth[name], [
+                (scale_centre_K(views[g].K, w / views[g].width, h / views[g].height), views[g].cam_from_world, (w, h))
+                for g in s.sources])
+            pooled.append((depth, truth[name], lo, hi, seen))
+        cat = [np.concatenate([p[i].ravel() for p in pooled]) for i in range(5)]
         results["settings"][key] = {
             "per_image": rows, "seconds_per_image": (time.perf_counter() - t0) / len(args.images),
-            "pooled": errors(*(np.concatenate([p[i].ravel() for p in pooled]) for i in range(4)))}
+            "pooled": errors(*cat[:4]), "pooled_by_sources": by_sources(cat[0], cat[1], cat[4])}
     print(json.dumps(results, indent=1))
 
 

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# Stages 4-5 of the recipe (docs/MODEL_CARD.md) for both networks on one GPU machine in about
-# 10 minutes: data on the machine's cores, then both nets side by side on the one GPU.
+# Stage 6 of the recipe (docs/MODEL_CARD.md: sets A-E, scene-slab ranges, the visibility-aware
+# cost) for both networks on one GPU machine in about 10 minutes: data on the machine's
+# cores, then both nets side by side on the one GPU.
 #
 # Here, once:   bash training/gpu_wheels.sh            (Open3D for the renderer -> .whl/)
 # There:        device run: command "bash training/gpu.sh", carry [".whl"], timeout_s 600
@@ -8,11 +9,12 @@
 #
 # 1. Open3D from .whl/ (training/gpu_wheels.sh) when python lacks it.
 # 2. training/make_data.py: sets A-E with all cores (B-E scaled by DATA_SCALE; E: oblique).
-# 3. both nets at once, each from training/NAME/last.pt (the committed checkpoint) into
-#    runs/gpu/NAME: STEPS1 steps at LR1, then STEPS2 at LR2, DataLoader workers, bf16
-#    autocast; --time-limit keeps each phase inside the lease (then it saves and stops).
+# 3. both nets at once, each from training/NAME_s6/last.pt (the committed stage-6 checkpoint;
+#    without one, training/NAME/last.pt restaged with --visibility on) into runs/gpu/NAME:
+#    STEPS1 steps at LR1, then STEPS2 at LR2, DataLoader workers, bf16 autocast;
+#    --time-limit keeps each phase inside the lease (then it saves and stops).
 # 4. $OUT/NAME/{last.pt,history.json} and $OUT/NAME.log come back; copy them to
-#    training/NAME/ to continue there; export only after the benches (bench/ablation.py,
+#    training/NAME_s6/ to continue there; export only after the benches (bench/ablation.py,
 #    bench/flight_depth.py). The GPU's step rate is a guess: the time limits cut a phase
 #    short on a slow machine, and a fast one ends early (raise STEPS1/STEPS2).
 set -euo pipefail
@@ -74,7 +76,7 @@ train() {  # NAME TOTAL_STEPS LR TIME_LIMIT
   # shellcheck disable=SC2086
   "$PY" -m sdlmvs_colmap train --data $DATA/whu_train $DATA/whu_flight $DATA/whu_fine $DATA/whu_tall \
     $DATA/whu_oblique --format whu --views 5 --min-views 3 --scale-range 0.5,1 --colmap-range-prob 0.5 \
-    --randomize 0.4 \
+    --randomize 0.4 --slab-range-prob 0.5 --visibility on \
     ${FLAGS[$1]} --crop 256x128 --threads 2 --device "$DEVICE" --precision auto --workers "$WORKERS" \
     --steps "$2" --lr "$3" --time-limit "$4" --checkpoint-every 60 --val-crop "$VAL_CROP" \
     --init "runs/gpu/$1.init.pt" \
@@ -83,7 +85,11 @@ train() {  # NAME TOTAL_STEPS LR TIME_LIMIT
 declare -A BASE
 mkdir -p runs/gpu
 for name in default baseline; do  # a fixed copy: the start does not move if training/ does
-  cp "training/$name/last.pt" "runs/gpu/$name.init.pt"
+  if [ -f "training/${name}_s6/last.pt" ]; then
+    cp "training/${name}_s6/last.pt" "runs/gpu/$name.init.pt"
+  else
+    "$PY" training/restage.py "training/$name/last.pt" "runs/gpu/$name.init.pt" --visibility on
+  fi
   BASE[$name]=$(step_of "runs/gpu/$name.init.pt")
 done
 # phase 1 gets 80 % of the time left, less 40 s for phase 2's start and the copy-out
