@@ -14,8 +14,9 @@ preferred, and the others only fill in. A second change: sources are picked one 
 each scoring its shared tie points by ``coverage_decay`` to the power of the picked sources
 that already see them, so later picks cover the parts of the reference that the earlier ones
 miss (the far field of an oblique photo is often in one source or none, and a pixel's depth
-is only as good as the sources that see it: on three family-A oblique photos, 4-37 % of the
-pixels in 0-1 sources are within 0.5 m against 60-90 % of those in all four).
+is only as good as the sources that see it: on three family-A oblique photos 11 % of the
+pixels in no source and 30 % of those in one are within 0.5 m, against 54 % of those in
+three; ``bench/slab_depth.py``).
 The depth range is the 1st-99th percentile of the reference's sparse point depths, widened
 by 0.75 / 1.25. Points seen in three or more images set it when the image has
 ``min_points`` of them: a two-view point has no redundancy, and on repetitive texture
