@@ -60,10 +60,10 @@ def errors(pred, gt, lo, hi) -> dict:
 def sources_seeing(K, T, depth_gt, sources) -> np.ndarray:
     """Per pixel (h, w), how many of ``sources`` ((K, cam_from_world, (w, h)) each) have the
     pixel's true surface point (depth ``depth_gt`` > 0) inside their frame."""
-    h, w = depth_gt.shape
-    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-    X = (np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K).T * depth_gt[..., None] - T[:3, 3]) @ T[:3, :3]
-    count = np.zeros((h, w), np.int32)
+    from sdlmvs_colmap.geometry import backproject
+
+    X = backproject(depth_gt, K, T)
+    count = np.zeros(depth_gt.shape, np.int32)
     for Ks, Ts, (ws, hs) in sources:
         p = (X @ Ts[:3, :3].T + Ts[:3, 3]) @ Ks.T
         with np.errstate(divide="ignore", invalid="ignore"):

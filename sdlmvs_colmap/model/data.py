@@ -34,7 +34,7 @@ import numpy as np
 import torch
 
 from ..errors import SdlmvsError
-from ..geometry import camera_centre, scale_centre_K, slab_depth_range
+from ..geometry import backproject, camera_centre, scale_centre_K, slab_depth_range
 from ..io import whu
 from ..views import slab_heights
 from .augment import randomize_views
@@ -210,14 +210,11 @@ def slab_like(depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray, rng:
     The normal is the world's z axis (WHU and LuoJia frames are projected coordinates with
     z up) tilted by U(0, ``tilt_deg``) in a random direction; the margins are U(0, margin[i]).
     """
-    v, u = np.nonzero(depth > 0)
-    if u.size < 100:
+    X = backproject(depth.astype(np.float64), K, cam_from_world).reshape(-1, 3)
+    X = X[np.isfinite(X[:, 0])]
+    if len(X) < 100:
         return None
-    pick = rng.choice(u.size, min(u.size, 20000), replace=False)
-    u, v = u[pick].astype(np.float64), v[pick].astype(np.float64)
-    X_cam = np.stack([u, v, np.ones_like(u)], 1) @ np.linalg.inv(K).T * depth[v.astype(int), u.astype(int)][:, None]
-    R, t = cam_from_world[:3, :3], cam_from_world[:3, 3]
-    X = (X_cam - t) @ R  # world
+    X = X[rng.choice(len(X), min(len(X), 20000), replace=False)]
     tilt, azimuth = np.radians(rng.uniform(0.0, tilt_deg)), rng.uniform(0.0, 2 * np.pi)
     n = np.array([np.sin(tilt) * np.cos(azimuth), np.sin(tilt) * np.sin(azimuth), np.cos(tilt)])
     lo, hi = slab_heights(X @ n, float(n @ camera_centre(cam_from_world)),
