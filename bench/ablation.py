@@ -12,7 +12,9 @@ and 2000; scene names encode the seed, so the sets are disjoint), family B
 ``--baseline`` evaluate a training checkpoint instead of the shipped weights. Prints one JSON
 object: per family, model and view count the four paper metrics, the targets (default MAE
 <= 0.75 x baseline MAE, default MAE <= 0.25 m, default <0.6 m >= 90 %) and each network's
-MAE over the ZNCC floor's.
+MAE over the ZNCC floor's; each network also as ``seen`` (``sdlmvs_colmap.evaluate``: no depth
+where no source sees the pixel at its estimated depth, the floor's own rule) with the ratios
+taken on it too.
 """
 from __future__ import annotations
 
@@ -56,6 +58,8 @@ def run_family(root: Path, a: argparse.Namespace) -> tuple[dict, dict, dict]:
                                            device=a.device, threads=a.threads))
             table.setdefault(name, {})[f"{views}_views"] = {**r, "weights": str(weights)}
             flat[f"{name} {views}v"] = r
+            flat[f"{name} {views}v seen"] = {**r["seen"], "n_images": r["n_images"],
+                                             "seconds_per_image": r["seconds_per_image"]}
     for views, r in evaluate_floor(root, tuple(a.views), a.limit).items():
         table.setdefault("zncc_floor", {})[f"{views}_views"] = r
         flat[f"zncc {views}v"] = r
@@ -70,6 +74,10 @@ def run_family(root: Path, a: argparse.Namespace) -> tuple[dict, dict, dict]:
             "default_acc_0.6m_ge_0.90": d["acc_0.6m"] >= 0.90,
             "mae_ratio_default_over_zncc": d["mae"] / z["mae"],
             "mae_ratio_baseline_over_zncc": b["mae"] / z["mae"],
+            # like for like: no network depth where no source sees it, as the floor never has
+            "seen_mae_ratio_default_over_zncc": d["seen"]["mae"] / z["mae"],
+            "seen_mae_ratio_default_over_baseline": d["seen"]["mae"] / b["seen"]["mae"],
+            "seen_default_acc_0.6m_ge_0.90": d["seen"]["acc_0.6m"] >= 0.90,
         }
     return table, targets, flat
 

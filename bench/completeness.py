@@ -1,7 +1,7 @@
 """Fusion settings vs DSM completeness on a finished ``end_to_end.py`` run (no network rerun).
 
     nice -n 5 .venv/bin/python bench/completeness.py --work DIR [--depth-type geometric photometric]
-        [--min-views 2 3] [--min-confidence 0 0.2] [--min-consistent 1]
+        [--min-views 2 3] [--min-confidence 0 0.2] [--min-consistent 1] [--fusion-seeing all unoccluded]
 
 DIR is an ``end_to_end.py --work`` folder (``flight/`` with the truth, ``out/`` with the
 densified workspace). For every combination, the workspace's depth maps are fused in memory
@@ -10,6 +10,7 @@ truth over the inner footprint: the unfilled 90th-percentile grid (``grid90``:
 completeness@1 m and median |dz|, the yardstick's metric) and point by point (``cloud``).
 ``--min-consistent N`` first redoes densify's geometric filter (not the network) with N
 consistent sources instead of the default on a copy of the workspace (``DIR/refilter_N``).
+``--fusion-seeing``: ``FusionOptions.seeing`` values to try.
 Tune on a flight of the training family (A); report the held-out family (B) with the
 chosen settings only. Prints JSON.
 """
@@ -33,6 +34,7 @@ def main() -> None:
     ap.add_argument("--depth-type", nargs="+", default=["geometric", "photometric"])
     ap.add_argument("--min-views", type=int, nargs="+", default=[2, 3])
     ap.add_argument("--min-confidence", type=float, nargs="+", default=[0.0, 0.2])
+    ap.add_argument("--fusion-seeing", nargs="+", default=["all"], choices=("all", "unoccluded"))
     ap.add_argument("--min-cover", type=int, default=3)
     ap.add_argument("--min-consistent", type=int, default=None, help="refilter with this many consistent sources")
     args = ap.parse_args()
@@ -61,14 +63,15 @@ def main() -> None:
                                      min_consistent=args.min_consistent, device="cpu"))
         out = copy
     rows = []
-    for depth_type, min_views, min_conf in itertools.product(args.depth_type, args.min_views, args.min_confidence):
-        opts = FusionOptions(depth_type=depth_type, min_views=min_views, min_confidence=min_conf)
+    for depth_type, min_views, min_conf, fseeing in itertools.product(
+            args.depth_type, args.min_views, args.min_confidence, args.fusion_seeing):
+        opts = FusionOptions(depth_type=depth_type, min_views=min_views, min_confidence=min_conf, seeing=fseeing)
         t = time.perf_counter()
         ws = open_workspace(out, depth_type)
         pts = fuse_points(ws, opts)
         pts = remove_outliers(pts, opts.outlier_neighbors, opts.outlier_std)
         xyz = pts.xyz + np.asarray(ws.georef.offset, float)
-        rows.append({"depth_type": depth_type, "min_views": min_views, "min_confidence": min_conf,
+        rows.append({"depth_type": depth_type, "min_views": min_views, "min_confidence": min_conf, "seeing": fseeing,
                      "points": len(pts), "seconds": round(time.perf_counter() - t, 1),
                      "grid90": cloud_grid_vs_dsm(xyz, gt, mask=mask),
                      "cloud": cloud_vs_dsm(xyz, gt, mask=mask)})

@@ -7,7 +7,10 @@ evaluation code computes them:
 * <0.6 m and <3-interval: fraction of valid pixels with |err| below 0.6 m / 3 intervals;
 * completeness: fraction of valid pixels with an estimate (finite, > 0);
 
-each per image, then averaged over images.
+each per image, then averaged over images. :func:`evaluate` also reports them under
+``"seen"`` with no estimate where no source sees the pixel at its estimated depth (the
+network's ``"sources"`` output is 0): the rule a plane sweep's winner-take-all obeys by
+construction (``bench/classical_floor.py``), so the two compare like for like.
 """
 from __future__ import annotations
 
@@ -75,7 +78,8 @@ def evaluate(data: str | os.PathLike, options: EvalOptions | None = None, model=
     """Evaluate a network on every sample of a WHU/LuoJia root at full resolution.
 
     Returns {"mae", "acc_0.6m", "acc_3interval", "completeness", "n_images",
-    "seconds_per_image"}; ``model`` overrides ``options.weights``.
+    "seconds_per_image", "seen"}, ``"seen"`` the four metrics without the depths no source
+    sees (module docstring); ``model`` overrides ``options.weights``.
     """
     from tqdm import tqdm
 
@@ -95,7 +99,7 @@ def evaluate(data: str | os.PathLike, options: EvalOptions | None = None, model=
     indices = np.arange(len(dataset))
     if 0 < o.limit < len(dataset):
         indices = np.linspace(0, len(dataset) - 1, o.limit).round().astype(int)
-    rows, seconds = [], 0.0
+    rows, seen_rows, seconds = [], [], 0.0
     for i in tqdm(indices, desc="evaluate", unit="image", dynamic_ncols=True):
         item = dataset[int(i)]
         H, W = item["depth"].shape
@@ -107,9 +111,12 @@ def evaluate(data: str | os.PathLike, options: EvalOptions | None = None, model=
             out = model(b["images"], b["intrinsics"], b["cam_from_world"], b["depth_min"], b["depth_max"])
         depth = out["depth"][0].float().cpu().numpy()
         seconds += time.perf_counter() - t0
-        rows.append(depth_metrics(depth, item["depth"].numpy(), float(item["depth_min"]),
-                                  float(item["depth_max"]), float(item["depth_interval"])))
-    result = {**average(rows), "n_images": len(rows), "seconds_per_image": seconds / max(len(rows), 1)}
+        truth = (item["depth"].numpy(), float(item["depth_min"]), float(item["depth_max"]),
+                 float(item["depth_interval"]))
+        rows.append(depth_metrics(depth, *truth))
+        seen_rows.append(depth_metrics(np.where(out["sources"][0].cpu().numpy() > 0, depth, 0), *truth))
+    result = {**average(rows), "n_images": len(rows), "seconds_per_image": seconds / max(len(rows), 1),
+              "seen": average(seen_rows)}
     logger.info("evaluated %d images: MAE %.3f m", len(rows), result["mae"])
     return result
 

@@ -8,7 +8,9 @@ the world point X, projected into each source view j and compared with j's own d
   into the reference; the reprojection error |p' - p| must be <= ``max_reproj_px`` and the
   relative depth difference |z' - d| / d <= ``max_rel_depth``.
 
-A pixel is kept when ``min_views`` views (the reference included) agree; the fused point is
+A pixel is kept when ``min_views`` views (the reference included) agree, or with ``seeing``
+"unoccluded" when fewer views can see it, all of those (at least 2 views: the far field of
+oblique photos and ground beside tall buildings are in few); the fused point is
 the mean of X and the agreeing X_j. Source pixels that agreed with a kept point are marked
 used, so a later reference does not emit the same surface point again. All of it is
 vectorised numpy in float32 over the local (offset) frame, so coordinates stay small.
@@ -51,6 +53,9 @@ class FusionOptions:
     outlier_std: float = 2.0
     write_laz: bool = True  # also write <out>.laz in real CRS coordinates when georeferenced
     depth_type: str = "auto"  # "geometric", "photometric" or "auto"
+    # "unoccluded": a source sees a point when it lands inside it with no nearer depth there
+    # (an empty pixel counts as seeing); "all": every source counts (plain min_views)
+    seeing: str = "unoccluded"
 
 
 @dataclass
@@ -178,6 +183,8 @@ def fuse_points(ws: DenseWorkspace | str | Path, opts: FusionOptions | None = No
     opts = opts or FusionOptions()
     if opts.min_views < 1:
         raise SdlmvsError("min_views must be at least 1")
+    if opts.seeing not in ("all", "unoccluded"):
+        raise SdlmvsError(f"fusion seeing must be 'all' or 'unoccluded', got {opts.seeing!r}")
     if not isinstance(ws, DenseWorkspace):
         ws = open_workspace(ws, opts.depth_type)
     views = ws.views
@@ -205,6 +212,7 @@ def fuse_points(ws: DenseWorkspace | str | Path, opts: FusionOptions | None = No
         d0 = depth.ravel()[idx]
         X = cam.to_world(u0, v0, d0)
         count = np.ones(len(idx), np.int32)
+        can_see = np.ones(len(idx), np.int32)
         acc = [c.copy() for c in X]
         agreed: list[tuple[int, np.ndarray, np.ndarray]] = []
         for j in sources:
@@ -217,11 +225,14 @@ def fuse_points(ws: DenseWorkspace | str | Path, opts: FusionOptions | None = No
                 ok = (dj > 0) & (np.abs(z2 - d0) <= opts.max_rel_depth * d0)
                 ok &= (u2 - u0) ** 2 + (v2 - v0) ** 2 <= opts.max_reproj_px ** 2
             count += ok
+            if opts.seeing == "unoccluded":
+                inside = (z > 0) & (np.rint(u) >= 0) & (np.rint(u) < src.w) & (np.rint(v) >= 0) & (np.rint(v) < src.h)
+                can_see += inside & ((dj == 0) | (dj >= z * (1 - opts.max_rel_depth)))
             for a, c in zip(acc, Xj):
                 a[ok] += c[ok]
             sel = np.flatnonzero(ok)
             agreed.append((j, sel, flat[sel]))
-        keep = count >= opts.min_views
+        keep = count >= (np.clip(can_see, 2, opts.min_views) if opts.seeing == "unoccluded" else opts.min_views)
         for j, sel, flat in agreed:
             used[j].ravel()[flat[keep[sel]]] = True
         n_keep = int(keep.sum())

@@ -42,9 +42,32 @@ def test_metrics_average_over_images_and_empty_images():
 def test_evaluate_on_tiny_set(tiny_whu, tmp_path):
     model = load_model(None, config=SDLMVSConfig(planes=(8, 8, 4)))
     result = evaluate(tiny_whu, EvalOptions(views=3, limit=2), model=model)
-    assert set(result) == {"mae", "acc_0.6m", "acc_3interval", "completeness", "n_images", "seconds_per_image"}
+    assert set(result) == {"mae", "acc_0.6m", "acc_3interval", "completeness", "n_images",
+                           "seconds_per_image", "seen"}
     assert result["n_images"] == 2 and result["completeness"] == pytest.approx(1.0)
     assert 0 < result["mae"] < 20 and result["seconds_per_image"] > 0
+    seen = result["seen"]
+    assert set(seen) == {"mae", "acc_0.6m", "acc_3interval", "completeness"}
+    assert 0 < seen["completeness"] <= 1 and seen["acc_0.6m"] <= result["acc_0.6m"] + 1e-9
+
+
+def test_seen_metrics_drop_the_depths_no_source_sees(tiny_whu):
+    """A model whose sources output says nobody sees the left half: the seen metrics are
+    those of the right half alone."""
+    base = load_model(None, config=SDLMVSConfig(planes=(8, 8, 4)))
+
+    class LeftUnseen(torch.nn.Module):
+        stride = base.stride
+
+        def forward(self, images, *args):
+            out = base(images, *args)
+            out["sources"][..., : images.shape[-1] // 2] = 0
+            out["sources"][..., images.shape[-1] // 2:] = 2
+            return out
+
+    result = evaluate(tiny_whu, EvalOptions(views=3, limit=1), model=LeftUnseen())
+    assert result["seen"]["completeness"] == pytest.approx(0.5, abs=0.1)
+    assert result["completeness"] == pytest.approx(1.0)
 
 
 def test_cli_evaluate_writes_json_and_rejects_missing_weights(tiny_whu, tmp_path, capsys):

@@ -30,7 +30,7 @@ def _on_surface(points, tol=1e-3):
 
 
 def test_exact_depth_maps_fuse_onto_the_surface(ws):
-    pts = fuse_points(ws, FusionOptions(min_views=3))
+    pts = fuse_points(ws, FusionOptions(min_views=3, seeing="all"))
     assert len(pts) > 20000
     assert _on_surface(pts) > 0.999
     assert pts.n_views.min() >= 3
@@ -64,6 +64,22 @@ def test_an_inconsistent_view_is_rejected(ws, tmp_path):
     assert _on_surface(loose) < 0.99  # the thresholds are what kept the bad view out
 
 
+def test_points_few_views_can_see_need_only_those(ws, tmp_path):
+    plain = fuse_points(ws, FusionOptions(min_views=3, seeing="all"))
+    relaxed = fuse_points(ws, FusionOptions(min_views=3, seeing="unoccluded"))
+    # the survey's rim and the ground beside the box are in fewer than 3 views
+    assert len(relaxed) > 1.05 * len(plain)
+    assert _on_surface(relaxed) > 0.999 and relaxed.n_views.min() == 2
+    # a view 3 % too near is still kept out: its points are in front of the others' surfaces
+    root = shutil.copytree(ws, tmp_path / "ws")
+    path = root / "dense/stereo/depth_maps/img_01.png.geometric.bin"
+    d = read_array(path)
+    write_array(path, np.where(d > 0, d * 0.97, 0))
+    assert _on_surface(fuse_points(root, FusionOptions(min_views=3, seeing="unoccluded"))) > 0.999
+    with pytest.raises(SdlmvsError, match="seeing"):
+        fuse_points(ws, FusionOptions(seeing="frame"))
+
+
 def test_confidence_threshold(ws, tmp_path):
     root = shutil.copytree(ws, tmp_path / "ws")
     for p in (root / "dense/stereo/confidence_maps").glob("*.bin"):
@@ -86,7 +102,7 @@ def test_ply_carries_colours_normals_and_extra_attributes(ws, tmp_path):
     back = read_ply(res.ply)
     assert len(back) == res.n_points
     np.testing.assert_allclose(back.sigma, 0.05, atol=1e-6)
-    assert back.n_views.min() >= 3
+    assert back.n_views.min() >= 2  # seeing "unoccluded": 2 where only 2 views see a point
     assert res.n_outliers_removed >= 0 and res.n_views_used == 6
 
 

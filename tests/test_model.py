@@ -38,6 +38,7 @@ def test_forward_shapes_and_ranges(cfg, N):
         assert torch.isfinite(out[key]).all()
     assert ((out["confidence"] >= 0) & (out["confidence"] <= 1)).all()
     assert (out["sigma"] >= 0).all()
+    assert out["sources"].shape == (1, 32, 48) and 0 <= int(out["sources"].min()) <= int(out["sources"].max()) <= N - 1
     assert [s["depth"].shape[-2:] for s in out["stages"]] == [(8, 12), (16, 24), (32, 48)]
     assert out["stages"][0]["hypotheses"].shape == (1, 8, 8, 12)
     assert ((out["stages"][0]["depth"] >= 8.0 - 1e-4) & (out["stages"][0]["depth"] <= 16.0 + 1e-4)).all()

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from sdlmvs_colmap.model import PSS
-from sdlmvs_colmap.model.warping import homography_warp, ref_to_src
+from sdlmvs_colmap.model.warping import homography_warp, ref_to_src, sources_seeing
 
 
 def _stereo_pair(h=16, w=24, baseline=2.0, f=20.0):
@@ -28,6 +28,24 @@ def test_homography_warp_matches_known_disparity():
     assert torch.allclose(out[:, inside], (torch.arange(w, dtype=torch.float32) - disparity)[inside].expand(h, -1),
                           atol=1e-4)
     assert torch.all(out[:, ~inside][:, :-1] == 0)     # fully outside the source -> zeros
+
+
+def test_sources_seeing_counts_frames_at_each_depth():
+    h, w, f, b = 16, 24, 20.0, 2.0
+    K, T_ref, T_src = _stereo_pair(h, w, b, f)
+    T_left = T_src.clone()
+    T_left[0, 3] = b                 # a second source at x = -baseline
+    Hs = [ref_to_src(K[None], T_ref[None], K[None], T[None]) for T in (T_src, T_left)]
+    depth = torch.full((1, h, w), 10.0)
+    depth[0, :, 12:] = 1.5           # nearer: disparity 27 px (wider than the map) instead of 4
+    u = torch.arange(w, dtype=torch.float32).expand(h, -1)
+    d = f * b / depth[0]
+    expected = ((u - d >= 0).long() + (u + d <= w - 1).long())[None]
+    count = sources_seeing(Hs, depth, (h, w))
+    assert count.dtype == torch.int64 and torch.equal(count, expected)
+    assert (count == 0).any() and (count == 2).any()   # the case is not trivial
+    # a point behind both cameras is seen by neither
+    assert int(sources_seeing(Hs, torch.full((1, 1, 1), -5.0), (h, w)).max()) == 0
 
 
 @pytest.mark.parametrize("mode", ["both", "3d", "2d"])

@@ -18,6 +18,9 @@ def add_fusion_arguments(p, d) -> None:
     g.add_argument("--outlier-neighbors", type=int, default=d.outlier_neighbors,
                    help="statistical outlier removal neighbours (0 = off)")
     g.add_argument("--depth-type", default=d.depth_type, choices=["auto", "geometric", "photometric"])
+    g.add_argument("--seeing", default=d.seeing, choices=["all", "unoccluded"],
+                   help="unoccluded: a point that fewer than --min-views views can see (outside the "
+                        "others' frames, or behind a nearer surface there) needs only those, at least 2")
 
 
 def fusion_options(args):
@@ -26,7 +29,7 @@ def fusion_options(args):
     return FusionOptions(min_views=args.min_views, max_reproj_px=args.max_reproj,
                          max_rel_depth=args.max_rel_depth, min_confidence=args.min_confidence,
                          max_sources=args.max_sources, outlier_neighbors=args.outlier_neighbors,
-                         depth_type=args.depth_type)
+                         depth_type=args.depth_type, seeing=args.seeing)
 
 
 def register(subparsers) -> None:

@@ -11,7 +11,7 @@ from .config import SDLMVSConfig
 from .dhd import DHD, depth_statistics
 from .layers import CostRegularization, FeaturePyramid
 from .pss import PSS
-from .warping import ref_to_src
+from .warping import ref_to_src, sources_seeing
 
 STAGE_SCALES = (0.25, 0.5, 1.0)
 # Context rows added above and below each band of a banded forward pass (multiple of 4, the
@@ -87,7 +87,9 @@ class SDLMVS(nn.Module):
       8 um, 99th percentile 2.5 mm, ``tests/test_bands.py``).
       In eval mode the feature pyramid also runs one view at a time. None: one band.
 
-    Returns ``{"depth", "confidence", "sigma"}`` each (B, H, W) (metres, [0, 1], metres)
+    Returns ``{"depth", "confidence", "sigma"}`` each (B, H, W) (metres, [0, 1], metres),
+    ``"sources"`` (B, H, W) int64, how many sources see each pixel at its depth (0: the depth is
+    a guess from context; the ZNCC floor and densify's geometric filter give no depth there),
     and ``"stages"``: per stage ``{"depth", "confidence", "sigma", "hypotheses"}`` with
     maps (B, h, w) and hypotheses (B, D, h, w).
     """
@@ -137,8 +139,10 @@ class SDLMVS(nn.Module):
             depth, sigma, conf = (torch.cat(maps, 1) for maps in zip(*parts))
             stages.append({"depth": depth, "sigma": sigma, "confidence": conf, "hypotheses": hyps})
         last = stages[-1]
+        with torch.no_grad():  # Hs: the last stage's, at full resolution
+            seeing = sources_seeing(Hs, last["depth"].detach(), (H, W))
         return {"depth": last["depth"], "confidence": last["confidence"], "sigma": last["sigma"],
-                "stages": stages}
+                "sources": seeing, "stages": stages}
 
     def _stage_band(self, k: int, f: torch.Tensor, Hs: list[torch.Tensor], hyps: torch.Tensor,
                     centre: torch.Tensor, s0: int, s1: int, c0: int, c1: int):

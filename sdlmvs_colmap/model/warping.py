@@ -67,6 +67,22 @@ def pixel_grid(h: int, w: int, device, dtype=torch.float32):
     return u, v
 
 
+def sources_seeing(Hs: list[torch.Tensor], depth: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """How many sources see each reference pixel at its depth: the point lands inside the
+    source's ``size`` = (h, w) frame (no occlusion test, as the cost volume's visibility).
+
+    Hs: per source (B, 4, 4) from :func:`ref_to_src` at the depth map's resolution;
+    depth: (B, h', w'). Returns (B, h', w') int64.
+    """
+    h, w = size
+    u, v = pixel_grid(*depth.shape[-2:], depth.device)
+    count = torch.zeros(depth.shape, dtype=torch.int64, device=depth.device)
+    for H in Hs:
+        x, y = project(H, u, v, depth.float())
+        count += (x >= 0) & (x <= w - 1) & (y >= 0) & (y <= h - 1)
+    return count
+
+
 def homography_warp(src_feat: torch.Tensor, H: torch.Tensor, hyps: torch.Tensor) -> torch.Tensor:
     """Plain plane-sweep warping: source features at every reference pixel and depth plane.
 
