@@ -54,7 +54,9 @@ class FusionOptions:
     write_laz: bool = True  # also write <out>.laz in real CRS coordinates when georeferenced
     depth_type: str = "auto"  # "geometric", "photometric" or "auto"
     # "unoccluded": a source sees a point when it lands inside it with no nearer depth there
-    # (an empty pixel counts as seeing); "all": every source counts (plain min_views)
+    # (an empty pixel counts as seeing); "all": every source counts (plain min_views). On the
+    # family-A oblique flight the unfilled grid's completeness 42 -> 52 %, its median 0.067 ->
+    # 0.078 m (bench/completeness.py, docs/results/completeness_A_oblique_seeing.json)
     seeing: str = "unoccluded"
 
 

@@ -46,7 +46,6 @@ from scipy.sparse import csr_matrix
 
 from . import logger
 from .errors import SdlmvsError
-from .geometry import colmap_to_centre_K
 
 
 @dataclass
@@ -71,11 +70,6 @@ class ViewOptions:
     # Sources are picked one at a time; a tie point already seen by c picked sources counts
     # coverage_decay ** c towards the next pick (1: COLMAP's plain shared-point ranking).
     coverage_decay: float = 0.5
-    # Tie points cluster where matching was easy (the near field of an oblique photo); with
-    # frustum_weight > 0 a grid of frustum_grid reference pixels, cast onto the scene's ground
-    # plane, counts too: as much in all as the reference's tie points times this weight.
-    frustum_weight: float = 0.0
-    frustum_grid: tuple[int, int] = (16, 12)
 
 
 @dataclass
@@ -108,7 +102,7 @@ def _axis_weight(Ti: np.ndarray, Tj: np.ndarray, opts: ViewOptions) -> float:
 
 
 def _pick_sources(i: int, scores: dict[int, float], shared_ids: dict, own_ids: np.ndarray,
-                  opts: ViewOptions, grid: dict[int, np.ndarray] | None = None) -> list[tuple[int, float]]:
+                  opts: ViewOptions) -> list[tuple[int, float]]:
     """``num_views - 1`` (source, score) pairs of reference ``i``, best first, picked greedily.
 
     A whole-image network compares each pixel with the sources that see it, and a pixel no
@@ -116,69 +110,19 @@ def _pick_sources(i: int, scores: dict[int, float], shared_ids: dict, own_ids: n
     source or none): each pick scores its shared tie points by ``coverage_decay ** c`` (c: picked
     sources that already see the point) times the pair's axis weight, so later picks fill in
     the parts of the reference the earlier ones miss. The first pick is COLMAP's best pair.
-    ``grid``: per candidate, which of the reference's ground-grid samples it sees
-    (:func:`frustum_grid_coverage`); they score the same way, scaled by ``frustum_weight``
-    times the number of tie points per sample.
     """
     seen = np.zeros(len(own_ids), np.int32)
-    grid = grid or {}
-    n_grid = next((len(g) for g in grid.values()), 0)
-    grid_seen = np.zeros(n_grid, np.int32)
-    per_sample = opts.frustum_weight * len(own_ids) / max(n_grid, 1)
-
-    def _gain(j: int) -> float:
-        g = float(np.sum(opts.coverage_decay ** seen[where[j]]))
-        if j in grid:
-            g += per_sample * float(np.sum(opts.coverage_decay ** grid_seen[grid[j]]))
-        return weight[j] * g
     where = {j: np.searchsorted(own_ids, shared_ids[min(i, j), max(i, j)]) for j in scores}
     weight = {j: scores[j] / max(len(where[j]), 1) for j in scores}  # the axis weight
     picked: list[tuple[int, float]] = []
     left = dict(scores)
     while left and len(picked) < opts.num_views - 1:
-        gains = {j: _gain(j) for j in left}
+        gains = {j: weight[j] * float(np.sum(opts.coverage_decay ** seen[where[j]])) for j in left}
         j = min(gains, key=lambda k: (-gains[k], k))
         picked.append((j, scores[j]))
         seen[where[j]] += 1
-        if j in grid:
-            grid_seen[grid[j]] += 1
         del left[j]
     return picked
-
-
-def frustum_grid_coverage(K: np.ndarray, T: np.ndarray, size: tuple[int, int], plane: tuple[np.ndarray, float],
-                          others: dict[int, tuple[np.ndarray, np.ndarray, tuple[int, int]]],
-                          grid: tuple[int, int], min_angle: float) -> dict[int, np.ndarray]:
-    """Which of a reference's ground samples each other image sees.
-
-    A ``grid`` = (columns, rows) of the reference's pixels (pixel-centre ``K``, ``T``
-    cam_from_world (3, 4) or (4, 4), ``size`` = (w, h)) is cast onto the plane
-    ``n . X = height`` (rays that miss it in front of the camera are dropped). ``others``: per
-    image id (K, T, (w, h)). Returns per id a bool mask over the kept samples: the point is in
-    front of that camera, inside its frame, and the two rays meet at >= ``min_angle`` radians.
-    """
-    n, height = plane
-    (w, h), (gc, gr) = size, grid
-    u, v = np.meshgrid((np.arange(gc) + 0.5) * w / gc - 0.5, (np.arange(gr) + 0.5) * h / gr - 0.5)
-    R, t = T[:3, :3], T[:3, 3]
-    C = -R.T @ t
-    rays = np.stack([u.ravel(), v.ravel(), np.ones(u.size)], 1) @ np.linalg.inv(K).T @ R  # world, camera z = 1
-    with np.errstate(divide="ignore", invalid="ignore"):
-        d = (height - C @ n) / (rays @ n)
-    keep = np.isfinite(d) & (d > 0)
-    X = C + rays[keep] * d[keep, None]
-    out = {}
-    for j, (Kj, Tj, (wj, hj)) in others.items():
-        cam = X @ Tj[:3, :3].T + Tj[:3, 3]
-        z = cam[:, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            x, y = (cam @ Kj.T)[:, 0] / z, (cam @ Kj.T)[:, 1] / z
-        Cj = -Tj[:3, :3].T @ Tj[:3, 3]
-        a, b = X - C, X - Cj
-        cos = np.sum(a * b, 1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1) + 1e-12)
-        out[j] = (z > 0) & (x >= -0.5) & (x < wj - 0.5) & (y >= -0.5) & (y < hj - 0.5) & (
-            np.arccos(np.clip(cos, -1, 1)) >= min_angle)
-    return out
 
 
 def scene_normal(xyz: np.ndarray, centres: np.ndarray, planarity: float) -> np.ndarray | None:
@@ -216,16 +160,6 @@ def slab_heights(heights: np.ndarray, camera_height: float, margin: tuple[float,
     above = abs(camera_height - b)
     spread = 0.25 * (b - a)
     return float(a - spread - margin[0] * above), float(b + spread + margin[1] * above)
-
-
-def _ground_plane(pts: np.ndarray, normal: np.ndarray | None, T: np.ndarray):
-    """(n, height) of the plane the ground grid is cast on: the scene normal at the median
-    height of the image's tie points, else fronto-parallel at their median depth; None
-    without points."""
-    if len(pts) == 0:
-        return None
-    n = normal if normal is not None else T[2, :3]
-    return n, float(np.median(pts @ n))
 
 
 def select_views(rec, opts: ViewOptions = ViewOptions()) -> dict[str, ViewSelection]:
@@ -295,21 +229,10 @@ def select_views(rec, opts: ViewOptions = ViewOptions()) -> dict[str, ViewSelect
     if not valid_ranges:
         raise SdlmvsError(f"no image sees {opts.min_points} sparse points; cannot set depth ranges")
 
-    cams = {}
-    if opts.frustum_weight > 0:
-        for i in ids:
-            cam = rec.image(i).camera
-            cams[i] = (colmap_to_centre_K(cam.calibration_matrix()), data[i][2], (int(cam.width), int(cam.height)))
     out: dict[str, ViewSelection] = {}
     fallbacks = []
     for i in ids:
-        grid = None
-        if cams and score[i]:
-            plane = _ground_plane(xyz[np.searchsorted(all_pids, data[i][3])], normal, data[i][2])
-            if plane is not None:
-                grid = frustum_grid_coverage(*cams[i], plane, {j: cams[j] for j in score[i]},
-                                             opts.frustum_grid, min_angle)
-        ranked = _pick_sources(i, score[i], shared_ids, data[i][3], opts, grid)
+        ranked = _pick_sources(i, score[i], shared_ids, data[i][3], opts)
         rng, slab = own[i], slabs[i]
         fallback = rng is None
         if fallback:

@@ -219,36 +219,3 @@ def test_sources_fill_in_what_the_first_picks_miss():
     # the axis weight still counts: a complementary source tilted away scores less
     picked = _pick_sources(0, {1: 60.0, 2: 55.0, 3: 40.0 * 0.1}, shared, own, ViewOptions(num_views=3))
     assert [j for j, _ in picked] == [1, 2]
-
-
-def test_frustum_grid_coverage_of_the_ground():
-    """Ground samples of a nadir photo seen by a neighbour half a footprint along x, by none
-    from a camera at the same spot (no parallax), and none from one far away."""
-    from sdlmvs_colmap.views import frustum_grid_coverage
-
-    K = np.array([[800.0, 0, 399.5], [0, 800.0, 299.5], [0, 0, 1]])  # footprint 100 m x 75 m
-    ref = nadir((0, 0, ALT))
-    others = {1: (K, nadir((50, 0, ALT)), (800, 600)), 2: (K, nadir((0, 0, ALT)), (800, 600)),
-              3: (K, nadir((500, 0, ALT)), (800, 600))}
-    cov = frustum_grid_coverage(K, ref, (800, 600), (np.array([0.0, 0.0, 1.0]), 0.0), others,
-                                (8, 6), np.radians(1.0))
-    # sample columns at x = -43.75 ... 43.75 m; the neighbour sees x in [0, 100)
-    x = np.tile((np.arange(8) + 0.5) * 12.5 - 50, 6)
-    assert cov[1].sum() == 24 and np.all(x[cov[1]] > 0)
-    assert not cov[2].any() and not cov[3].any()
-
-
-def test_ground_grid_picks_the_source_that_sees_the_rest():
-    """Tie points favour a source that repeats the first pick (they cluster there); the ground
-    grid knows a third covers the reference's other half."""
-    from sdlmvs_colmap.views import _pick_sources
-
-    own = np.arange(100)
-    shared = {(0, 1): np.arange(60), (0, 2): np.arange(55), (0, 3): np.arange(95, 100)}
-    scores = {1: 60.0, 2: 55.0, 3: 5.0}
-    half = np.arange(20) < 10
-    grid = {1: half, 2: half, 3: ~half}
-    opts = ViewOptions(num_views=3, coverage_decay=0.5)
-    assert [j for j, _ in _pick_sources(0, scores, shared, own, opts, grid)] == [1, 2]  # no weight
-    opts = ViewOptions(num_views=3, coverage_decay=0.5, frustum_weight=1.0)
-    assert [j for j, _ in _pick_sources(0, scores, shared, own, opts, grid)] == [1, 3]

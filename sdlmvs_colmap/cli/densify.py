@@ -31,11 +31,6 @@ def register(subparsers) -> None:
     p.add_argument("--no-slab", action="store_true",
                    help="one depth range per image, not per pixel from the scene slab (planes facing the "
                         "camera instead of parallel to the ground)")
-    from ..views import ViewOptions
-
-    p.add_argument("--frustum-weight", type=float, default=ViewOptions.frustum_weight,
-                   help="source picking: weight of a ground grid cast from each photo against its tie "
-                        "points (0: tie points alone)")
     p.set_defaults(func=run)
 
 
@@ -47,9 +42,8 @@ def run(args) -> int:
     from ..densify import DensifyOptions, densify
     from ..views import ViewOptions
 
-    views = ViewOptions(slab=not args.no_slab, frustum_weight=args.frustum_weight)
     densify(args.ws, DensifyOptions(views=args.views, max_size=args.max_size, weights=args.weights,
                                     device=args.device, force=args.force, precision=args.precision,
                                     volume_mb=args.volume_mb or None, ray=args.ray, ray_workers=args.ray_workers,
-                                    ray_threads=args.ray_threads, view_options=views))
+                                    ray_threads=args.ray_threads, view_options=ViewOptions(slab=not args.no_slab)))
     return 0
