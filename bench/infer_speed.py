@@ -1,13 +1,15 @@
 """SDL-MVS inference speed: seconds and peak RSS per 768 x 384 reference view.
 
     nice -n 10 .venv/bin/python bench/infer_speed.py [--weights default] [--views 3 5] [--repeats 3]
+        [--size 768x384] [--volume-mb 0]
 
 Each (device, views) case runs in a fresh subprocess so its peak RSS (ru_maxrss) is its own.
 CPU cases use ``--threads`` torch threads (2) and ``--precision`` (fp32, or bf16 autocast as
 ``densify --precision bf16``); CUDA cases (AMP) run when CUDA is available.
 Speed depends only on the architecture: ``--weights none`` times a random-init network with
 the paper's layout (PSS at every stage, 4 points), slower than the shipped ``default``
-(stages 1-2, 2 points). Prints one JSON object.
+(stages 1-2, 2 points). ``--volume-mb`` runs the network in bands as densify does (its
+default: ``DensifyOptions.volume_mb``); 0 = whole maps. Prints one JSON object.
 """
 from __future__ import annotations
 
@@ -18,7 +20,7 @@ import sys
 
 
 def _case(weights: str, views: int, device: str, repeats: int, width: int, height: int, threads: int,
-          precision: str) -> dict:
+          precision: str, volume_mb: float | None = None) -> dict:
     import resource
     import time
 
@@ -44,7 +46,7 @@ def _case(weights: str, views: int, device: str, repeats: int, width: int, heigh
             if device == "cuda":
                 torch.cuda.synchronize()
             t0, c0 = time.perf_counter(), time.process_time()
-            model(*args)
+            model(*args, volume_mb=volume_mb)
             if device == "cuda":
                 torch.cuda.synchronize()
             if i:
@@ -67,12 +69,13 @@ def main() -> None:
     ap.add_argument("--size", default="768x384")
     ap.add_argument("--threads", type=int, default=2, help="CPU torch threads")
     ap.add_argument("--precision", choices=("fp32", "bf16"), default="fp32", help="CPU autocast (densify --precision)")
+    ap.add_argument("--volume-mb", type=float, default=0.0, help="band budget in MiB (0: whole maps)")
     ap.add_argument("--case", nargs=2, metavar=("DEVICE", "VIEWS"), help=argparse.SUPPRESS)
     a = ap.parse_args()
     width, height = (int(v) for v in a.size.split("x"))
     if a.case:
         print(json.dumps(_case(a.weights, int(a.case[1]), a.case[0], a.repeats, width, height, a.threads,
-                               a.precision)))
+                               a.precision, a.volume_mb or None)))
         return
     import torch
 
@@ -82,12 +85,14 @@ def main() -> None:
         for views in a.views:
             cmd = [sys.executable, __file__, "--weights", a.weights, "--repeats", str(a.repeats),
                    "--size", a.size, "--threads", str(a.threads), "--precision", a.precision,
+                   "--volume-mb", str(a.volume_mb),
                    "--case", device, str(views)]
             proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
             if proc.returncode:
                 sys.exit(f"infer_speed: case {device}/{views} failed: {proc.stderr.strip().splitlines()[-1]}")
             results.append(json.loads(proc.stdout.strip().splitlines()[-1]))
-    print(json.dumps({"size": a.size, "weights": a.weights, "cpu_threads": a.threads, "results": results,
+    print(json.dumps({"size": a.size, "weights": a.weights, "cpu_threads": a.threads,
+                      "volume_mb": a.volume_mb or None, "results": results,
                       "target_cpu_3view_s": 2.5}, indent=2))
 
 

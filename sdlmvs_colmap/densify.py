@@ -57,6 +57,10 @@ class DensifyOptions:
     ``volume_mb``: the memory bound of one network call: each stage's cost volume is built
     in horizontal bands of at most this many MiB (``SDLMVS.forward``); peak memory grows
     with it, not with ``max_size``. None: whole maps (the most memory, no band overlap).
+    Each band recomputes 16 context rows on both sides, so small bands are slow: 128 MiB
+    holds an 800-px map's volumes whole or in two bands (``bench/infer_speed.py --volume-mb``,
+    5 views: 6.5 s and 1.55 GB at 784 x 592, 35 s and 2.5 GB at 1568 x 1184, against 11.0 s /
+    0.77 GB and 64 s / 1.66 GB with 24 MiB).
     """
 
     views: int = 5
@@ -68,7 +72,7 @@ class DensifyOptions:
     max_reproj_px: float = 1.0
     max_rel_depth: float = 0.01
     precision: str = "fp32"
-    volume_mb: float | None = 24.0
+    volume_mb: float | None = 128.0
     view_options: ViewOptions = field(default_factory=ViewOptions)
     # "local" (a Ray instance for this run) or a running cluster's "host:port": the network
     # and the filter run as Ray work (distributed.py); None runs here, in this process.
