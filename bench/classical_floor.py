@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from sdlmvs_colmap.evaluate import average, depth_metrics
+from sdlmvs_colmap.evaluate import average, depth_metrics, sample_indices
 
 _GREY = (0.299, 0.587, 0.114)
 
@@ -122,9 +122,7 @@ def evaluate_floor(data: Path, views: tuple[int, ...] = (3,), limit: int = 0,
 
     o = options or ZnccOptions()
     dataset = WhuDataset(data, DataOptions(views=max(views)))
-    indices = np.arange(len(dataset))
-    if 0 < limit < len(dataset):  # the same samples evaluate() picks
-        indices = np.linspace(0, len(dataset) - 1, limit).round().astype(int)
+    indices = sample_indices(len(dataset), limit)  # the same samples evaluate() picks
     rows, seconds = {v: [] for v in views}, 0.0
     for i in indices:
         item = dataset[int(i)]

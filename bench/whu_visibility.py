@@ -31,6 +31,7 @@ def main() -> None:
 
     import torch
 
+    from sdlmvs_colmap.evaluate import sample_indices
     from sdlmvs_colmap.model import load_model
     from sdlmvs_colmap.model.data import DataOptions, WhuDataset
     from sdlmvs_colmap.model.warping import ref_to_src, sources_seeing
@@ -38,9 +39,7 @@ def main() -> None:
     torch.set_num_threads(a.threads)
     model = load_model(a.weights).eval()
     dataset = WhuDataset(a.data, DataOptions(views=a.views))
-    indices = np.arange(len(dataset))
-    if 0 < a.limit < len(dataset):
-        indices = np.linspace(0, len(dataset) - 1, a.limit).round().astype(int)
+    indices = sample_indices(len(dataset), a.limit)
     counts, errors, inlier_sums = [], [], []
     for i in indices:
         item = dataset[int(i)]

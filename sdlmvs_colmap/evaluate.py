@@ -61,6 +61,14 @@ def average(rows: list[dict]) -> dict:
     return out
 
 
+def sample_indices(n: int, limit: int) -> np.ndarray:
+    """The samples an evaluation with ``limit`` > 0 uses: ``limit`` of ``n``, spread evenly
+    (every bench that compares with :func:`evaluate` picks the same ones)."""
+    if 0 < limit < n:
+        return np.linspace(0, n - 1, limit).round().astype(int)
+    return np.arange(n)
+
+
 @dataclass
 class EvalOptions:
     """views: 3 or 5 (reference + sources); limit: evaluate only the first N samples
@@ -96,9 +104,7 @@ def evaluate(data: str | os.PathLike, options: EvalOptions | None = None, model=
         raise SdlmvsError("--device cuda requested but CUDA is not available")
     model = (model or load_model(o.weights, device=device)).to(device).eval()
     dataset = WhuDataset(data, DataOptions(views=o.views))
-    indices = np.arange(len(dataset))
-    if 0 < o.limit < len(dataset):
-        indices = np.linspace(0, len(dataset) - 1, o.limit).round().astype(int)
+    indices = sample_indices(len(dataset), o.limit)
     rows, seen_rows, seconds = [], [], 0.0
     for i in tqdm(indices, desc="evaluate", unit="image", dynamic_ncols=True):
         item = dataset[int(i)]

@@ -124,12 +124,13 @@ class _Cam:
             return u / w, v / w, w
 
     def lookup(self, depth: np.ndarray, u: np.ndarray, v: np.ndarray, z: np.ndarray):
-        """Nearest-pixel depth (N,) of ``depth`` at (u, v) (0 outside) and the flat pixel index."""
+        """Nearest-pixel depth (N,) of ``depth`` at (u, v) (0 outside), the flat pixel index and
+        whether (u, v, z) is inside this view (in front, nearest pixel in the frame)."""
         ui = np.rint(u)
         vi = np.rint(v)
         inside = (z > 0) & (ui >= 0) & (ui < self.w) & (vi >= 0) & (vi < self.h)
         flat = np.where(inside, vi * self.w + ui, 0).astype(np.int64)
-        return np.where(inside, depth.ravel()[flat], 0), flat
+        return np.where(inside, depth.ravel()[flat], 0), flat, inside
 
 
 def _select_sources(i: int, cams: list[_Cam], depths: list[np.ndarray], opts: FusionOptions) -> list[int]:
@@ -220,7 +221,7 @@ def fuse_points(ws: DenseWorkspace | str | Path, opts: FusionOptions | None = No
         for j in sources:
             src = cams[j]
             u, v, z = src.project(*X)
-            dj, flat = src.lookup(depths[j], u, v, z)
+            dj, flat, inside = src.lookup(depths[j], u, v, z)
             Xj = src.to_world(u, v, dj)
             u2, v2, z2 = cam.project(*Xj)
             with np.errstate(invalid="ignore"):
@@ -228,7 +229,6 @@ def fuse_points(ws: DenseWorkspace | str | Path, opts: FusionOptions | None = No
                 ok &= (u2 - u0) ** 2 + (v2 - v0) ** 2 <= opts.max_reproj_px ** 2
             count += ok
             if opts.seeing == "unoccluded":
-                inside = (z > 0) & (np.rint(u) >= 0) & (np.rint(u) < src.w) & (np.rint(v) >= 0) & (np.rint(v) < src.h)
                 can_see += inside & ((dj == 0) | (dj >= z * (1 - opts.max_rel_depth)))
             for a, c in zip(acc, Xj):
                 a[ok] += c[ok]
