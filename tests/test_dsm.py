@@ -226,6 +226,38 @@ def test_low_fill_puts_occluded_ground_at_the_ground():
     np.testing.assert_allclose(r.height[4:6, 4:6], 10.0)
 
 
+def test_low_fill_follows_sloping_ground():
+    # Ground rising 0.5 m a row (15 m over the raster), a 10 m building on the west, and the
+    # ground it occludes: a hole 4 cells wide and 26 rows long between the two.
+    rows, cols = 30, 20
+    ground = np.repeat(0.5 * np.arange(rows, dtype=np.float32)[:, None], cols, 1)
+    height = ground.copy()
+    height[:, :8] += 10.0
+    mask = np.full((rows, cols), MEASURED, np.uint8)
+    mask[2:28, 8:12] = 0
+    height[mask == 0] = np.nan
+    unc = np.where(mask == MEASURED, 0.1, np.nan).astype(np.float32)
+    low = fill_gaps(Raster(height, unc, mask, 0.0, 30.0, 1.0), low_tolerance_m=1.0)
+    # Not flattened at the hole's lowest border (1 m), nor ramped up to the roof.
+    np.testing.assert_allclose(low.height[2:28, 8:12], ground[2:28, 8:12], atol=0.05)
+
+
+def test_hole_ground_fits_a_plane_under_each_group():
+    from sdlmvs_colmap.dsm import hole_ground
+
+    rng = np.random.default_rng(0)
+    x, y = rng.uniform(0, 50, 400), rng.uniform(0, 50, 400)
+    group = (x > 25).astype(np.int64)
+    z = np.where(group == 1, 100 + 0.3 * x - 0.2 * y, 5.0 + 0.0 * x)
+    roof = rng.random(400) < 0.3
+    z_obs = z + np.where(roof, 12.0, 0.0)  # a third of the cells on roof edges
+    g = hole_ground(x, y, z_obs, group, 2)
+    np.testing.assert_allclose(g, z, atol=1e-6)  # the ground cells' plane, not pulled up by roofs
+    # Collinear points (a straight border) get a level plane: the heights' 10 % quantile.
+    flat = hole_ground(np.arange(10.0), np.zeros(10), np.arange(10.0), np.zeros(10, np.int64), 1)
+    np.testing.assert_allclose(flat, np.quantile(np.arange(10.0), 0.1))
+
+
 def test_precomputed_barycentric_transforms_match_scipy():
     from scipy.spatial import Delaunay
 
