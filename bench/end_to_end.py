@@ -56,6 +56,10 @@ def main() -> None:
                     help="truth: the dense step on the flight's true cameras (SfM for its matches only)")
     ap.add_argument("--no-slab", action="store_true", help="reconstruct --no-slab (one depth range per image)")
     ap.add_argument("--adapt", type=float, default=None, help="reconstruct --adapt MINUTES")
+    ap.add_argument("--ray", default=None, metavar="ADDRESS|local",
+                    help="reconstruct --ray (densify on Ray; peak RSS then misses the Ray workers)")
+    ap.add_argument("--workers", type=int, default=None,
+                    help="reconstruct --workers (densify's local processes; peak RSS is the largest one)")
     ap.add_argument("--from", dest="base", type=Path, default=None,
                     help="an earlier --work of the same flight: reuse its flight, SfM and undistortion")
     ap.add_argument("--reuse", action="store_true", help="score an existing run in --work instead of rerunning")
@@ -97,6 +101,8 @@ def main() -> None:
         cmd += [] if args.base is not None or args.poses == "truth" else ["--force"]
         cmd += ["--adapt", str(args.adapt)] if args.adapt else []
         cmd += ["--no-slab"] if args.no_slab else []
+        cmd += ["--ray", args.ray] if args.ray else []
+        cmd += ["--workers", str(args.workers)] if args.workers else []
         proc = subprocess.run(cmd, capture_output=True, text=True)
         wall = time.perf_counter() - t0
         if proc.returncode != 0:
@@ -120,7 +126,7 @@ def main() -> None:
         "flight": {"family": args.family, "oblique": args.oblique or args.rig, "rig": args.rig,
                    "gps": args.gps, "seed": args.seed},
         "poses": args.poses,
-        "slab": not args.no_slab, "adapt_minutes": args.adapt, "images": args.images, "size": [width, height], "max_size": args.max_size, "views": args.views,
+        "slab": not args.no_slab, "adapt_minutes": args.adapt, "ray": args.ray, "workers": args.workers, "images": args.images, "size": [width, height], "max_size": args.max_size, "views": args.views,
         "weights": args.weights, "weights_sha256": report["weights_sha256"],
         "seconds_total": None if wall is None else round(wall, 1),
         "seconds_per_stage": {k: round(v["seconds"], 1) for k, v in report["stages"].items()},

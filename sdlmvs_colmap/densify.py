@@ -51,7 +51,9 @@ class DensifyOptions:
     (capped at the number of sources); agreement = reprojection error below
     ``max_reproj_px`` (depth-map pixels) and relative depth difference below ``max_rel_depth``.
     ``ray``: run on a Ray cluster, see :mod:`sdlmvs_colmap.distributed` (workspace on a
-    filesystem every node sees).
+    filesystem every node sees). ``workers``: processes on this machine otherwise
+    (:mod:`sdlmvs_colmap.pool`), the cores split between them; None picks one per core, at
+    most 4, on a CPU with four images a worker to do (each holds its own network and bands).
     ``precision``: "fp32", or "bf16" to run the network under bfloat16 autocast (depths
     within millimetres of fp32, ``tests/test_bf16.py``; only slightly faster on the CPU).
     ``volume_mb``: the memory bound of one network call: each stage's cost volume is built
@@ -80,6 +82,9 @@ class DensifyOptions:
     ray_workers: int | None = None  # None: one per ``ray_threads`` CPUs of the cluster
     # torch threads per worker; maps equal a serial run's made with as many torch threads
     ray_threads: int = 1
+    # processes on this machine (pool.py), each with cores / workers torch threads; None: one
+    # per core (at most 4) on a CPU with four images a worker to do, else 1 (this process)
+    workers: int | None = None
 
 
 @dataclass
@@ -399,6 +404,30 @@ def write_config_files(stereo: Path, selections: dict[str, ViewSelection], names
     write_text(stereo / "fusion.cfg", "".join(f"{n}\n" for n in names))
 
 
+def _tasks(todo: list[str], to_filter: list[str], selections: dict[str, ViewSelection]) -> list[tuple]:
+    """(method, name, deps) for a worker pool: each image's depth, then its filter once its own
+    and its sources' depth maps are there."""
+    tasks = [("depth", n, ()) for n in todo]
+    tasks += [("filter", n, tuple(("depth", s) for s in [n, *selections[n].sources] if s in todo))
+              for n in to_filter]
+    return tasks
+
+
+def _local_workers(opts: DensifyOptions, device: str, model, n_todo: int) -> int:
+    """Processes for a run on this machine. "auto" keeps to this process on a GPU, for a
+    caller's model (it would be pickled to every worker) and for random-init weights (the
+    plumbing tests' tiny runs, where starting workers costs more than it saves)."""
+    if opts.workers is not None:
+        if opts.workers < 1:
+            raise SdlmvsError(f"workers must be at least 1, got {opts.workers}")
+        return min(opts.workers, max(n_todo, 1))
+    if device != "cpu" or model is not None or opts.weights is None:
+        return 1
+    from .pool import auto_workers
+
+    return auto_workers(n_todo, bytes_per_worker=3 * 2 ** 30)
+
+
 def densify(ws: Path, opts: DensifyOptions = DensifyOptions(), model=None) -> DensifyResult:
     """Run SDL-MVS on every image of the dense workspace at ``ws`` (or ``ws/dense``).
 
@@ -456,14 +485,21 @@ def densify(ws: Path, opts: DensifyOptions = DensifyOptions(), model=None) -> De
     if opts.ray:
         from .distributed import RayOptions, run_job
 
-        tasks = [("depth", n, ()) for n in todo]
-        tasks += [("filter", n, tuple(("depth", s) for s in [n, *selections[n].sources] if s in todo))
-                  for n in to_filter]
-        done = run_job(job, tasks, RayOptions(address=opts.ray, workers=opts.ray_workers,
-                                              threads=opts.ray_threads))
+        done = run_job(job, _tasks(todo, to_filter, selections),
+                       RayOptions(address=opts.ray, workers=opts.ray_workers, threads=opts.ray_threads))
         depth_done, filtered = done.get("depth", {}), done.get("filter", {})
         for sub in _MAP_DIRS:
             sweep_temporaries(stereo / sub)  # what a worker killed mid-write left behind
+    elif (workers := _local_workers(opts, device, model, len(todo))) > 1:
+        from .pool import cpu_cores, run_local
+
+        threads = max(1, cpu_cores() // workers)
+        logger.info("densify on %d local processes x %d threads", workers, threads)
+        with tqdm(total=len(todo) + len(to_filter), desc="densify", unit="task", disable=None) as bar:
+            done = run_local(job, _tasks(todo, to_filter, selections), workers, threads, bar)
+        depth_done, filtered = done.get("depth", {}), done.get("filter", {})
+        for sub in _MAP_DIRS:
+            sweep_temporaries(stereo / sub)  # what a worker that died mid-write left behind
     else:
         depth_done = {name: job.depth(name) for name in tqdm(todo, desc="densify", unit="img", disable=None)}
         # Maps are read per reference (not all kept in memory), so memory stays flat with many images.

@@ -704,7 +704,8 @@ def run_split(images: Path, out: Path, opts, device: str, state: Path) -> dict:
                 minutes=opts.adapt_minutes, weights=opts.weights, max_size=depth_size, device=device)))
         r["densify"] = _stage(bstate / "densify.json", lambda ws=ws: densify(ws, DensifyOptions(
             views=opts.views, max_size=depth_size, weights=weights, device=device, force=opts.force, ray=opts.ray,
-            ray_workers=opts.ray_workers, ray_threads=opts.ray_threads, view_options=ViewOptions(slab=opts.slab))))
+            ray_workers=opts.ray_workers, ray_threads=opts.ray_threads, workers=opts.workers,
+            view_options=ViewOptions(slab=opts.slab))))
         results.append(r)
     fuse_todo = todo("fuse")
     if opts.ray and len(fuse_todo) > 1:  # fusion is serial per block: the blocks side by side

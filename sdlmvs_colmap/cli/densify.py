@@ -23,6 +23,9 @@ def register(subparsers) -> None:
                         "cluster (`ray start --head`); the workspace must be on storage every node sees")
     p.add_argument("--ray-workers", type=int, default=None, help="Ray workers (default: one per CPU)")
     p.add_argument("--ray-threads", type=int, default=d.ray_threads, help="torch threads per Ray worker")
+    p.add_argument("--workers", type=int, default=None,
+                   help="processes on this machine, the cores shared between them (default: one per core on a "
+                        "CPU, at most 4, with four images a process to do; 1: this process only)")
     p.add_argument("--precision", choices=("fp32", "bf16"), default=d.precision,
                    help="network arithmetic (bf16: bfloat16 autocast)")
     p.add_argument("--volume-mb", type=float, default=d.volume_mb,
@@ -45,5 +48,6 @@ def run(args) -> int:
     densify(args.ws, DensifyOptions(views=args.views, max_size=args.max_size, weights=args.weights,
                                     device=args.device, force=args.force, precision=args.precision,
                                     volume_mb=args.volume_mb or None, ray=args.ray, ray_workers=args.ray_workers,
-                                    ray_threads=args.ray_threads, view_options=ViewOptions(slab=not args.no_slab)))
+                                    ray_threads=args.ray_threads, workers=args.workers,
+                                    view_options=ViewOptions(slab=not args.no_slab)))
     return 0

@@ -1,0 +1,89 @@
+"""Densify on a pool of processes on this machine: ``workers`` x ``threads`` torch threads.
+
+On a CPU, two 1-thread processes densify the 40-photo family-B rig flight 1.4x faster than
+one 2-thread process (``bench/end_to_end.py --workers``): the network's ops do not scale
+linearly with threads, and each worker's filter, reads and writes run while the other
+computes. ``run_local`` takes the same (method, name, deps) tasks as
+:func:`sdlmvs_colmap.distributed.run_job`: each starts once its deps are done, filters ahead of
+depth maps, so an image is finished as soon as it can be. Workers are spawned (not forked: a
+forked torch can hang on its thread pool) and load the network once each.
+"""
+from __future__ import annotations
+
+import collections
+import multiprocessing
+import os
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+
+from .errors import SdlmvsError
+
+_job = None  # the worker process's job
+
+
+def _init(job, threads: int) -> None:
+    global _job
+    import torch
+
+    torch.set_num_threads(threads)  # the same thread count gives the same floating-point sums
+    _job = job
+
+
+def _run(method: str, name: str):
+    return getattr(_job, method)(name)
+
+
+def cpu_cores() -> int:
+    """CPUs this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
+def auto_workers(n_tasks: int, bytes_per_worker: float, max_workers: int = 4) -> int:
+    """Workers worth starting for ``n_tasks`` images: one per core, at most ``max_workers``,
+    as many as the free memory holds at ``bytes_per_worker``, and 1 (run in this process)
+    below four images a worker, where starting them costs more than they save."""
+    try:
+        free = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        free = float("inf")
+    n = min(cpu_cores(), max_workers, max(1, int(free // bytes_per_worker)))
+    while n > 1 and n_tasks < 4 * n:
+        n -= 1
+    return n
+
+
+def run_local(job, tasks: list[tuple[str, str, tuple]], workers: int, threads: int, bar=None) -> dict[str, dict]:
+    """``{method: {name: job.<method>(name)}}`` for (method, name, deps) ``tasks`` run on
+    ``workers`` spawned processes of ``threads`` torch threads each."""
+    out: dict[str, dict] = {m: {} for m, _, _ in tasks}
+    keys = {(m, n) for m, n, _ in tasks}
+    waiting = {(m, n): {d for d in deps if d in keys} for m, n, deps in tasks}
+    ready = collections.deque(k for k, deps in waiting.items() if not deps)
+    for k in ready:
+        del waiting[k]
+    ctx = multiprocessing.get_context("spawn")
+    try:
+        with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init, initargs=(job, threads)) as pool:
+            inflight = {}
+            while ready or inflight:
+                while ready and len(inflight) < workers + 1:  # one queued: no worker waits for us
+                    key = ready.popleft()
+                    inflight[pool.submit(_run, *key)] = key
+                done, _ = wait(inflight, return_when=FIRST_COMPLETED)
+                for f in done:
+                    key = inflight.pop(f)
+                    out[key[0]][key[1]] = f.result()  # a worker's own error is raised as it is
+                    for k in [k for k, deps in waiting.items() if key in deps]:
+                        waiting[k].discard(key)
+                        if not waiting[k]:
+                            del waiting[k]
+                            ready.appendleft(k)  # short, and it finishes an image: ahead of the queue
+                    if bar is not None:
+                        bar.update(1)
+    except BrokenProcessPool:
+        raise SdlmvsError("a densify worker process died (out of memory?); the finished images are kept: "
+                          "rerun to resume, with --workers 1 to use less memory") from None
+    return out
