@@ -20,7 +20,6 @@ Ray is imported here only, and only when asked for, so the CLI does not pay for 
 """
 from __future__ import annotations
 
-import collections
 import os
 import socket
 import sys
@@ -168,18 +167,10 @@ def run_tasks(actors, tasks: list[tuple[str, str, tuple]], gcs_address: str, bar
     import ray
     from ray.exceptions import ActorUnavailableError, RayActorError, RayTaskError
 
-    keys = {(m, n) for m, n, _ in tasks}
-    waiting: dict[tuple, set] = {}
-    dependents: dict[tuple, list] = {}
-    ready: collections.deque = collections.deque()
-    for method, name, deps in tasks:
-        unmet = {d for d in deps if d in keys}
-        if unmet:
-            waiting[(method, name)] = unmet
-            for d in unmet:
-                dependents.setdefault(d, []).append((method, name))
-        else:
-            ready.append((method, name))
+    from .pool import TaskGraph
+
+    graph = TaskGraph(tasks)
+    ready = graph.ready
     results = {}
     alive = list(range(len(actors)))
     load = [0] * len(actors)
@@ -222,11 +213,7 @@ def run_tasks(actors, tasks: list[tuple[str, str, tuple]], gcs_address: str, bar
                 logger.warning("Ray worker %d is gone (%s); %d left", i, last_error, len(alive))
             ready.appendleft(key)
             continue
-        for k in dependents.pop(key, ()):
-            waiting[k].discard(key)
-            if not waiting[k]:
-                del waiting[k]
-                ready.appendleft(k)  # short, and it finishes an image: ahead of the queue
+        graph.finished(key)
         if bar is not None:
             bar.update(1)
     return results

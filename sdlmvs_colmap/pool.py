@@ -21,6 +21,32 @@ from .errors import SdlmvsError
 _job = None  # the worker process's job
 
 
+class TaskGraph:
+    """(method, name, deps) tasks, each ``ready`` once every dep in the set has ``finished``
+    (deps outside the set count as done). Shared by this pool and the Ray one."""
+
+    def __init__(self, tasks: list[tuple[str, str, tuple]]):
+        keys = {(m, n) for m, n, _ in tasks}
+        self.ready: collections.deque = collections.deque()
+        self._waiting: dict[tuple, set] = {}
+        self._dependents: dict[tuple, list] = {}
+        for method, name, deps in tasks:
+            unmet = {d for d in deps if d in keys}
+            if unmet:
+                self._waiting[(method, name)] = unmet
+                for d in unmet:
+                    self._dependents.setdefault(d, []).append((method, name))
+            else:
+                self.ready.append((method, name))
+
+    def finished(self, key: tuple) -> None:
+        for k in self._dependents.pop(key, ()):
+            self._waiting[k].discard(key)
+            if not self._waiting[k]:
+                del self._waiting[k]
+                self.ready.appendleft(k)  # short, and it finishes an image: ahead of the queue
+
+
 def _init(job, threads: int) -> None:
     global _job
     import torch
@@ -59,28 +85,20 @@ def run_local(job, tasks: list[tuple[str, str, tuple]], workers: int, threads: i
     """``{method: {name: job.<method>(name)}}`` for (method, name, deps) ``tasks`` run on
     ``workers`` spawned processes of ``threads`` torch threads each."""
     out: dict[str, dict] = {m: {} for m, _, _ in tasks}
-    keys = {(m, n) for m, n, _ in tasks}
-    waiting = {(m, n): {d for d in deps if d in keys} for m, n, deps in tasks}
-    ready = collections.deque(k for k, deps in waiting.items() if not deps)
-    for k in ready:
-        del waiting[k]
+    graph = TaskGraph(tasks)
     ctx = multiprocessing.get_context("spawn")
     try:
         with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init, initargs=(job, threads)) as pool:
             inflight = {}
-            while ready or inflight:
-                while ready and len(inflight) < workers + 1:  # one queued: no worker waits for us
-                    key = ready.popleft()
+            while graph.ready or inflight:
+                while graph.ready and len(inflight) < workers + 1:  # one queued: no worker waits for us
+                    key = graph.ready.popleft()
                     inflight[pool.submit(_run, *key)] = key
                 done, _ = wait(inflight, return_when=FIRST_COMPLETED)
                 for f in done:
                     key = inflight.pop(f)
                     out[key[0]][key[1]] = f.result()  # a worker's own error is raised as it is
-                    for k in [k for k, deps in waiting.items() if key in deps]:
-                        waiting[k].discard(key)
-                        if not waiting[k]:
-                            del waiting[k]
-                            ready.appendleft(k)  # short, and it finishes an image: ahead of the queue
+                    graph.finished(key)
                     if bar is not None:
                         bar.update(1)
     except BrokenProcessPool:
