@@ -65,6 +65,7 @@ class DsmOptions:
     fill: bool = True  # interpolate holes (empty regions enclosed by data)
     min_island_m2: float = 4.0  # measured patches smaller than this (m^2), cut off from the rest, are dropped
     fill_low_tolerance_m: float | None = 1.0  # "low" hole filling (see fill_gaps); None = plain linear
+    fill_ground_tile_m: float = 100.0  # one ground plane per hole and block of this size (fill_gaps)
     fill_survey: bool = True  # also fill open gaps inside the photos' footprint (survey_footprint)
     survey_min_views: int = 2  # photos that must see a cell for it to count as surveyed
     survey_reach_m: float | None = 30.0  # open gaps are filled this far from data (water, margins stay empty)
@@ -232,7 +233,8 @@ def drop_islands(r: Raster, min_cells: int) -> Raster:
 
 
 def fill_gaps(r: Raster, low_tolerance_m: float | None = None, close_cells: int = 3,
-              survey: np.ndarray | None = None, survey_reach_m: float | None = None) -> Raster:
+              survey: np.ndarray | None = None, survey_reach_m: float | None = None,
+              ground_tile_m: float = 100.0) -> Raster:
     """Linearly interpolate the holes: empty regions enclosed by measured cells.
 
     Empty regions that reach the raster's edge lie outside the data footprint and stay empty;
@@ -245,7 +247,8 @@ def fill_gaps(r: Raster, low_tolerance_m: float | None = None, close_cells: int 
     With ``low_tolerance_m`` set, each hole is filled "low": border cells more than that
     above the hole's ground (:func:`hole_ground`) count as the ground there, so the ground a
     building occludes is filled at the ground, not on a ramp from the roof edge, while a hole
-    inside a roof (all border at roof height) stays a roof. The ground is a plane, not the
+    inside a roof (all border at roof height) stays a roof. The ground is a plane per hole and
+    ``ground_tile_m`` block (terrain is not one plane across a survey), not the
     border's lowest level: on the held-out family-B rig flight (steep terrain) a level at the
     10th percentile of each hole's border left filled ground cells 7 m low on average.
     """
@@ -266,7 +269,7 @@ def fill_gaps(r: Raster, low_tolerance_m: float | None = None, close_cells: int 
     if not holes.any() or measured.sum() < 3:
         return r
     height, unc, mask = r.height.copy(), r.uncertainty.copy(), r.mask.copy()
-    filled = _fill_linear(r, holes, low_tolerance_m)
+    filled = _fill_linear(r, holes, low_tolerance_m, ground_tile_m)
     if filled is not None:
         er, ec, hf, u = filled
         height[er, ec], unc[er, ec], mask[er, ec] = hf, u, FILLED
@@ -316,7 +319,7 @@ def hole_ground(x: np.ndarray, y: np.ndarray, z: np.ndarray, group: np.ndarray, 
     return plane + low[group]
 
 
-def _fill_linear(r: Raster, holes: np.ndarray, low_tolerance_m: float | None):
+def _fill_linear(r: Raster, holes: np.ndarray, low_tolerance_m: float | None, ground_tile_m: float):
     """Barycentric interpolation of the holes' border cells: (rows, cols, heights,
     uncertainties) of the hole cells inside a border triangle, or None (degenerate border)."""
     from scipy import ndimage
@@ -339,7 +342,13 @@ def _fill_linear(r: Raster, holes: np.ndarray, low_tolerance_m: float | None):
     if low_tolerance_m is not None:
         # The hole each border cell touches (the largest label if it touches two).
         hole_of = ndimage.maximum_filter(np.where(holes, labels, 0), footprint=eight)[br, bc]
-        ground = hole_ground(bc.astype(np.float64), br.astype(np.float64), h_b, hole_of, n + 1)
+        # One ground plane per hole and block of ``ground_tile_m``: the open gaps at a survey's
+        # edge form one "hole" hundreds of metres round, and no plane fits that much terrain.
+        t = max(1, int(round(ground_tile_m / r.gsd)))
+        rows_t, cols_t = r.height.shape[0] // t + 1, r.height.shape[1] // t + 1
+        block = (hole_of.astype(np.int64) * rows_t + br // t) * cols_t + bc // t
+        _, group = np.unique(block, return_inverse=True)
+        ground = hole_ground(bc.astype(np.float64), br.astype(np.float64), h_b, group, int(group.max()) + 1)
         h_fill = np.where(h_b > ground + low_tolerance_m, ground, h_b)
     ref = float(np.median(h_b))  # keeps the squares well conditioned
     values = np.column_stack([h_b - ref, (h_b - ref) ** 2, r.uncertainty[br, bc], h_fill - ref])
@@ -503,7 +512,8 @@ def make_dsm(ws: str | Path, out_tif: str | Path, opts: DsmOptions | None = None
         if opts.fill_survey:
             ground = float(np.percentile(points.xyz[:, 2], 5) + georef.offset[2])
             survey = survey_footprint(workspace, raster, ground, opts.survey_min_views)
-        raster = fill_gaps(raster, opts.fill_low_tolerance_m, survey=survey, survey_reach_m=opts.survey_reach_m)
+        raster = fill_gaps(raster, opts.fill_low_tolerance_m, survey=survey, survey_reach_m=opts.survey_reach_m,
+                           ground_tile_m=opts.fill_ground_tile_m)
     paths = write_dsm_products(raster, out_tif, georef.crs, opts.blocksize, opts.images)
     n_meas = int((raster.mask == MEASURED).sum())
     n_fill = int((raster.mask == FILLED).sum())

@@ -242,6 +242,23 @@ def test_low_fill_follows_sloping_ground():
     np.testing.assert_allclose(low.height[2:28, 8:12], ground[2:28, 8:12], atol=0.05)
 
 
+def test_low_fill_follows_curved_ground_block_by_block():
+    # A valley 300 m long (9 m deep at the ends) and a 4-cell-wide hole along it: no single
+    # plane fits its border, a plane per 100 m block does.
+    rows, cols = 300, 20
+    ground = np.repeat((0.0004 * (np.arange(rows) - 150.0) ** 2).astype(np.float32)[:, None], cols, 1)
+    mask = np.full((rows, cols), MEASURED, np.uint8)
+    mask[5:295, 8:12] = 0
+    height = np.where(mask == MEASURED, ground, np.nan).astype(np.float32)
+    unc = np.where(mask == MEASURED, 0.1, np.nan).astype(np.float32)
+    err = {}
+    for tile in (1000.0, 100.0):
+        r = fill_gaps(Raster(height, unc, mask, 0.0, 300.0, 1.0), low_tolerance_m=1.0, ground_tile_m=tile)
+        err[tile] = np.abs(r.height[5:295, 8:12] - ground[5:295, 8:12])
+    assert err[1000.0].max() > 3.0  # one plane: the valley's sides pulled down metres
+    assert err[100.0].max() < 0.05  # per block: the border is never "raised", so plain linear
+
+
 def test_hole_ground_fits_a_plane_under_each_group():
     from sdlmvs_colmap.dsm import hole_ground
 
