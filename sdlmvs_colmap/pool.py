@@ -1,9 +1,9 @@
 """Densify on a pool of processes on this machine: ``workers`` x ``threads`` torch threads.
 
-On a CPU, two 1-thread processes densify the 40-photo family-B rig flight 1.4x faster than
-one 2-thread process (``bench/end_to_end.py --workers``): the network's ops do not scale
-linearly with threads, and each worker's filter, reads and writes run while the other
-computes. ``run_local`` takes the same (method, name, deps) tasks as
+On a CPU, two 1-thread processes densify the 40-photo family-B rig flight 1.55x faster than
+one 2-thread process (305 against 473 s, ``docs/results/end_to_end_B_rig_truth_{pool,serial}.json``):
+the network's ops do not scale linearly with threads, and each worker's filter, reads and
+writes run while the other computes. ``run_local`` takes the same (method, name, deps) tasks as
 :func:`sdlmvs_colmap.distributed.run_job`: each starts once its deps are done, filters ahead of
 depth maps, so an image is finished as soon as it can be. Workers are spawned (not forked: a
 forked torch can hang on its thread pool) and load the network once each.
