@@ -9,7 +9,8 @@ with those ``FusionOptions`` (outliers removed as ``fuse`` does) and scored agai
 truth over the inner footprint: the unfilled 90th-percentile grid (``grid90``:
 completeness@1 m and median |dz|, the yardstick's metric) and point by point (``cloud``).
 ``--min-consistent N`` first redoes densify's geometric filter (not the network) with N
-consistent sources instead of the default on a copy of the workspace (``DIR/refilter_N``).
+consistent sources instead of the default on a copy of the workspace (``DIR/refilter_N``);
+``--filter-seeing`` redoes it with ``DensifyOptions.filter_seeing`` (``DIR/refilter_N_seeing``).
 ``--fusion-seeing``: ``FusionOptions.seeing`` values to try.
 Tune on a flight of the training family (A); report the held-out family (B) with the
 chosen settings only. Prints JSON.
@@ -37,6 +38,8 @@ def main() -> None:
     ap.add_argument("--fusion-seeing", nargs="+", default=["all"], choices=("all", "unoccluded"))
     ap.add_argument("--min-cover", type=int, default=3)
     ap.add_argument("--min-consistent", type=int, default=None, help="refilter with this many consistent sources")
+    ap.add_argument("--filter-seeing", action="store_true",
+                    help="refilter with DensifyOptions.filter_seeing (fewer sources see it: all of those)")
     args = ap.parse_args()
 
     from dsm_accuracy import inner_footprint_mask
@@ -49,18 +52,20 @@ def main() -> None:
     truth = json.loads((flight / "truth.json").read_text())
     gt = flight / "dsm_gt.tif"
     mask = inner_footprint_mask(truth, gt, args.work / "inner_mask.tif", args.min_cover)
-    if args.min_consistent is not None:
+    if args.min_consistent is not None or args.filter_seeing:
+        import os
         import shutil
 
         from sdlmvs_colmap.densify import DensifyOptions, densify
 
-        copy = args.work / f"refilter_{args.min_consistent}" / "out"
-        if not copy.exists():
-            shutil.copytree(out, copy, symlinks=True)
         done = json.loads((out / "dense" / "stereo" / "densify.json").read_text())
-        # the run's own settings, but the filter's threshold: densify refilters and keeps the network's maps
+        n = args.min_consistent if args.min_consistent is not None else done.get("min_consistent", 2)
+        copy = args.work / f"refilter_{n}{'_seeing' if args.filter_seeing else ''}" / "out"
+        if not copy.exists():  # hard links: densify replaces files atomically, the run stays as it is
+            shutil.copytree(out, copy, symlinks=True, copy_function=os.link)
+        # the run's own settings, but the filter's: densify refilters and keeps the network's maps
         densify(copy, DensifyOptions(views=done.get("views", 5), max_size=done.get("max_size", 800),
-                                     min_consistent=args.min_consistent, device="cpu"))
+                                     min_consistent=n, filter_seeing=args.filter_seeing, device="cpu"))
         out = copy
     rows = []
     for depth_type, min_views, min_conf, fseeing in itertools.product(
@@ -75,7 +80,8 @@ def main() -> None:
                      "points": len(pts), "seconds": round(time.perf_counter() - t, 1),
                      "grid90": cloud_grid_vs_dsm(xyz, gt, mask=mask),
                      "cloud": cloud_vs_dsm(xyz, gt, mask=mask)})
-    print(json.dumps({"work": str(args.work), "min_consistent": args.min_consistent, "runs": rows}, indent=1))
+    print(json.dumps({"work": str(args.work), "min_consistent": args.min_consistent,
+                      "filter_seeing": args.filter_seeing, "runs": rows}, indent=1))
 
 
 if __name__ == "__main__":

@@ -73,6 +73,10 @@ class DensifyOptions:
     min_consistent: int = 2
     max_reproj_px: float = 1.0
     max_rel_depth: float = 0.01
+    # with fewer than min_consistent sources able to see a pixel, all of those (geometric_filter;
+    # as FusionOptions.seeing): family-A oblique geometric maps fused, grid90 25.6 -> 31.2 %,
+    # median 0.050 -> 0.054 m (bench/completeness.py --filter-seeing)
+    filter_seeing: bool = True
     precision: str = "fp32"
     volume_mb: float | None = 128.0
     view_options: ViewOptions = field(default_factory=ViewOptions)
@@ -195,20 +199,24 @@ def normals_from_depth(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
 
 def geometric_filter(depth: np.ndarray, K: np.ndarray, T: np.ndarray,
                      sources: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
-                     min_consistent: int, max_reproj_px: float, max_rel_depth: float) -> np.ndarray:
+                     min_consistent: int, max_reproj_px: float, max_rel_depth: float,
+                     seeing: bool = False) -> np.ndarray:
     """Consistency mask (H, W) of a reference depth map against source depth maps.
 
     depth: (H, W) reference depth, K (pixel-centre, at H x W), T cam_from_world.
     sources: (depth_s, K_s, T_s) with K_s at the source map's own size. A reference pixel is
     consistent with a source when going ref -> source (at the nearest source pixel, using its
     depth) -> ref lands within ``max_reproj_px`` of where it started with a relative depth
-    difference below ``max_rel_depth``. Returns pixels consistent with >= ``min_consistent``.
+    difference below ``max_rel_depth``. Returns pixels consistent with >= ``min_consistent``
+    sources, or with ``seeing`` with every source that can see the pixel when fewer can (it
+    lands inside the source with no nearer depth there; at least one), as fusion counts them.
     """
     h, w = depth.shape
     valid = depth > 0
     pts = backproject(depth, K, T)
     u0, v0 = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
     count = np.zeros((h, w), np.int32)
+    can_see = np.zeros((h, w), np.int32)
     for ds, Ks, Ts in sources:
         hs, ws = ds.shape
         us, vs, zs = project(pts, Ks, Ts)
@@ -226,7 +234,9 @@ def geometric_filter(depth: np.ndarray, K: np.ndarray, T: np.ndarray,
             err = np.hypot(ur - u0, vr - v0)
             rel = np.abs(zr - depth) / depth
         count += (ok & (err < max_reproj_px) & (rel < max_rel_depth)).astype(np.int32)
-    return valid & (count >= max(1, min(min_consistent, len(sources))))
+        can_see += inside & ((dsrc == 0) | (dsrc >= zs * (1 - max_rel_depth)))
+    need = max(1, min(min_consistent, len(sources)))
+    return valid & (count >= (np.clip(can_see, 1, need) if seeing else need))
 
 
 def _paths(stereo: Path, name: str) -> dict[str, Path]:
@@ -265,6 +275,7 @@ class DensifyJob:
     max_rel_depth: float
     precision: str = "fp32"
     volume_mb: float | None = None
+    filter_seeing: bool = False
 
     @property
     def stereo(self) -> Path:
@@ -312,7 +323,7 @@ class DensifyJob:
             ds = read_array(_paths(self.stereo, s)["depth_photometric"])
             srcs.append((ds, _map_K(self.views[s], ds.shape), self.views[s].cam_from_world))
         mask = geometric_filter(depth, K, view.cam_from_world, srcs, self.min_consistent,
-                                self.max_reproj_px, self.max_rel_depth)
+                                self.max_reproj_px, self.max_rel_depth, self.filter_seeing)
         geo = np.where(mask, depth, 0.0).astype(np.float32)
         write_array(p["depth_geometric"], geo)
         write_array(p["normal_geometric"], normals_from_depth(geo, K))
@@ -465,6 +476,8 @@ def densify(ws: Path, opts: DensifyOptions = DensifyOptions(), model=None) -> De
     previous = stereo / "densify.json"
     filters = {"min_consistent": opts.min_consistent, "max_reproj_px": opts.max_reproj_px,
                "max_rel_depth": opts.max_rel_depth}
+    if opts.filter_seeing:  # a key only when on: masks made without it are refiltered, not kept
+        filters["filter_seeing"] = True
     refilter = force
     if not force and previous.exists():
         old = json.loads(previous.read_text())
@@ -479,7 +492,7 @@ def densify(ws: Path, opts: DensifyOptions = DensifyOptions(), model=None) -> De
     job = DensifyJob(dense=dense, views=views, selections=selections, max_size=opts.max_size,
                      device=device, weights=opts.weights, model=model, min_consistent=opts.min_consistent,
                      max_reproj_px=opts.max_reproj_px, max_rel_depth=opts.max_rel_depth, precision=opts.precision,
-                     volume_mb=opts.volume_mb)
+                     volume_mb=opts.volume_mb, filter_seeing=opts.filter_seeing)
     to_filter = [n for n in names if refilter or n in todo or any(s in todo for s in selections[n].sources)
                  or not all(_paths(stereo, n)[k].exists() for k in _GEOMETRIC)]
     if opts.ray:

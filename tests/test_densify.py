@@ -204,6 +204,22 @@ def test_geometric_filter_drops_inconsistent_pixels():
     assert mask[30:40, 25:40].all()
 
 
+def test_geometric_filter_with_seeing_asks_only_the_sources_that_see_a_pixel():
+    # Sources 20 m left and right of a 32 m wide footprint: each sees one side of the reference.
+    K = np.array([[100.0, 0, 31.5], [0, 100.0, 23.5], [0, 0, 1]])
+    Ts = [nadir_pose(x, 0.0, 50.0) for x in (0.0, 20.0, -20.0)]
+    depths = [plane_raycast(K, T, 64, 48) for T in Ts]
+    ref = depths[0].copy()
+    ref[10:20, 10:20] *= 1.05  # a wrong patch on the left side: 5 % too far
+    srcs = [(d, K, T) for d, T in zip(depths[1:], Ts[1:])]
+    plain = geometric_filter(ref, K, Ts[0], srcs, min_consistent=2, max_reproj_px=1.0, max_rel_depth=0.01)
+    seeing = geometric_filter(ref, K, Ts[0], srcs, 2, 1.0, 0.01, seeing=True)
+    assert not plain.any()  # no pixel is in both sources
+    assert seeing[:, :20].sum() > 0.5 * 48 * 20 and seeing[:, 48:].all()  # one source sees each side
+    assert not seeing[10:20, 10:20].any()  # the one that sees the wrong patch disagrees
+    assert not seeing[:, 30:34].any()  # no source sees the middle: never kept on no evidence
+
+
 def test_normals_from_depth_of_a_tilted_plane_face_the_camera():
     K = np.array([[80.0, 0, 39.5], [0, 80.0, 29.5], [0, 0, 1]])
     T = nadir_pose(0.0, 0.0, 40.0)

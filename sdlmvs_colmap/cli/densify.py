@@ -31,6 +31,8 @@ def register(subparsers) -> None:
     p.add_argument("--volume-mb", type=float, default=d.volume_mb,
                    help="memory bound: cost volumes are built in bands of at most this many MiB "
                         "(0: whole maps, the most memory)")
+    p.add_argument("--no-filter-seeing", action="store_true",
+                   help="geometric maps: always ask for two consistent sources, even where fewer see the pixel")
     p.add_argument("--no-slab", action="store_true",
                    help="one depth range per image, not per pixel from the scene slab (planes facing the "
                         "camera instead of parallel to the ground)")
@@ -49,5 +51,6 @@ def run(args) -> int:
                                     device=args.device, force=args.force, precision=args.precision,
                                     volume_mb=args.volume_mb or None, ray=args.ray, ray_workers=args.ray_workers,
                                     ray_threads=args.ray_threads, workers=args.workers,
+                                    filter_seeing=not args.no_filter_seeing,
                                     view_options=ViewOptions(slab=not args.no_slab)))
     return 0
