@@ -1,0 +1,82 @@
+"""Where a DSM is right: its cells split by what the truth has there and how the cell was made.
+
+    nice -n 5 .venv/bin/python bench/dsm_breakdown.py --work /tmp/e2e/B_rig_pool [--dsm OTHER/dsm.tif]
+
+WORK is an ``end_to_end.py --work`` folder (``flight/dsm_gt.tif``, ``inner_mask.tif``,
+``out/dsm.tif`` and its ``_mask.tif``). On the truth's grid over the inner footprint, each
+cell is "raised" when the true surface stands more than ``--raised`` metres above the ground
+(the truth's grey opening with a ``--ground-window`` square: buildings and trees narrower
+than that come off, slopes stay), else "ground"; and by the DSM's mask: nodata, measured or
+filled (nearest cell). Per class and state: share, share within 1 m, median |dz| and mean dz.
+Prints JSON.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+
+def _onto(path: Path, grid, resampling) -> np.ndarray:
+    import rasterio
+    from rasterio.warp import reproject
+
+    out = np.full((grid.height, grid.width), np.nan)
+    with rasterio.open(path) as s:
+        reproject(s.read(1).astype(np.float64), out, src_transform=s.transform, src_crs=s.crs,
+                  src_nodata=s.nodata if s.nodata is not None else np.nan, dst_transform=grid.transform,
+                  dst_crs=grid.crs, dst_nodata=np.nan, resampling=resampling)
+    return out
+
+
+def _stats(dz: np.ndarray, n_class: int) -> dict:
+    """dz (N,) of a state's cells, NaN where the DSM has no height."""
+    d = dz[np.isfinite(dz)]
+    share = dz.size / max(n_class, 1)
+    if d.size == 0:
+        return {"share": share, "within_1m": 0.0 if dz.size else None, "median_abs_dz": None, "mean_dz": None}
+    return {"share": share, "within_1m": float(np.mean(np.abs(d) < 1.0)),
+            "median_abs_dz": float(np.median(np.abs(d))), "mean_dz": float(np.mean(d))}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--work", type=Path, required=True)
+    ap.add_argument("--dsm", type=Path, default=None, help="default: WORK/out/dsm.tif")
+    ap.add_argument("--raised", type=float, default=2.5, help="m above the ground that count as raised")
+    ap.add_argument("--ground-window", type=float, default=40.0, help="m, the truth's opening window")
+    args = ap.parse_args()
+
+    import rasterio
+    from rasterio.enums import Resampling
+    from scipy import ndimage
+
+    dsm = args.dsm or args.work / "out" / "dsm.tif"
+    with rasterio.open(args.work / "flight" / "dsm_gt.tif") as gt:
+        g = gt.read(1).astype(np.float64)
+        if gt.nodata is not None:
+            g[g == gt.nodata] = np.nan
+        pred = _onto(dsm, gt, Resampling.nearest)
+        state = _onto(dsm.with_name(dsm.stem + "_mask.tif"), gt, Resampling.nearest)
+        inner = _onto(args.work / "inner_mask.tif", gt, Resampling.nearest)
+        cell = gt.transform.a
+    region = np.isfinite(g) & (inner > 0)
+    ground = ndimage.grey_opening(np.where(np.isfinite(g), g, np.nanmin(g)), size=max(3, int(args.ground_window / cell)))
+    raised = g - ground > args.raised
+    out = {"work": str(args.work), "dsm": str(dsm), "raised_m": args.raised, "ground_window_m": args.ground_window,
+           "cells": int(region.sum())}
+    for name, cls in (("ground", region & ~raised), ("raised", region & raised)):
+        n = int(cls.sum())
+        dz = pred - g
+        row = {"share": n / max(int(region.sum()), 1),
+               "within_1m": float(np.mean(np.abs(np.where(np.isfinite(dz), dz, np.inf))[cls] < 1.0))}
+        for sname, sel in (("nodata", ~(state > 0)), ("measured", state == 1), ("filled", state == 2)):
+            row[sname] = _stats(dz[cls & sel], n)
+        out[name] = row
+    print(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()
