@@ -100,7 +100,8 @@ def main() -> None:
             inside = (gt >= ranges[i][0]) & (gt <= ranges[i][1])
             raw.append((depth, gt, inside))
             srcs = [(preds[j][0], gts[j][1], gts[j][2]) for j in order[1:]]
-            ok = geometric_filter(depth, K, T, srcs, dens.min_consistent, dens.max_reproj_px, dens.max_rel_depth)
+            ok = geometric_filter(depth, K, T, srcs, dens.min_consistent, dens.max_reproj_px, dens.max_rel_depth,
+                                  dens.filter_seeing)
             filt.append((depth, gt, inside & ok))
             kept.append(float((inside & ok).sum() / max(inside.sum(), 1)))
 

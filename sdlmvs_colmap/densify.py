@@ -275,7 +275,7 @@ class DensifyJob:
     max_rel_depth: float
     precision: str = "fp32"
     volume_mb: float | None = None
-    filter_seeing: bool = False
+    filter_seeing: bool = True
 
     @property
     def stereo(self) -> Path:
