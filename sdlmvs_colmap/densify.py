@@ -234,7 +234,8 @@ def geometric_filter(depth: np.ndarray, K: np.ndarray, T: np.ndarray,
             err = np.hypot(ur - u0, vr - v0)
             rel = np.abs(zr - depth) / depth
         count += (ok & (err < max_reproj_px) & (rel < max_rel_depth)).astype(np.int32)
-        can_see += inside & ((dsrc == 0) | (dsrc >= zs * (1 - max_rel_depth)))
+        if seeing:
+            can_see += inside & ((dsrc == 0) | (dsrc >= zs * (1 - max_rel_depth)))
     need = max(1, min(min_consistent, len(sources)))
     return valid & (count >= (np.clip(can_see, 1, need) if seeing else need))
 
@@ -415,15 +416,6 @@ def write_config_files(stereo: Path, selections: dict[str, ViewSelection], names
     write_text(stereo / "fusion.cfg", "".join(f"{n}\n" for n in names))
 
 
-def _tasks(todo: list[str], to_filter: list[str], selections: dict[str, ViewSelection]) -> list[tuple]:
-    """(method, name, deps) for a worker pool: each image's depth, then its filter once its own
-    and its sources' depth maps are there."""
-    tasks = [("depth", n, ()) for n in todo]
-    tasks += [("filter", n, tuple(("depth", s) for s in [n, *selections[n].sources] if s in todo))
-              for n in to_filter]
-    return tasks
-
-
 def _local_workers(opts: DensifyOptions, device: str, model, n_todo: int) -> int:
     """Processes for a run on this machine. "auto" keeps to this process on a GPU, for a
     caller's model (it would be pickled to every worker) and for random-init weights (the
@@ -495,24 +487,26 @@ def densify(ws: Path, opts: DensifyOptions = DensifyOptions(), model=None) -> De
                      volume_mb=opts.volume_mb, filter_seeing=opts.filter_seeing)
     to_filter = [n for n in names if refilter or n in todo or any(s in todo for s in selections[n].sources)
                  or not all(_paths(stereo, n)[k].exists() for k in _GEOMETRIC)]
-    if opts.ray:
-        from .distributed import RayOptions, run_job
+    workers = 1 if opts.ray else _local_workers(opts, device, model, len(todo))
+    if opts.ray or workers > 1:
+        tasks = [("depth", n, ()) for n in todo]
+        tasks += [("filter", n, tuple(("depth", s) for s in [n, *selections[n].sources] if s in todo))
+                  for n in to_filter]
+        if opts.ray:
+            from .distributed import RayOptions, run_job
 
-        done = run_job(job, _tasks(todo, to_filter, selections),
-                       RayOptions(address=opts.ray, workers=opts.ray_workers, threads=opts.ray_threads))
+            done = run_job(job, tasks, RayOptions(address=opts.ray, workers=opts.ray_workers,
+                                                  threads=opts.ray_threads))
+        else:
+            from .pool import cpu_cores, run_local
+
+            threads = max(1, cpu_cores() // workers)
+            logger.info("densify on %d local processes x %d threads", workers, threads)
+            with tqdm(total=len(tasks), desc="densify", unit="task", disable=None) as bar:
+                done = run_local(job, tasks, workers, threads, bar)
         depth_done, filtered = done.get("depth", {}), done.get("filter", {})
         for sub in _MAP_DIRS:
-            sweep_temporaries(stereo / sub)  # what a worker killed mid-write left behind
-    elif (workers := _local_workers(opts, device, model, len(todo))) > 1:
-        from .pool import cpu_cores, run_local
-
-        threads = max(1, cpu_cores() // workers)
-        logger.info("densify on %d local processes x %d threads", workers, threads)
-        with tqdm(total=len(todo) + len(to_filter), desc="densify", unit="task", disable=None) as bar:
-            done = run_local(job, _tasks(todo, to_filter, selections), workers, threads, bar)
-        depth_done, filtered = done.get("depth", {}), done.get("filter", {})
-        for sub in _MAP_DIRS:
-            sweep_temporaries(stereo / sub)  # what a worker that died mid-write left behind
+            sweep_temporaries(stereo / sub)  # what a (restarted) Ray worker killed mid-write left behind
     else:
         depth_done = {name: job.depth(name) for name in tqdm(todo, desc="densify", unit="img", disable=None)}
         # Maps are read per reference (not all kept in memory), so memory stays flat with many images.

@@ -328,7 +328,7 @@ def _fill_linear(r: Raster, holes: np.ndarray, low_tolerance_m: float | None, gr
 
     measured = r.mask == MEASURED
     eight = np.ones((3, 3), bool)
-    labels, n = ndimage.label(holes, structure=eight)
+    labels = ndimage.label(holes, structure=eight)[0]
     # Only measured cells touching a hole shape the interpolant inside it.
     border = measured & ndimage.binary_dilation(holes, structure=eight)
     br, bc = np.nonzero(border)
