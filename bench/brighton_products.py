@@ -11,6 +11,7 @@
    georegistrations differ by GPS error).
 ``--adapt M`` runs ``reconstruct --adapt M``; with ``--from RUN`` it starts from that run's
 SfM and undistortion (same poses), so the two DSMs differ by the dense step alone.
+``--dsm FILE`` scores another DSM of the same run (the report's numbers stay the run's).
 ``--focal-from-relative-altitude`` passes that SfM option on (the drone took off on the beach).
 Prints one JSON object.
 """
@@ -28,14 +29,14 @@ import numpy as np
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "brighton_beach"
 
 
-def tie_point_agreement(out: Path) -> dict:
+def tie_point_agreement(out: Path, dsm: Path) -> dict:
     import pycolmap
     import rasterio
 
     georef = json.loads((out / "georef.json").read_text())
     rec = pycolmap.Reconstruction(str(out / "sparse"))
     xyz = np.array([p.xyz for p in rec.points3D.values()]) + np.asarray(georef["offset"], float)
-    with rasterio.open(out / "dsm.tif") as ds:
+    with rasterio.open(dsm) as ds:
         z = np.array([v[0] for v in ds.sample(xyz[:, :2])], float)
         z[z == ds.nodata] = np.nan
     dz = z - xyz[:, 2]
@@ -45,7 +46,7 @@ def tie_point_agreement(out: Path) -> dict:
             "within_0.5m": float(np.mean(np.abs(dz[ok]) < 0.5))}
 
 
-def odm_agreement(out: Path, work: Path) -> dict:
+def odm_agreement(dsm: Path, work: Path) -> dict:
     import laspy
     import rasterio
 
@@ -54,7 +55,7 @@ def odm_agreement(out: Path, work: Path) -> dict:
 
     las = laspy.read(DATA / "model.laz")
     crs = las.header.parse_crs().to_string()
-    with rasterio.open(out / "dsm.tif") as ds:
+    with rasterio.open(dsm) as ds:
         ours_crs, gsd = ds.crs.to_string(), float(ds.res[0])
     if crs != ours_crs:
         return {"error": f"ODM cloud is in {crs}, our DSM in {ours_crs}"}
@@ -64,7 +65,7 @@ def odm_agreement(out: Path, work: Path) -> dict:
     odm_tif = work / "odm_dsm.tif"
     height = np.where(np.isfinite(raster.height), raster.height, -9999.0).astype(np.float32)
     write_cog(odm_tif, height, raster, crs, -9999.0)
-    res = eval_dsm(out / "dsm.tif", odm_tif, EvalOptions(align=True, buffer_m=2.0))
+    res = eval_dsm(dsm, odm_tif, EvalOptions(align=True, buffer_m=2.0))
     return {"odm_points": n, "gsd_m": gsd, **{k: res[k] for k in res if k not in ("pred", "gt", "options")}}
 
 
@@ -76,7 +77,10 @@ def main() -> None:
     ap.add_argument("--adapt", type=float, default=None, metavar="MINUTES")
     ap.add_argument("--from", dest="base", type=Path, default=None, help="reuse this run's SfM and undistortion")
     ap.add_argument("--focal-from-relative-altitude", action="store_true")
+    ap.add_argument("--dsm", type=Path, default=None,
+                    help="score this DSM of the run instead of OUT/dsm.tif (e.g. one from `sdlmvs dsm`)")
     args = ap.parse_args()
+    dsm = args.dsm or args.out / "dsm.tif"
     t0 = time.perf_counter()
     if not (args.out / "report.json").exists():
         if args.base is not None:
@@ -97,8 +101,9 @@ def main() -> None:
         "georef": {k: report["georef"].get(k) for k in ("crs", "offset", "residual_m", "agl_check",
                                                          "focal_from_relative_altitude")},
         "points": report["points"], "dsm": report["dsm"],
-        "dsm_vs_tie_points": tie_point_agreement(args.out),
-        "dsm_vs_odm_cloud": odm_agreement(args.out, args.out),
+        "dsm_file": str(dsm),
+        "dsm_vs_tie_points": tie_point_agreement(args.out, dsm),
+        "dsm_vs_odm_cloud": odm_agreement(dsm, args.out),
     }, indent=2))
 
 

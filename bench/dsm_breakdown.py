@@ -7,7 +7,7 @@ WORK is an ``end_to_end.py --work`` folder (``flight/dsm_gt.tif``, ``inner_mask.
 cell is "raised" when the true surface stands more than ``--raised`` metres above the ground
 (the truth's grey opening with a ``--ground-window`` square: buildings and trees narrower
 than that come off, slopes stay), else "ground"; and by the DSM's mask: nodata, measured or
-filled (nearest cell). Per class and state: share, share within 1 m, median |dz| and mean dz.
+filled, or measured by the DSM's support cloud only (nearest cell). Per class and state: share, share within 1 m, median |dz| and mean dz.
 Prints JSON.
 """
 from __future__ import annotations
@@ -41,6 +41,37 @@ def _stats(dz: np.ndarray, n_class: int) -> dict:
             "median_abs_dz": float(np.median(np.abs(d))), "mean_dz": float(np.mean(d))}
 
 
+def breakdown(work: Path, dsm: Path, raised_m: float = 2.5, ground_window_m: float = 40.0) -> dict:
+    """The JSON of this bench for ``dsm`` on the run ``work``."""
+    import rasterio
+    from rasterio.enums import Resampling
+    from scipy import ndimage
+
+    with rasterio.open(work / "flight" / "dsm_gt.tif") as gt:
+        g = gt.read(1).astype(np.float64)
+        if gt.nodata is not None:
+            g[g == gt.nodata] = np.nan
+        pred = _onto(dsm, gt, Resampling.nearest)
+        state = _onto(dsm.with_name(dsm.stem + "_mask.tif"), gt, Resampling.nearest)
+        inner = _onto(work / "inner_mask.tif", gt, Resampling.nearest)
+        cell = gt.transform.a
+    region = np.isfinite(g) & (inner > 0)
+    ground = ndimage.grey_opening(np.where(np.isfinite(g), g, np.nanmin(g)), size=max(3, int(ground_window_m / cell)))
+    raised = g - ground > raised_m
+    out = {"work": str(work), "dsm": str(dsm), "raised_m": raised_m, "ground_window_m": ground_window_m,
+           "cells": int(region.sum())}
+    for name, cls in (("ground", region & ~raised), ("raised", region & raised)):
+        n = int(cls.sum())
+        dz = pred - g
+        row = {"share": n / max(int(region.sum()), 1),
+               "within_1m": float(np.mean(np.abs(np.where(np.isfinite(dz), dz, np.inf))[cls] < 1.0))}
+        for sname, sel in (("nodata", ~(state > 0)), ("measured", state == 1), ("filled", state == 2),
+                           ("supported", state == 3)):
+            row[sname] = _stats(dz[cls & sel], n)
+        out[name] = row
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--work", type=Path, required=True)
@@ -48,34 +79,8 @@ def main() -> None:
     ap.add_argument("--raised", type=float, default=2.5, help="m above the ground that count as raised")
     ap.add_argument("--ground-window", type=float, default=40.0, help="m, the truth's opening window")
     args = ap.parse_args()
-
-    import rasterio
-    from rasterio.enums import Resampling
-    from scipy import ndimage
-
-    dsm = args.dsm or args.work / "out" / "dsm.tif"
-    with rasterio.open(args.work / "flight" / "dsm_gt.tif") as gt:
-        g = gt.read(1).astype(np.float64)
-        if gt.nodata is not None:
-            g[g == gt.nodata] = np.nan
-        pred = _onto(dsm, gt, Resampling.nearest)
-        state = _onto(dsm.with_name(dsm.stem + "_mask.tif"), gt, Resampling.nearest)
-        inner = _onto(args.work / "inner_mask.tif", gt, Resampling.nearest)
-        cell = gt.transform.a
-    region = np.isfinite(g) & (inner > 0)
-    ground = ndimage.grey_opening(np.where(np.isfinite(g), g, np.nanmin(g)), size=max(3, int(args.ground_window / cell)))
-    raised = g - ground > args.raised
-    out = {"work": str(args.work), "dsm": str(dsm), "raised_m": args.raised, "ground_window_m": args.ground_window,
-           "cells": int(region.sum())}
-    for name, cls in (("ground", region & ~raised), ("raised", region & raised)):
-        n = int(cls.sum())
-        dz = pred - g
-        row = {"share": n / max(int(region.sum()), 1),
-               "within_1m": float(np.mean(np.abs(np.where(np.isfinite(dz), dz, np.inf))[cls] < 1.0))}
-        for sname, sel in (("nodata", ~(state > 0)), ("measured", state == 1), ("filled", state == 2)):
-            row[sname] = _stats(dz[cls & sel], n)
-        out[name] = row
-    print(json.dumps(out, indent=1))
+    print(json.dumps(breakdown(args.work, args.dsm or args.work / "out" / "dsm.tif", args.raised,
+                               args.ground_window), indent=1))
 
 
 if __name__ == "__main__":

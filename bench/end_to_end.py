@@ -109,7 +109,8 @@ def main() -> None:
             raise SystemExit(f"reconstruct failed: {proc.stderr.strip().splitlines()[-1]}")
         peak_rss_mb = round(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024)
 
-    from dsm_accuracy import inner_footprint_mask  # bench/ sibling: cells seen by >= min_cover images
+    from _machine import machine  # bench/ siblings
+    from dsm_accuracy import inner_footprint_mask  # cells seen by >= min_cover images
 
     from sdlmvs_colmap.eval_dsm import EvalOptions, cloud_grid_vs_dsm, cloud_vs_dsm, eval_dsm
     from sdlmvs_colmap.fusion import read_ply
@@ -134,7 +135,7 @@ def main() -> None:
         "registered": report["images"]["registered"], "points": report["points"],
         "dsm": report["dsm"], "dsm_vs_truth": dsm_eval, "cloud_vs_truth": cloud_eval,
         "grid90_vs_truth": grid_eval,
-        "target_seconds": 480, "work": str(work),
+        "target_seconds": 480, "work": str(work), "machine": machine(),
     }, indent=2))
 
 

@@ -21,6 +21,11 @@ Per cell with points p (heights z_p, per-point vertical sigma_p, confidence c_p)
   (NaN) contribute only to the spread.
 * measured patches smaller than ``min_island_m2``, cut off from the rest (stray points over
   water), are dropped first, so they neither count as data nor anchor fills;
+* empty cells then take the heights of a looser cloud (:func:`add_support`): the same maps
+  fused with ``support_min_views`` (2) agreeing views instead of the fusion's 3, where its
+  cell's uncertainty is at most ``support_max_uncertainty_m``. Such a cell is right more often
+  than an interpolated one, above all on the roofs and trees few views see, where a fill is
+  the ground; uncertain two-view cells and single-view depths are not (they lose);
 * holes (empty regions enclosed by data; regions reaching the raster edge through gaps wider
   than 6 cells are outside the footprint and stay nodata) are filled by linear interpolation over a Delaunay
   triangulation of the hole-border cells. Filling is "low": border cells more than
@@ -33,7 +38,8 @@ Per cell with points p (heights z_p, per-point vertical sigma_p, confidence c_p)
   corner heights h_k under the barycentric weights w_k (0 at a corner, largest mid-gap,
   about half the height range across a gap between roof and ground: the truth may be
   anywhere in it).
-  ``<stem>_mask.tif`` marks cells: 0 nodata, 1 measured, 2 filled.
+  ``<stem>_mask.tif`` marks cells: 0 nodata, 1 measured (by the fused cloud), 2 filled,
+  3 measured by the support cloud only.
 
 Outputs beside ``out_tif``: ``<stem>_uncertainty.tif``, ``<stem>_mask.tif`` (COGs, same grid),
 ``<stem>_hillshade.png`` and ``<stem>_relief.png`` (colour relief, transparent nodata);
@@ -42,7 +48,7 @@ measured.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -54,7 +60,7 @@ from .fusion import FusedPoints, FusionOptions, fuse_points, read_ply, remove_ou
 from .workspace import DenseWorkspace, open_workspace
 
 NODATA = -9999.0
-MEASURED, FILLED = 1, 2
+MEASURED, FILLED, SUPPORTED = 1, 2, 3
 
 
 @dataclass
@@ -66,6 +72,14 @@ class DsmOptions:
     min_island_m2: float = 4.0  # measured patches smaller than this (m^2), cut off from the rest, are dropped
     fill_low_tolerance_m: float | None = 1.0  # "low" hole filling (see fill_gaps); None = plain linear
     fill_ground_tile_m: float = 100.0  # one ground plane per hole and block of this size (fill_gaps)
+    # Before filling, empty cells take the cloud fused with this many agreeing views (fewer
+    # than fusion.min_views; None: off), where its cell's uncertainty is at most
+    # support_max_uncertainty_m (None: every cell). bench/dsm_support.py, completeness@1 m:
+    # family-A oblique 84.5 -> 85.6 % (86.5 % with every cell), nadir 94.2 -> 94.2 %; held-out
+    # family-B rig 82.4 -> 83.4 % (78.4 % with every cell: its uncertain two-view cells are
+    # wrong more often than a fill and drag the fill's ground planes)
+    support_min_views: int | None = 2
+    support_max_uncertainty_m: float | None = 0.5
     fill_survey: bool = True  # also fill open gaps inside the photos' footprint (survey_footprint)
     survey_min_views: int = 2  # photos that must see a cell for it to count as surveyed
     survey_reach_m: float | None = 30.0  # open gaps are filled this far from data (water, margins stay empty)
@@ -88,8 +102,9 @@ class DsmResult:
     bounds: tuple[float, float, float, float]  # left, bottom, right, top in the CRS
     shape: tuple[int, int]  # rows, cols
     n_points: int
-    completeness: float  # measured cells / cells with a height (measured + filled)
+    completeness: float  # measured cells (either cloud) / cells with a height
     filled_fraction: float  # filled cells / cells with a height
+    supported_fraction: float = 0.0  # cells measured by the support cloud only / cells with a height
 
 
 @dataclass
@@ -140,23 +155,37 @@ def _cell_quantile(zs: np.ndarray, start: np.ndarray, counts: np.ndarray, q: flo
 
 
 def rasterize(xyz: np.ndarray, sigma: np.ndarray, confidence: np.ndarray, gsd: float,
-              percentile: float = 75.0, min_confidence_weight: float = 0.05) -> Raster:
+              percentile: float = 75.0, min_confidence_weight: float = 0.05, grid: Raster | None = None) -> Raster:
     """Grid points (N, 3) in CRS coordinates into per-cell height and uncertainty (no filling).
 
     ``sigma`` (N,) vertical std in metres (NaN = unknown), ``confidence`` (N,) in [0, 1].
+    ``grid``: use that raster's cells (its gsd, not ``gsd``) and drop the points outside it;
+    by default the grid spans the points.
     """
-    if gsd <= 0:
-        raise SdlmvsError(f"DSM cell size must be positive, got {gsd}")
-    if len(xyz) == 0:
-        raise SdlmvsError("no points to rasterise")
-    x0 = np.floor(xyz[:, 0].min() / gsd) * gsd
-    y1 = np.ceil(xyz[:, 1].max() / gsd) * gsd
-    cols = int(np.floor((xyz[:, 0].max() - x0) / gsd)) + 1
-    rows = int(np.floor((y1 - xyz[:, 1].min()) / gsd)) + 1
-    if rows * cols > 400_000_000:
-        raise SdlmvsError(f"DSM of {rows}x{cols} cells at {gsd} m is too large; pass a larger --gsd")
-    col = np.clip(((xyz[:, 0] - x0) / gsd).astype(np.int64), 0, cols - 1)
-    row = np.clip(((y1 - xyz[:, 1]) / gsd).astype(np.int64), 0, rows - 1)
+    if grid is not None:
+        gsd, x0, y1 = grid.gsd, grid.x0, grid.y1
+        rows, cols = grid.height.shape
+        col = np.floor((xyz[:, 0] - x0) / gsd).astype(np.int64)
+        row = np.floor((y1 - xyz[:, 1]) / gsd).astype(np.int64)
+        inside = (col >= 0) & (col < cols) & (row >= 0) & (row < rows)
+        xyz, sigma, confidence, col, row = xyz[inside], sigma[inside], confidence[inside], col[inside], row[inside]
+        if len(xyz) == 0:
+            shape = (rows, cols)
+            return Raster(np.full(shape, np.nan, np.float32), np.full(shape, np.nan, np.float32),
+                          np.zeros(shape, np.uint8), x0, y1, gsd)
+    else:
+        if gsd <= 0:
+            raise SdlmvsError(f"DSM cell size must be positive, got {gsd}")
+        if len(xyz) == 0:
+            raise SdlmvsError("no points to rasterise")
+        x0 = np.floor(xyz[:, 0].min() / gsd) * gsd
+        y1 = np.ceil(xyz[:, 1].max() / gsd) * gsd
+        cols = int(np.floor((xyz[:, 0].max() - x0) / gsd)) + 1
+        rows = int(np.floor((y1 - xyz[:, 1].min()) / gsd)) + 1
+        if rows * cols > 400_000_000:
+            raise SdlmvsError(f"DSM of {rows}x{cols} cells at {gsd} m is too large; pass a larger --gsd")
+        col = np.clip(((xyz[:, 0] - x0) / gsd).astype(np.int64), 0, cols - 1)
+        row = np.clip(((y1 - xyz[:, 1]) / gsd).astype(np.int64), 0, rows - 1)
     cell = row * cols + col
     z = xyz[:, 2]
     order = np.lexsort((z, cell))
@@ -210,6 +239,43 @@ def delaunay_2d(points: np.ndarray):
     return tri
 
 
+def has_measurement(mask: np.ndarray) -> np.ndarray:
+    """Cells measured by either cloud (mask MEASURED or SUPPORTED)."""
+    return (mask == MEASURED) | (mask == SUPPORTED)
+
+
+def add_support(r: Raster, support: Raster, max_uncertainty: float | None = None) -> Raster:
+    """``r`` with its empty cells taken from ``support`` (same grid), marked SUPPORTED; with
+    ``max_uncertainty``, only the support cells whose uncertainty is at most that (metres)."""
+    if support.height.shape != r.height.shape or (support.x0, support.y1, support.gsd) != (r.x0, r.y1, r.gsd):
+        raise SdlmvsError("support raster is not on the DSM's grid")
+    take = (r.mask == 0) & (support.mask == MEASURED)
+    if max_uncertainty is not None:
+        take &= support.uncertainty <= max_uncertainty
+    height, unc, mask = r.height.copy(), r.uncertainty.copy(), r.mask.copy()
+    height[take], unc[take], mask[take] = support.height[take], support.uncertainty[take], SUPPORTED
+    return Raster(height, unc, mask, r.x0, r.y1, r.gsd)
+
+
+def support_points(ws: DenseWorkspace, fusion: FusionOptions, min_views: int | None) -> FusedPoints | None:
+    """The looser cloud of :attr:`DsmOptions.support_min_views` (outliers removed), or None
+    when it is off or would not be looser than ``fusion``."""
+    if min_views is None or min_views >= fusion.min_views:
+        return None
+    opts = replace(fusion, min_views=min_views)
+    return remove_outliers(fuse_points(ws, opts), opts.outlier_neighbors, opts.outlier_std)
+
+
+def raster_with_support(r: Raster, support: FusedPoints | None, offset: np.ndarray, opts: "DsmOptions") -> Raster:
+    """``r`` (islands dropped) with the empty cells the support cloud (local frame + ``offset``) measures."""
+    if support is None or len(support) == 0:
+        return r
+    s = rasterize(support.xyz + offset, support.sigma, support.confidence, r.gsd, opts.percentile,
+                  opts.min_confidence_weight, grid=r)
+    s = drop_islands(s, int(np.ceil(opts.min_island_m2 / r.gsd ** 2)))
+    return add_support(r, s, opts.support_max_uncertainty_m)
+
+
 def drop_islands(r: Raster, min_cells: int) -> Raster:
     """Empty the measured patches (8-connected) of fewer than ``min_cells`` cells.
 
@@ -220,7 +286,7 @@ def drop_islands(r: Raster, min_cells: int) -> Raster:
 
     if min_cells <= 1:
         return r
-    labels, n = ndimage.label(r.mask == MEASURED, structure=np.ones((3, 3), bool))
+    labels, n = ndimage.label(has_measurement(r.mask), structure=np.ones((3, 3), bool))
     if n == 0:
         return r
     sizes = np.bincount(labels.ravel())
@@ -254,7 +320,7 @@ def fill_gaps(r: Raster, low_tolerance_m: float | None = None, close_cells: int 
     """
     from scipy import ndimage
 
-    measured = r.mask == MEASURED
+    measured = has_measurement(r.mask)
     eight = np.ones((3, 3), bool)
     # The footprint: the measured cells closed over ``close_cells`` (so chains of one-cell
     # gaps, e.g. moire between pixel and cell grids, do not connect holes to the outside)
@@ -326,7 +392,7 @@ def _fill_linear(r: Raster, holes: np.ndarray, low_tolerance_m: float | None, gr
     from scipy.interpolate import LinearNDInterpolator
     from scipy.spatial import QhullError
 
-    measured = r.mask == MEASURED
+    measured = has_measurement(r.mask)
     eight = np.ones((3, 3), bool)
     labels = ndimage.label(holes, structure=eight)[0]
     # Only measured cells touching a hole shape the interpolant inside it.
@@ -508,6 +574,8 @@ def make_dsm(ws: str | Path, out_tif: str | Path, opts: DsmOptions | None = None
                        opts.percentile, opts.min_confidence_weight)
     raster = drop_islands(raster, int(np.ceil(opts.min_island_m2 / gsd ** 2)))
     if opts.fill:
+        support = support_points(workspace, opts.fusion, opts.support_min_views)
+        raster = raster_with_support(raster, support, np.asarray(georef.offset, float), opts)
         survey = None
         if opts.fill_survey:
             ground = float(np.percentile(points.xyz[:, 2], 5) + georef.offset[2])
@@ -515,12 +583,14 @@ def make_dsm(ws: str | Path, out_tif: str | Path, opts: DsmOptions | None = None
         raster = fill_gaps(raster, opts.fill_low_tolerance_m, survey=survey, survey_reach_m=opts.survey_reach_m,
                            ground_tile_m=opts.fill_ground_tile_m)
     paths = write_dsm_products(raster, out_tif, georef.crs, opts.blocksize, opts.images)
-    n_meas = int((raster.mask == MEASURED).sum())
+    n_meas = int(has_measurement(raster.mask).sum())
+    n_sup = int((raster.mask == SUPPORTED).sum())
     n_fill = int((raster.mask == FILLED).sum())
     total = max(n_meas + n_fill, 1)
-    logger.info("DSM %dx%d cells at %.3f m (%.1f %% measured) -> %s",
-                *raster.height.shape, gsd, 100 * n_meas / total, out_tif)
+    logger.info("DSM %dx%d cells at %.3f m (%.1f %% measured, %.1f %% of them by the support cloud only) -> %s",
+                *raster.height.shape, gsd, 100 * n_meas / total, 100 * n_sup / max(n_meas, 1), out_tif)
     return DsmResult(dsm=paths["dsm"], uncertainty=paths["uncertainty"], mask=paths["mask"],
                      hillshade=paths["hillshade"], relief=paths["relief"], crs=georef.crs, gsd=gsd,
                      bounds=raster.bounds, shape=raster.height.shape, n_points=len(points),
-                     completeness=n_meas / total, filled_fraction=n_fill / total)
+                     completeness=n_meas / total, filled_fraction=n_fill / total,
+                     supported_fraction=n_sup / total)

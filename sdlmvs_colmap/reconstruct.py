@@ -321,7 +321,8 @@ def _finish(images, out, opts, device, sfm_res, dens, fus, mes, dsm, stages, geo
                                           "method": mes["method"]},
         "dsm": None if dsm is None else {"crs": dsm["crs"], "frame": georef.get("frame", "crs"), "gsd_m": dsm["gsd"],
                                          "extent": dsm["bounds"], "shape": dsm["shape"],
-                                         "completeness": dsm["completeness"], "filled_fraction": dsm["filled_fraction"]},
+                                         "completeness": dsm["completeness"], "filled_fraction": dsm["filled_fraction"],
+                                         "supported_fraction": dsm.get("supported_fraction", 0.0)},
         "products": sorted(p for p in ("fused.ply", "fused.laz", "mesh.ply", "mesh.glb", "dsm.tif")
                            if (out / p).exists()),
         "warnings": warnings,

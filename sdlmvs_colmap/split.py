@@ -844,11 +844,19 @@ def _common_gsd(out: Path, blocks: list[Block], opts) -> float:
     return max(0.001, round(factor * float(np.median(values)), 3))
 
 
+def _to_merged(pts, sim: Sim3):
+    """A block's fused points (its local frame) moved into the merged frame, in place."""
+    pts.xyz = sim.apply(pts.xyz)
+    pts.normal = (pts.normal.astype(np.float64) @ sim.R.T).astype(np.float32)
+    pts.sigma = (pts.sigma * sim.s).astype(np.float32)
+    return pts
+
+
 def _make_tiles(out: Path, blocks: list[Block], sims: list[Sim3], georef, core_centres, gsd: float, opts) -> dict:
     """Per block: its cloud in the merged frame, the core part as a LAZ (or PLY) tile; its DSM
     over the whole block (saved as dsm_block.tif, measured cells) and the filled core as a DSM tile."""
-    from .dsm import (DsmOptions, drop_islands, fill_gaps, rasterize, survey_footprint, write_cog,
-                      write_dsm_products)
+    from .dsm import (DsmOptions, drop_islands, fill_gaps, raster_with_support, rasterize, support_points,
+                      survey_footprint, write_cog, write_dsm_products)
     from .fusion import read_ply, write_laz, write_ply
     from .workspace import open_workspace
 
@@ -859,11 +867,7 @@ def _make_tiles(out: Path, blocks: list[Block], sims: list[Sim3], georef, core_c
     res = []
     for k, b in enumerate(blocks):
         ws = out / "blocks" / b.name
-        pts = read_ply(ws / "fused.ply")
-        sim = sims[k]
-        pts.xyz = sim.apply(pts.xyz)
-        pts.normal = (pts.normal.astype(np.float64) @ sim.R.T).astype(np.float32)
-        pts.sigma = (pts.sigma * sim.s).astype(np.float32)
+        pts = _to_merged(read_ply(ws / "fused.ply"), sims[k])
         world = pts.xyz + offset
         own = _owners(world[:, :2], blocks, core_centres) == k
         entry = {"points": int(own.sum()), "laz": None, "ply": None, "dsm": None}
@@ -878,12 +882,15 @@ def _make_tiles(out: Path, blocks: list[Block], sims: list[Sim3], georef, core_c
         raster = drop_islands(raster, int(np.ceil(dopts.min_island_m2 / gsd ** 2)))
         write_cog(ws / "dsm_block.tif", np.where(np.isfinite(raster.height), raster.height, NODATA).astype(np.float32),
                   raster, georef.crs, NODATA)
+        block_ws = open_workspace(ws, opts.fusion.depth_type)
+        support = support_points(block_ws, opts.fusion, dopts.support_min_views)
+        if support is not None:
+            raster = raster_with_support(raster, _to_merged(support, sims[k]), offset, dopts)
         survey = None
         if dopts.fill_survey:
             ground = float(np.percentile(world[:, 2], 5))
             # The block's cameras are in its own frame: its offset, near the merged one.
-            survey = survey_footprint(open_workspace(ws, opts.fusion.depth_type), raster, ground,
-                                      dopts.survey_min_views)
+            survey = survey_footprint(block_ws, raster, ground, dopts.survey_min_views)
         raster = fill_gaps(raster, dopts.fill_low_tolerance_m, survey=survey, survey_reach_m=dopts.survey_reach_m,
                            ground_tile_m=dopts.fill_ground_tile_m)
         owner = _owners(_cell_centres(raster), blocks, core_centres).reshape(raster.height.shape) == k
@@ -951,7 +958,7 @@ def _mesh_tiles(out: Path, blocks: list[Block], sims: list[Sim3], georef, core_c
 def _merge_products(out: Path, blocks: list[Block], tile_res: dict, georef, opts, merged_laz: bool = True) -> dict:
     import rasterio
 
-    from .dsm import FILLED, MEASURED, colour_relief, hillshade, write_png
+    from .dsm import FILLED, SUPPORTED, colour_relief, has_measurement, hillshade, write_png
 
     tiles = tile_res["tiles"]
     dsm_tiles = [out / t["dsm"] for t in tiles if t["dsm"]]
@@ -970,7 +977,7 @@ def _merge_products(out: Path, blocks: list[Block], tile_res: dict, georef, opts
         bounds, shape, gsd = tuple(ds.bounds), ds.shape, ds.res[0]
     with rasterio.open(out / "dsm_mask.tif") as ds:
         m = ds.read(1)
-    n_meas, n_fill = int((m == MEASURED).sum()), int((m == FILLED).sum())
+    n_meas, n_fill, n_sup = int(has_measurement(m).sum()), int((m == FILLED).sum()), int((m == SUPPORTED).sum())
     if h.size <= 50_000_000:  # the quick looks need the whole raster in memory
         height = h.filled(np.nan).astype(np.float32)
         shade = hillshade(height, gsd)
@@ -984,7 +991,7 @@ def _merge_products(out: Path, blocks: list[Block], tile_res: dict, georef, opts
                 shape[0], shape[1], gsd, len(dsm_tiles), n_points,
                 "fused.laz" if laz and merged_laz else "the LAZ tiles (no merged file)")
     return {"dsm": {"crs": georef.crs, "gsd": gsd, "bounds": bounds, "shape": shape, "completeness": n_meas / total,
-                    "filled_fraction": n_fill / total}, "n_points": n_points}
+                    "filled_fraction": n_fill / total, "supported_fraction": n_sup / total}, "n_points": n_points}
 
 
 def _report(images, out, opts, device, blocks_doc, merged, georef, stages, core_centres, meshed=None) -> dict:
@@ -1014,7 +1021,8 @@ def _report(images, out, opts, device, blocks_doc, merged, georef, stages, core_
         "points": merged["n_points"],
         "dsm": {"crs": merged["dsm"]["crs"], "frame": georef.details.get("frame"), "gsd_m": merged["dsm"]["gsd"],
                 "extent": merged["dsm"]["bounds"], "shape": merged["dsm"]["shape"],
-                "completeness": merged["dsm"]["completeness"], "filled_fraction": merged["dsm"]["filled_fraction"]},
+                "completeness": merged["dsm"]["completeness"], "filled_fraction": merged["dsm"]["filled_fraction"],
+                "supported_fraction": merged["dsm"].get("supported_fraction", 0.0)},
         "mesh": None if meshed is None else {"triangles": meshed["triangles"], "merged": meshed["merged"]},
         "products": sorted(p for p in ("fused.laz", "dsm.tif", "dsm_uncertainty.tif", "dsm_mask.tif",
                                        "dsm_hillshade.png", "mesh.ply", "mesh.glb", "blocks.json", "georef.json",

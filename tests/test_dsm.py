@@ -7,12 +7,14 @@ import pytest
 import rasterio
 from PIL import Image
 
-from sdlmvs_colmap.dsm import (FILLED, MEASURED, NODATA, DsmOptions, Raster, fill_gaps, hillshade,
-                               make_dsm, rasterize, survey_footprint, write_cog)
+from sdlmvs_colmap.dsm import (FILLED, MEASURED, NODATA, SUPPORTED, DsmOptions, Raster, add_support, fill_gaps,
+                               hillshade, make_dsm, rasterize, survey_footprint, write_cog)
 from sdlmvs_colmap.errors import SdlmvsError
 from sdlmvs_colmap.fusion import fuse
 
-from _dense_fixture import EPSG, OFFSET, gt_height, write_dense_workspace
+from sdlmvs_colmap.io.colmap_bin import read_array, write_array
+
+from _dense_fixture import ALTITUDE, BOX, EPSG, OFFSET, gt_height, write_dense_workspace
 
 
 @pytest.fixture(scope="module")
@@ -57,7 +59,7 @@ def test_uncertainty_propagates_sigma_and_confidence(dsm):
         assert u.transform == d.transform and u.crs == d.crs and m.transform == d.transform
         unc, mask = u.read(1), m.read(1)
         gt = _gt_on(d)
-    assert set(np.unique(mask)) <= {0, MEASURED, FILLED}
+    assert set(np.unique(mask)) <= {0, MEASURED, FILLED, SUPPORTED}
     assert np.all((unc == NODATA) == (mask == 0))
     # Flat measured cells: sigma_z 0.05 m at confidence 0.9 -> sqrt(0.05^2 / 0.9), no spread.
     flat = (mask == MEASURED) & (gt == OFFSET[2])
@@ -106,6 +108,72 @@ def test_fill_gaps_fills_holes_not_the_outside():
     # Filled uncertainty adds the corner-height spread of the triangle to the interpolated 0.1.
     assert np.all(linear.uncertainty[8:12, 8:12] > 0.1)
     assert np.all(linear.uncertainty[8:12, 8:12] < np.hypot(0.1, 3.75 / 2))
+
+
+def test_rasterize_onto_a_grid_and_add_support():
+    grid = rasterize(np.array([[0.5, 0.5, 1.0], [3.5, 2.5, 1.0]]), np.zeros(2), np.ones(2), gsd=1.0)
+    assert grid.height.shape == (3, 4) and (grid.x0, grid.y1) == (0.0, 3.0)
+    # the same cells; the point outside the grid is dropped, not clamped onto its edge
+    pts = np.array([[1.5, 1.5, 7.0], [0.5, 0.5, 9.0], [9.0, 1.5, 5.0]])
+    s = rasterize(pts, np.zeros(3), np.ones(3), gsd=5.0, grid=grid)
+    assert s.height.shape == grid.height.shape and (s.x0, s.y1, s.gsd) == (grid.x0, grid.y1, grid.gsd)
+    assert s.height[1, 1] == 7.0 and s.height[2, 0] == 9.0 and int((s.mask == MEASURED).sum()) == 2
+    empty = rasterize(pts[2:], np.zeros(1), np.ones(1), gsd=1.0, grid=grid)
+    assert not empty.mask.any()
+    # only the empty cells take the support; a measured cell keeps its own height
+    r = add_support(grid, s)
+    assert r.height[1, 1] == 7.0 and r.mask[1, 1] == SUPPORTED
+    assert r.height[2, 0] == 1.0 and r.mask[2, 0] == MEASURED
+    with pytest.raises(SdlmvsError, match="grid"):
+        add_support(grid, rasterize(pts, np.zeros(3), np.ones(3), gsd=1.0))
+    # with an uncertainty limit, an uncertain support cell (sigma 1 m) stays empty
+    unsure = rasterize(pts, np.array([1.0, 0.0, 0.0]), np.ones(3), gsd=1.0, grid=grid)
+    assert add_support(grid, unsure, max_uncertainty=0.5).mask[1, 1] == 0
+    assert add_support(grid, unsure, max_uncertainty=2.0).mask[1, 1] == SUPPORTED
+
+
+def test_fill_uses_supported_cells_as_data():
+    yy, xx = np.mgrid[0:20, 0:20].astype(np.float32)
+    plane = 0.5 * xx + 0.25 * yy
+    mask = np.full((20, 20), MEASURED, np.uint8)
+    mask[6:14, 6:14] = SUPPORTED  # a supported ring around a hole
+    mask[8:12, 8:12] = 0
+    height = np.where(mask > 0, plane, np.nan).astype(np.float32)
+    unc = np.where(mask > 0, 0.1, np.nan).astype(np.float32)
+    r = fill_gaps(Raster(height, unc, mask, 0.0, 20.0, 1.0))
+    assert np.all(r.mask[8:12, 8:12] == FILLED) and np.all(r.mask[6:8, 6:14] == SUPPORTED)
+    np.testing.assert_allclose(r.height[8:12, 8:12], plane[8:12, 8:12], atol=1e-4)
+
+
+def test_support_cloud_keeps_a_roof_only_two_views_agree_on(tmp_path):
+    """Four of six views have noisy roofs: fusion's three agreeing views never meet there, so
+    without support the roof is a hole filled at the ground; the two good views agree on it."""
+    root = write_dense_workspace(tmp_path / "ws")
+    rng = np.random.default_rng(0)
+    roof_depth = ALTITUDE - BOX[4]
+    for path in sorted((root / "dense" / "stereo" / "depth_maps").glob("*.bin"))[2:]:
+        d = read_array(path).copy()
+        roof = np.abs(d - roof_depth) < 1e-3
+        d[roof] += rng.uniform(3.0, 9.0, int(roof.sum())).astype(np.float32)
+        write_array(path, d)
+    x0, y0, x1, y1, top = BOX
+
+    def roof_cells(res):
+        with rasterio.open(res.dsm) as ds, rasterio.open(res.mask) as m:
+            h, mask = ds.read(1), m.read(1)
+            rows, cols = rasterio.transform.rowcol(ds.transform, [x0 + 3 + OFFSET[0], x1 - 3 + OFFSET[0]],
+                                                   [y1 - 3 + OFFSET[1], y0 + 3 + OFFSET[1]])
+        inner = (slice(rows[0], rows[1] + 1), slice(cols[0], cols[1] + 1))
+        return h[inner] - OFFSET[2], mask[inner]
+
+    without = make_dsm(root, tmp_path / "plain.tif", DsmOptions(gsd=1.0, support_min_views=None, images=False))
+    h, mask = roof_cells(without)
+    assert np.all(mask == FILLED) and np.all(h < 2.0)  # the roof became ground
+    assert without.supported_fraction == 0.0
+    res = make_dsm(root, tmp_path / "support.tif", DsmOptions(gsd=1.0, images=False))
+    h, mask = roof_cells(res)
+    assert np.all(mask == SUPPORTED) and np.allclose(h, top, atol=0.05)
+    assert 0 < res.supported_fraction < 0.2 and res.completeness > without.completeness
 
 
 def test_survey_fill_closes_open_gaps_inside_the_photos_footprint_only():

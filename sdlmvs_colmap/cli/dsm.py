@@ -34,6 +34,9 @@ def register(subparsers) -> None:
                    help="cell size in metres (default auto: the depth maps' ground sample distance)")
     p.add_argument("--percentile", type=float, default=d.percentile, help="per-cell height percentile")
     p.add_argument("--no-fill", action="store_true", help="leave gaps as nodata")
+    p.add_argument("--no-support", action="store_true",
+                   help=f"fill empty cells by interpolation only, not first from the cloud fused with "
+                        f"{d.support_min_views} agreeing views")
     p.add_argument("--no-survey-fill", action="store_true",
                    help="fill only holes enclosed by data, not open gaps inside the photos' footprint")
     p.add_argument("--survey-reach", type=float, default=d.survey_reach_m, metavar="M",
@@ -51,7 +54,8 @@ def run(args) -> int:
     from .fuse import fusion_options
 
     r = make_dsm(args.ws, args.output, DsmOptions(
-        gsd=args.gsd, percentile=args.percentile, fill=not args.no_fill, fill_survey=not args.no_survey_fill,
+        gsd=args.gsd, percentile=args.percentile, fill=not args.no_fill,
+        support_min_views=None if args.no_support else DsmOptions().support_min_views, fill_survey=not args.no_survey_fill,
         survey_reach_m=args.survey_reach, min_island_m2=args.min_island, points=args.points,
         fusion=fusion_options(args), images=not args.no_images))
     print(f"DSM {r.shape[1]}x{r.shape[0]} cells at {r.gsd:.3f} m, {r.crs}, "
