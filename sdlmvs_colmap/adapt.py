@@ -43,6 +43,7 @@ from .model.network import STAGE_SCALES
 from .model.warping import pixel_grid, ref_to_src, sample
 from .model.warping import project as project_h
 from .model.weights import load_model, weights_checksum
+from .train import autocast, resolve_precision
 from .views import ViewOptions, select_views
 
 
@@ -74,6 +75,9 @@ class AdaptOptions:
     seed: int = 0
     threads: int | None = None  # torch CPU threads (None: torch's default)
     device: str = "auto"
+    # network arithmetic: "auto" = bf16 autocast where it is fast (CPU AMX / AVX-512-BF16,
+    # CUDA with bf16), else fp32; the losses are float32 either way (bench/adapt_speed.py)
+    precision: str = "auto"
     view_options: ViewOptions = field(default_factory=ViewOptions)
 
 
@@ -299,11 +303,13 @@ def _batch(samples, device) -> dict:
     }
 
 
-def adapt_loss(model, batch: dict, opts: AdaptOptions) -> tuple[torch.Tensor, dict[str, float]]:
+def adapt_loss(model, batch: dict, opts: AdaptOptions, precision: str = "fp32") -> tuple[torch.Tensor, dict[str, float]]:
     """The weighted self-supervised loss of one batch of two samples (see the module
-    docstring) and its terms."""
-    out = model(batch["images"], batch["intrinsics"], batch["cam_from_world"], batch["depth_min"],
-                batch["depth_max"])
+    docstring) and its terms. The network runs under ``precision``'s autocast (resolved:
+    "fp32" or "bf16"), the losses in float32."""
+    with autocast(batch["images"].device, precision):
+        out = model(batch["images"], batch["intrinsics"], batch["cam_from_world"], batch["depth_min"],
+                    batch["depth_max"])
     K, T, depth = batch["intrinsics"], batch["cam_from_world"], out["depth"]
     N = K.shape[1]
     Hs = [ref_to_src(K[:, 0], T[:, 0], K[:, i], T[:, i]) for i in range(1, N)]
@@ -325,9 +331,17 @@ def _freeze_batchnorm(model) -> None:
             m.eval()
 
 
+def adapt_precision(precision: str, device: torch.device) -> str:
+    """``AdaptOptions.precision`` resolved to "fp32" or "bf16" (no fp16: adapt has no loss scaler)."""
+    if precision not in ("auto", "fp32", "bf16"):
+        raise SdlmvsError(f"adapt precision must be auto, fp32 or bf16, got {precision!r}")
+    resolved = resolve_precision(precision, device)
+    return "bf16" if resolved == "bf16" else "fp32"
+
+
 @torch.no_grad()
-def _held_loss(model, held: list[dict], opts: AdaptOptions) -> tuple[float, dict[str, float]]:
-    rows = [adapt_loss(model, b, opts) for b in held]
+def _held_loss(model, held: list[dict], opts: AdaptOptions, precision: str) -> tuple[float, dict[str, float]]:
+    rows = [adapt_loss(model, b, opts, precision) for b in held]
     return (float(np.mean([float(r[0]) for r in rows])),
             {k: float(np.mean([r[1][k] for r in rows])) for k in rows[0][1]})
 
@@ -349,6 +363,7 @@ def adapt(ws: Path, out: Path, opts: AdaptOptions | None = None) -> AdaptResult:
     dense = find_dense_workspace(ws)
     out = Path(out)
     device = resolve_device(o.device)
+    precision = adapt_precision(o.precision, torch.device(device))
     scene = _Scene(dense, o)
     torch.manual_seed(o.seed)
     model = load_model(o.weights, device=device)
@@ -356,29 +371,29 @@ def adapt(ws: Path, out: Path, opts: AdaptOptions | None = None) -> AdaptResult:
     held = [_batch(scene.draw(held_rng, o.views), device) for _ in range(o.held_crops)]
     model.train()
     _freeze_batchnorm(model)
-    loss_start, terms_start = _held_loss(model, held, o)
-    logger.info("adapting %s on %d images of %s for %.1f min (%s, crop %dx%d); held loss %.4f",
-                o.weights, len(scene.names), dense, o.minutes, device, *scene.crop, loss_start)
+    loss_start, terms_start = _held_loss(model, held, o, precision)
+    logger.info("adapting %s on %d images of %s for %.1f min (%s, %s, crop %dx%d); held loss %.4f",
+                o.weights, len(scene.names), dense, o.minutes, device, precision, *scene.crop, loss_start)
 
     optimizer = torch.optim.Adam(model.parameters(), lr=o.lr)
     rng = np.random.default_rng([o.seed, 0])
     curve, step, t_train = [], 0, time.monotonic()
     while time.monotonic() - t_train < 60 * o.minutes and (o.max_steps is None or step < o.max_steps):
-        loss, terms = adapt_loss(model, _batch(scene.draw(rng, o.views), device), o)
+        loss, terms = adapt_loss(model, _batch(scene.draw(rng, o.views), device), o, precision)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
         step += 1
         curve.append(float(loss.detach()))
         logger.debug("adapt step %d: loss %.4f %s", step, curve[-1], terms)
-    loss_end, terms_end = _held_loss(model, held, o)
+    loss_end, terms_end = _held_loss(model, held, o, precision)
     logger.info("adapted for %d steps; held loss %.4f -> %.4f", step, loss_start, loss_end)
 
     model.eval()
     base = model.config.to_dict()
     record = {"weights": None if o.weights is None else str(o.weights), "weights_sha256": weights_checksum(o.weights),
               "workspace": str(dense), "steps": step, "minutes": (time.monotonic() - t0) / 60,
-              "train_minutes": (time.monotonic() - t_train) / 60, "crop": list(scene.crop),
+              "train_minutes": (time.monotonic() - t_train) / 60, "crop": list(scene.crop), "precision": precision,
               "held_loss": {"start": loss_start, "end": loss_end},
               "held_terms": {"start": terms_start, "end": terms_end},
               # first / last tenth of the steps: the noisy per-crop training loss, smoothed

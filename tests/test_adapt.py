@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from _dense_fixture import nadir_pose, raycast, texture
-from sdlmvs_colmap.adapt import AdaptOptions, adapt, consistency_loss, photometric_loss
+from sdlmvs_colmap.adapt import AdaptOptions, adapt, adapt_precision, consistency_loss, photometric_loss
 from sdlmvs_colmap.cli import main
 from sdlmvs_colmap.densify import DensifyOptions, densify
 from sdlmvs_colmap.errors import SdlmvsError
@@ -64,16 +64,18 @@ def test_photometric_and_consistency_losses_vanish_at_the_true_depth(scene):
     assert float(consistency_loss(true * 1.05, d1, H01, 0.05)) > 0.02
 
 
-def test_adapt_lowers_its_loss_and_densify_uses_the_weights(scene, tmp_path):
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_adapt_lowers_its_loss_and_densify_uses_the_weights(scene, tmp_path, precision):
     root, _ = scene
     out = tmp_path / "w" / "adapted.pt"
     opts = AdaptOptions(minutes=60.0, max_steps=8, crop=(128, 96), max_size=320, lr=1e-3, held_crops=2,
-                        device="cpu")
+                        device="cpu", precision=precision)
     res = adapt(root, out, opts)
     assert res.steps == 8
     assert res.loss_end < res.loss_start
     record = json.loads((out.parent / "adapt.json").read_text())
     assert record["steps"] == 8 and record["held_loss"]["end"] == pytest.approx(res.loss_end)
+    assert record["precision"] == precision
     assert record["train_loss"]["start"] is not None
     ds = densify(root, DensifyOptions(views=3, max_size=160, weights=str(out), device="cpu"))
     assert len(ds.computed) == len(CENTRES) and ds.mean_valid_photometric > 0.5
@@ -87,6 +89,14 @@ def test_adapt_is_deterministic(scene, tmp_path):
     a = adapt(root, tmp_path / "a.pt", opts)
     b = adapt(root, tmp_path / "b" / "b.pt", opts)
     assert a.loss_end == b.loss_end
+
+
+def test_adapt_precision():
+    cpu = torch.device("cpu")
+    assert adapt_precision("fp32", cpu) == "fp32" and adapt_precision("bf16", cpu) == "bf16"
+    assert adapt_precision("auto", cpu) in ("fp32", "bf16")
+    with pytest.raises(SdlmvsError, match="precision"):
+        adapt_precision("fp16", cpu)
 
 
 def test_no_dense_workspace_is_a_one_line_error(tmp_path, capsys):

@@ -23,6 +23,8 @@ def register(subparsers) -> None:
     p.add_argument("--lr", type=float, default=d.lr, help="Adam learning rate")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--device", default=d.device, help="auto, cpu or cuda")
+    p.add_argument("--precision", choices=("auto", "fp32", "bf16"), default=d.precision,
+                   help="autocast: auto = bf16 on CPUs with AMX/AVX-512-BF16 and on CUDA, else fp32")
     p.set_defaults(func=run)
 
 
@@ -31,5 +33,5 @@ def run(args) -> int:
 
     adapt(args.ws, args.output, AdaptOptions(minutes=args.minutes, weights=args.weights, views=args.views,
                                              max_size=args.max_size, lr=args.lr, threads=args.threads,
-                                             device=args.device))
+                                             device=args.device, precision=args.precision))
     return 0
