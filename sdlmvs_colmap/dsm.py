@@ -259,11 +259,16 @@ def add_support(r: Raster, support: Raster, max_uncertainty: float | None = None
 
 def support_points(ws: DenseWorkspace, fusion: FusionOptions, min_views: int | None) -> FusedPoints | None:
     """The looser cloud of :attr:`DsmOptions.support_min_views` (outliers removed), or None
-    when it is off or would not be looser than ``fusion``."""
+    when it is off, would not be looser than ``fusion`` or cannot be made (a warning: the
+    DSM is then filled by interpolation alone)."""
     if min_views is None or min_views >= fusion.min_views:
         return None
     opts = replace(fusion, min_views=min_views)
-    return remove_outliers(fuse_points(ws, opts), opts.outlier_neighbors, opts.outlier_std)
+    try:
+        return remove_outliers(fuse_points(ws, opts), opts.outlier_neighbors, opts.outlier_std)
+    except SdlmvsError as e:
+        logger.warning("DSM: no %d-view support cloud (%s); holes are interpolated only", min_views, e)
+        return None
 
 
 def raster_with_support(r: Raster, support: FusedPoints | None, offset: np.ndarray, opts: "DsmOptions") -> Raster:

@@ -249,6 +249,21 @@ def test_images_and_points_input(ws, tmp_path):
     assert (mask == FILLED).any() and np.all(relief[mask == FILLED, 3] == 150)  # filled: half transparent
 
 
+def test_dsm_without_a_support_cloud_warns_and_fills(ws, tmp_path, monkeypatch, caplog):
+    import sdlmvs_colmap.dsm as dsm_module
+
+    fused = fuse(ws, tmp_path / "fused.ply")
+
+    def no_points(*args, **kwargs):
+        raise SdlmvsError("no point passed the consistency checks")
+
+    monkeypatch.setattr(dsm_module, "fuse_points", no_points)
+    with caplog.at_level("WARNING", logger="sdlmvs_colmap"):
+        res = make_dsm(ws, tmp_path / "d.tif", DsmOptions(points=fused.ply, gsd=1.0, images=False))
+    assert res.dsm.exists() and res.supported_fraction == 0.0 and res.filled_fraction > 0
+    assert any("support cloud" in r.getMessage() for r in caplog.records)
+
+
 def test_unreferenced_and_bad_inputs(tmp_path, ws):
     root = write_dense_workspace(tmp_path / "ws", crs=None)
     with pytest.raises(SdlmvsError, match="not georeferenced"):
