@@ -54,8 +54,9 @@ class DensifyOptions:
     filesystem every node sees). ``workers``: processes on this machine otherwise
     (:mod:`sdlmvs_colmap.pool`), the cores split between them; None picks one per core, at
     most 4, on a CPU with four images a worker to do (each holds its own network and bands).
-    ``precision``: "fp32", or "bf16" to run the network under bfloat16 autocast (depths
-    within millimetres of fp32, ``tests/test_bf16.py``; only slightly faster on the CPU).
+    ``precision``: "fp32", "bf16" (the network under bfloat16 autocast: depths within
+    millimetres of fp32, ``tests/test_bf16.py``) or "auto": bf16 on CPUs with AMX or
+    AVX-512-BF16 (1.1x faster there, ``bench/infer_speed.py``), fp32 elsewhere, CUDA included.
     ``volume_mb``: the memory bound of one network call: each stage's cost volume is built
     in horizontal bands of at most this many MiB (``SDLMVS.forward``); peak memory grows
     with it, not with ``max_size``. None: whole maps (the most memory, no band overlap).
@@ -77,7 +78,7 @@ class DensifyOptions:
     # as FusionOptions.seeing): family-A oblique geometric maps fused, grid90 25.6 -> 31.2 %,
     # median 0.050 -> 0.054 m (bench/completeness.py --filter-seeing)
     filter_seeing: bool = True
-    precision: str = "fp32"
+    precision: str = "auto"
     volume_mb: float | None = 128.0
     view_options: ViewOptions = field(default_factory=ViewOptions)
     # "local" (a Ray instance for this run) or a running cluster's "host:port": the network
@@ -105,6 +106,17 @@ class DensifyResult:
     seconds_per_image: float  # network + writing, mean over computed images
     seconds: float
     device: str
+
+
+def inference_precision(precision: str, device: str) -> str:
+    """``DensifyOptions.precision`` resolved to "fp32" or "bf16" for ``device``."""
+    if precision not in ("auto", "fp32", "bf16"):
+        raise SdlmvsError(f"precision must be auto, fp32 or bf16, got {precision!r}")
+    if precision == "auto":
+        from .model.layers import cpu_has_fast_bf16
+
+        return "bf16" if device == "cpu" and cpu_has_fast_bf16() else "fp32"
+    return precision
 
 
 def find_dense_workspace(path: Path) -> Path:
@@ -450,6 +462,7 @@ def densify(ws: Path, opts: DensifyOptions = DensifyOptions(), model=None) -> De
     views = _views_from_model(rec)
     selections = select_views(rec, dataclasses.replace(opts.view_options, num_views=opts.views))
     device = resolve_device(opts.device)
+    precision = inference_precision(opts.precision, device)
     names = sorted(n for n, s in selections.items() if s.sources)
     no_sources = sorted(n for n, s in selections.items() if not s.sources)
     if not names:
@@ -460,8 +473,8 @@ def densify(ws: Path, opts: DensifyOptions = DensifyOptions(), model=None) -> De
                 # the file's checksum too: retrained "default" weights must not reuse old maps
                 "weights_sha256": weights_checksum(opts.weights) if model is None else None,
                 "views": opts.views, "max_size": opts.max_size, "slab": opts.view_options.slab}
-    if opts.precision != "fp32":  # only then: fp32 workspaces of earlier versions stay valid
-        settings["precision"] = opts.precision
+    if precision != "fp32":  # only then: fp32 workspaces of earlier versions stay valid
+        settings["precision"] = precision
     for sub in _MAP_DIRS:
         sweep_temporaries(stereo / sub)  # leftovers of a killed run
     force = opts.force
@@ -483,7 +496,7 @@ def densify(ws: Path, opts: DensifyOptions = DensifyOptions(), model=None) -> De
     reused = [n for n in names if n not in todo]
     job = DensifyJob(dense=dense, views=views, selections=selections, max_size=opts.max_size,
                      device=device, weights=opts.weights, model=model, min_consistent=opts.min_consistent,
-                     max_reproj_px=opts.max_reproj_px, max_rel_depth=opts.max_rel_depth, precision=opts.precision,
+                     max_reproj_px=opts.max_reproj_px, max_rel_depth=opts.max_rel_depth, precision=precision,
                      volume_mb=opts.volume_mb, filter_seeing=opts.filter_seeing)
     to_filter = [n for n in names if refilter or n in todo or any(s in todo for s in selections[n].sources)
                  or not all(_paths(stereo, n)[k].exists() for k in _GEOMETRIC)]

@@ -27,6 +27,7 @@ from .errors import SdlmvsError
 from .io import whu
 from .model import SDLMVS, SDLMVSConfig
 from .model.data import DataOptions, WhuDataset
+from .model.layers import cpu_has_fast_bf16
 from .model.memory import reuse_freed_buffers
 from .model.weights import read_checkpoint
 
@@ -99,8 +100,7 @@ def resolve_precision(precision: str, device: torch.device) -> str:
     if precision == "auto":
         if device.type == "cuda":
             return "bf16" if torch.cuda.is_bf16_supported() else "fp16"
-        fast = torch.cpu._is_amx_tile_supported() or torch.cpu._is_avx512_bf16_supported()
-        return "bf16" if device.type == "cpu" and fast else "fp32"
+        return "bf16" if device.type == "cpu" and cpu_has_fast_bf16() else "fp32"
     if precision == "fp16" and device.type != "cuda":
         raise SdlmvsError("precision fp16 needs a CUDA device (use bf16 on the CPU)")
     return precision

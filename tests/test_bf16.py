@@ -111,3 +111,15 @@ def test_densify_infer_depth_bf16_option(tiny_whu):
     assert low.dtype == np.float32 and np.median(np.abs(low - ref)) <= 0.002 * span
     with pytest.raises(SdlmvsError):
         infer_depth(model, "cpu", *args, precision="fp16")
+
+
+def test_densify_precision_auto_is_bf16_only_where_it_is_fast():
+    from sdlmvs_colmap.densify import DensifyOptions, inference_precision
+    from sdlmvs_colmap.model.layers import cpu_has_fast_bf16
+
+    assert DensifyOptions().precision == "auto"
+    assert inference_precision("auto", "cpu") == ("bf16" if cpu_has_fast_bf16() else "fp32")
+    assert inference_precision("auto", "cuda") == "fp32"
+    assert inference_precision("fp32", "cpu") == "fp32" and inference_precision("bf16", "cuda") == "bf16"
+    with pytest.raises(SdlmvsError, match="precision"):
+        inference_precision("fp16", "cpu")

@@ -26,8 +26,8 @@ def register(subparsers) -> None:
     p.add_argument("--workers", type=int, default=None,
                    help="processes on this machine, the cores shared between them (default: one per core on a "
                         "CPU, at most 4, with four images a process to do; 1: this process only)")
-    p.add_argument("--precision", choices=("fp32", "bf16"), default=d.precision,
-                   help="network arithmetic (bf16: bfloat16 autocast)")
+    p.add_argument("--precision", choices=("auto", "fp32", "bf16"), default=d.precision,
+                   help="network arithmetic (bf16: bfloat16 autocast; auto: bf16 on CPUs with AMX/AVX-512-BF16)")
     p.add_argument("--volume-mb", type=float, default=d.volume_mb,
                    help="memory bound: cost volumes are built in bands of at most this many MiB "
                         "(0: whole maps, the most memory)")

@@ -48,6 +48,11 @@ class _OneDnnConv3d(torch.autograd.Function):
         return gx, gw, gb, None
 
 
+def cpu_has_fast_bf16() -> bool:
+    """True on CPUs with AMX or AVX-512-BF16, where oneDNN's bf16 kernels beat float32."""
+    return bool(torch.cpu._is_amx_tile_supported() or torch.cpu._is_avx512_bf16_supported())
+
+
 def cpu_autocast_bf16() -> bool:
     """True inside ``torch.autocast("cpu", dtype=torch.bfloat16)``."""
     return torch.is_autocast_enabled("cpu") and torch.get_autocast_dtype("cpu") == torch.bfloat16
