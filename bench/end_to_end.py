@@ -58,6 +58,7 @@ def main() -> None:
     ap.add_argument("--adapt", type=float, default=None, help="reconstruct --adapt MINUTES")
     ap.add_argument("--ray", default=None, metavar="ADDRESS|local",
                     help="reconstruct --ray (densify on Ray; peak RSS then misses the Ray workers)")
+    ap.add_argument("--precision", choices=("auto", "fp32", "bf16"), default=None, help="reconstruct --precision")
     ap.add_argument("--workers", type=int, default=None,
                     help="reconstruct --workers (densify's local processes; peak RSS is the largest one)")
     ap.add_argument("--from", dest="base", type=Path, default=None,
@@ -103,6 +104,7 @@ def main() -> None:
         cmd += ["--no-slab"] if args.no_slab else []
         cmd += ["--ray", args.ray] if args.ray else []
         cmd += ["--workers", str(args.workers)] if args.workers else []
+        cmd += ["--precision", args.precision] if args.precision else []
         proc = subprocess.run(cmd, capture_output=True, text=True)
         wall = time.perf_counter() - t0
         if proc.returncode != 0:
@@ -127,7 +129,7 @@ def main() -> None:
         "flight": {"family": args.family, "oblique": args.oblique or args.rig, "rig": args.rig,
                    "gps": args.gps, "seed": args.seed},
         "poses": args.poses,
-        "slab": not args.no_slab, "adapt_minutes": args.adapt, "ray": args.ray, "workers": args.workers, "images": args.images, "size": [width, height], "max_size": args.max_size, "views": args.views,
+        "slab": not args.no_slab, "adapt_minutes": args.adapt, "ray": args.ray, "workers": args.workers, "precision": args.precision, "images": args.images, "size": [width, height], "max_size": args.max_size, "views": args.views,
         "weights": args.weights, "weights_sha256": report["weights_sha256"],
         "seconds_total": None if wall is None else round(wall, 1),
         "seconds_per_stage": {k: round(v["seconds"], 1) for k, v in report["stages"].items()},

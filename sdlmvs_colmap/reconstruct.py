@@ -65,6 +65,7 @@ class ReconstructOptions:
     ray_workers: int | None = None  # None: one per ``ray_threads`` CPUs of the cluster
     ray_threads: int = 1
     workers: int | None = None  # densify's local processes (DensifyOptions.workers); None: auto
+    precision: str = "auto"  # the network's arithmetic in adapt and densify (DensifyOptions.precision)
     slab: bool = True  # per-pixel depth ranges from the scene slab (ViewOptions.slab)
     sfm: SfmOptions = field(default_factory=SfmOptions)
     fusion: FusionOptions = field(default_factory=FusionOptions)
@@ -271,11 +272,12 @@ def _run_stages(images: Path, out: Path, opts: ReconstructOptions, device: str, 
     if opts.adapt_minutes:
         weights = str(out / "adapt" / "weights.pt")
         stage(2, "adapt", lambda: adapt(out, Path(weights), AdaptOptions(
-            minutes=opts.adapt_minutes, weights=opts.weights, max_size=depth_size, device=device)))
+            minutes=opts.adapt_minutes, weights=opts.weights, max_size=depth_size, device=device,
+            precision=opts.precision)))
     dens = stage(3, "densify", lambda: densify(out, DensifyOptions(
         views=opts.views, max_size=depth_size, weights=weights, device=device, force=opts.force,
         ray=opts.ray, ray_workers=opts.ray_workers, ray_threads=opts.ray_threads, workers=opts.workers,
-        view_options=ViewOptions(slab=opts.slab))))
+        precision=opts.precision, view_options=ViewOptions(slab=opts.slab))))
     fus = stage(4, "fuse", lambda: fuse(out, out / "fused.ply", opts.fusion), optional=True)
     mes = stage(5, "mesh", lambda: mesh(out, out / "mesh.ply", MeshOptions(method=opts.mesh_method,
                                                                          fusion=opts.fusion)), optional=True)

@@ -701,11 +701,12 @@ def run_split(images: Path, out: Path, opts, device: str, state: Path) -> dict:
             # one adaptation, on the first block's photos and poses, serves every block: the
             # photos of one flight share camera, light and scene type
             r["adapt"] = _stage(bstate / "adapt.json", lambda ws=ws: adapt(ws, Path(weights), AdaptOptions(
-                minutes=opts.adapt_minutes, weights=opts.weights, max_size=depth_size, device=device)))
+                minutes=opts.adapt_minutes, weights=opts.weights, max_size=depth_size, device=device,
+                precision=opts.precision)))
         r["densify"] = _stage(bstate / "densify.json", lambda ws=ws: densify(ws, DensifyOptions(
             views=opts.views, max_size=depth_size, weights=weights, device=device, force=opts.force, ray=opts.ray,
             ray_workers=opts.ray_workers, ray_threads=opts.ray_threads, workers=opts.workers,
-            view_options=ViewOptions(slab=opts.slab))))
+            precision=opts.precision, view_options=ViewOptions(slab=opts.slab))))
         results.append(r)
     fuse_todo = todo("fuse")
     if opts.ray and len(fuse_todo) > 1:  # fusion is serial per block: the blocks side by side

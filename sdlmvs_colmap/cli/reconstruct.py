@@ -33,6 +33,9 @@ def register(subparsers) -> None:
     p.add_argument("--ray-threads", type=int, default=1, help="threads per Ray worker")
     p.add_argument("--workers", type=int, default=None,
                    help="densify's processes on this machine (default: one per core on a CPU, at most 4)")
+    p.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="auto",
+                   help="network arithmetic in adapt and densify (auto: bf16 autocast on CPUs with "
+                        "AMX/AVX-512-BF16, else fp32)")
     p.add_argument("--split", type=int, default=None, metavar="N",
                    help="large flights: overlapping blocks of about N photos each (SfM and densify per block, "
                         "products merged by area tile); flights of N photos or fewer run as one block")
@@ -54,7 +57,7 @@ def run(args) -> int:
     reconstruct(args.images, args.output, ReconstructOptions(
         views=args.views, max_size=args.max_size, depth_size=args.depth_size, device=args.device, dsm_gsd=args.dsm_gsd,
         weights=args.weights, force=args.force, mesh_method=args.mesh, adapt_minutes=args.adapt, ray=args.ray,
-        ray_workers=args.ray_workers, ray_threads=args.ray_threads, workers=args.workers, split=args.split, slab=not args.no_slab,
+        ray_workers=args.ray_workers, ray_threads=args.ray_threads, workers=args.workers, precision=args.precision, split=args.split, slab=not args.no_slab,
         split_options=SplitOptions(merged_laz=False) if args.no_merged_laz else None,
         sfm=SfmOptions(refine_intrinsics=not args.fixed_intrinsics, gcp_file=args.gcp,
                        georef=georef_options(args), focal_from_relative_altitude=args.focal_from_relative_altitude)))
