@@ -174,6 +174,13 @@ def test_support_cloud_keeps_a_roof_only_two_views_agree_on(tmp_path):
     h, mask = roof_cells(res)
     assert np.all(mask == SUPPORTED) and np.allclose(h, top, atol=0.05)
     assert 0 < res.supported_fraction < 0.2 and res.completeness > without.completeness
+    # the CLI's --no-support is the plain fill
+    cli = tmp_path / "cli.tif"
+    p = subprocess.run([sys.executable, "-m", "sdlmvs_colmap", "dsm", str(root), "-o", str(cli), "--gsd", "1",
+                        "--no-support", "--no-images"], capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    with rasterio.open(tmp_path / "cli_mask.tif") as m, rasterio.open(without.mask) as ref:
+        np.testing.assert_array_equal(m.read(1), ref.read(1))
 
 
 def test_survey_fill_closes_open_gaps_inside_the_photos_footprint_only():
@@ -284,6 +291,7 @@ def test_cli(ws, tmp_path):
     bad = subprocess.run([sys.executable, "-m", "sdlmvs_colmap", "dsm", str(ws), "-o", str(out), "--gsd", "x"],
                          capture_output=True, text=True)
     assert bad.returncode == 2
+
 
 
 def test_low_fill_puts_occluded_ground_at_the_ground():
