@@ -1043,7 +1043,9 @@ def _report(images, out, opts, device, blocks_doc, merged, georef, stages, core_
         "fused points": merged["n_points"],
         "mesh triangles": "n/a" if meshed is None else meshed["triangles"],
         "DSM GSD": f"{merged['dsm']['gsd']:.3f} m",
-        "DSM completeness": f"{100 * merged['dsm']['completeness']:.1f} %",
+        "DSM completeness": (f"{100 * merged['dsm']['completeness']:.1f} % measured "
+                             f"({100 * merged['dsm'].get('supported_fraction', 0.0):.1f} % by two views only), "
+                             "the rest filled"),
         "CRS": georef.crs or "none (local frame)",
         "total time": f"{sum(stages.values()):.0f} s",
     }
