@@ -7,8 +7,9 @@ from pathlib import Path
 
 def machine() -> dict:
     """CPU model, cores this process may use, and whether it has AMX / AVX-512-BF16."""
+    from sdlmvs_colmap.model.layers import cpu_has_fast_bf16
+
     info = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
     model = next((line.split(":", 1)[1].strip() for line in info.splitlines() if line.startswith("model name")), None)
-    flags = set(next((line.split(":", 1)[1].split() for line in info.splitlines() if line.startswith("flags")), []))
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    return {"cpu": model, "cores": cores, "amx_or_avx512_bf16": bool(flags & {"amx_tile", "avx512_bf16"})}
+    return {"cpu": model, "cores": cores, "amx_or_avx512_bf16": cpu_has_fast_bf16()}

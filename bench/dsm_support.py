@@ -5,8 +5,8 @@
 WORK is an ``end_to_end.py --work`` folder. The DSM is rebuilt from the run's own
 ``out/fused.ply`` (no network, no refusion of the main cloud) once per value of
 ``--support-views`` (0: off, interpolation only; N: empty cells first take the cloud fused
-with N agreeing views) and ``--max-uncertainty`` (its cells up to that uncertainty), written to ``WORK/dsm_support/``, and scored against the truth over
-the inner footprint as ``end_to_end.py`` scores ``out/dsm.tif`` (completeness@1 m, median
+with N agreeing views) and ``--max-uncertainty`` (its cells up to that uncertainty), written
+to ``WORK/dsm_support/``, and scored against the truth over the inner footprint as ``end_to_end.py`` scores ``out/dsm.tif`` (completeness@1 m, median
 |dz|), with ``dsm_breakdown.py``'s split by ground / raised cells. Tune on family A; report
 family B with the chosen value only. Prints JSON.
 """

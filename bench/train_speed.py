@@ -90,6 +90,8 @@ def main():
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--top", type=int, default=8)
     args = ap.parse_args()
+    from sdlmvs_colmap.model.layers import cpu_has_fast_bf16
+
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     with tempfile.TemporaryDirectory() as tmp:
@@ -100,7 +102,7 @@ def main():
             data = Path(tmp) / "whu"
             write_whu_dataset(data, scenes=1, views=5, seed=5000, options=WhuOptions(samples_per_scene=4))
         out = {"threads": args.threads, "crop": list(args.crop), "views": f"{args.min_views}-{args.views}",
-               "cpu_bf16": bool(torch.cpu._is_amx_tile_supported() or torch.cpu._is_avx512_bf16_supported()),
+               "cpu_bf16": cpu_has_fast_bf16(),
                "torch": torch.__version__,
                "models": {str(w): bench_model(w, data, args) for w in args.weights}}
     print(json.dumps(out, indent=1))

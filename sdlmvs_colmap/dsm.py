@@ -239,6 +239,12 @@ def delaunay_2d(points: np.ndarray):
     return tri
 
 
+def completeness_text(dsm: dict) -> str:
+    """The report summary's line for a DSM entry (``completeness``, ``supported_fraction``)."""
+    return (f"{100 * dsm['completeness']:.1f} % measured ({100 * dsm.get('supported_fraction', 0.0):.1f} % "
+            "by two views only), the rest filled")
+
+
 def has_measurement(mask: np.ndarray) -> np.ndarray:
     """Cells measured by either cloud (mask MEASURED or SUPPORTED)."""
     return (mask == MEASURED) | (mask == SUPPORTED)

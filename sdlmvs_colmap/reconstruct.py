@@ -27,7 +27,7 @@ from . import __version__, logger
 from .adapt import AdaptOptions, adapt
 from .atomic import sweep_temporaries, write_json
 from .densify import DensifyOptions, densify, resolve_device
-from .dsm import DsmOptions, make_dsm
+from .dsm import DsmOptions, completeness_text, make_dsm
 from .errors import SdlmvsError
 from .fusion import FusionOptions, fuse
 from .gcp import load_gcps
@@ -335,9 +335,7 @@ def _finish(images, out, opts, device, sfm_res, dens, fus, mes, dsm, stages, geo
         "fused points": "n/a" if fus is None else fus["n_points"],
         "mesh triangles": "n/a" if mes is None else mes["n_triangles"],
         "DSM GSD": "n/a" if dsm is None else f"{dsm['gsd']:.3f} m",
-        "DSM completeness": "n/a" if dsm is None else (
-            f"{100 * dsm['completeness']:.1f} % measured ({100 * dsm.get('supported_fraction', 0.0):.1f} % "
-            "by two views only), the rest filled"),
+        "DSM completeness": "n/a" if dsm is None else completeness_text(dsm),
         "CRS": georef.get("crs") or f"none ({georef.get('frame', 'colmap')} frame)",
         "georeferenced from": ", ".join(georef.get("sources_used", [])) or "n/a",
         "tilt uncertainty": "n/a" if georef.get("tilt_sigma_deg") is None else f"{georef['tilt_sigma_deg']:.3f} deg",

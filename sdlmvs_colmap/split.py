@@ -996,6 +996,7 @@ def _merge_products(out: Path, blocks: list[Block], tile_res: dict, georef, opts
 
 
 def _report(images, out, opts, device, blocks_doc, merged, georef, stages, core_centres, meshed=None) -> dict:
+    from .dsm import completeness_text
     from .reconstruct import _jsonable
     from .report import write_report
 
@@ -1043,9 +1044,7 @@ def _report(images, out, opts, device, blocks_doc, merged, georef, stages, core_
         "fused points": merged["n_points"],
         "mesh triangles": "n/a" if meshed is None else meshed["triangles"],
         "DSM GSD": f"{merged['dsm']['gsd']:.3f} m",
-        "DSM completeness": (f"{100 * merged['dsm']['completeness']:.1f} % measured "
-                             f"({100 * merged['dsm'].get('supported_fraction', 0.0):.1f} % by two views only), "
-                             "the rest filled"),
+        "DSM completeness": completeness_text(merged["dsm"]),
         "CRS": georef.crs or "none (local frame)",
         "total time": f"{sum(stages.values()):.0f} s",
     }

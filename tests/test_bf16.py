@@ -16,7 +16,7 @@ import torch
 from sdlmvs_colmap.errors import SdlmvsError
 from sdlmvs_colmap.model import SDLMVSConfig, load_model
 from sdlmvs_colmap.model.data import DataOptions, WhuDataset
-from sdlmvs_colmap.model.layers import Conv3d
+from sdlmvs_colmap.model.layers import Conv3d, cpu_has_fast_bf16
 from sdlmvs_colmap.train import autocast, resolve_precision, train_step
 
 CPU = torch.device("cpu")
@@ -75,8 +75,7 @@ def test_conv3d_bf16_path_matches_fp32():
 
 
 def test_resolve_precision():
-    fast = torch.cpu._is_amx_tile_supported() or torch.cpu._is_avx512_bf16_supported()
-    assert resolve_precision("auto", CPU) == ("bf16" if fast else "fp32")
+    assert resolve_precision("auto", CPU) == ("bf16" if cpu_has_fast_bf16() else "fp32")
     assert resolve_precision("fp32", CPU) == "fp32"
     with pytest.raises(SdlmvsError):
         resolve_precision("fp16", CPU)
@@ -115,7 +114,6 @@ def test_densify_infer_depth_bf16_option(tiny_whu):
 
 def test_densify_precision_auto_is_bf16_only_where_it_is_fast():
     from sdlmvs_colmap.densify import DensifyOptions, inference_precision
-    from sdlmvs_colmap.model.layers import cpu_has_fast_bf16
 
     assert DensifyOptions().precision == "auto"
     assert inference_precision("auto", "cpu") == ("bf16" if cpu_has_fast_bf16() else "fp32")
