@@ -70,15 +70,22 @@ def test_zero_offsets_uniform_weights_equal_plain_warp(mode):
     assert torch.all(logit == 0)
 
 
-def test_pss_off_is_variance_of_plain_warps():
-    torch.manual_seed(1)
-    h, w, C, D = 16, 16, 3, 4
+def _two_sources(seed, h, w, C, D):
+    """Random features of a reference and two sources on a stereo rig, their transforms and
+    D planes from 8 to 12 m."""
+    torch.manual_seed(seed)
     K, T_ref, T_src = _stereo_pair(h, w)
     T2 = T_src.clone()
     T2[0, 3] = 1.5
     Hs = [ref_to_src(K[None], T_ref[None], K[None], T[None]) for T in (T_src, T2)]
     ref, s1, s2 = (torch.randn(1, C, h, w) for _ in range(3))
     hyps = torch.linspace(8.0, 12.0, D).view(1, D, 1, 1).expand(1, D, h, w)
+    return ref, s1, s2, Hs, hyps
+
+
+def test_pss_off_is_variance_of_plain_warps():
+    h, w, C, D = 16, 16, 3, 4
+    ref, s1, s2, Hs, hyps = _two_sources(1, h, w, C, D)
     vol = PSS(C, mode="off")(ref, [s1, s2], Hs, hyps, hyps.mean(1))
     stack = torch.stack([ref[:, :, None].expand(-1, -1, D, -1, -1),
                          homography_warp(s1, Hs[0], hyps), homography_warp(s2, Hs[1], hyps)])
@@ -138,8 +145,9 @@ def test_reduce_pss_keeps_the_output_when_dropped_points_carry_no_weight():
 
 
 def test_hand_written_backwards_match_autograd():
-    """The variance, point-mix and view-mix functions have their own backward passes (speed)."""
-    from sdlmvs_colmap.model.pss import _PointMix, _Variance, _ViewMix
+    """The variance, point-mix, view-mix and group-correlation functions have their own
+    backward passes (speed)."""
+    from sdlmvs_colmap.model.pss import _GroupCorrelation, _PointMix, _Variance, _ViewMix
 
     torch.manual_seed(3)
     d = dict(dtype=torch.double, requires_grad=True)
@@ -148,6 +156,10 @@ def test_hand_written_backwards_match_autograd():
         assert torch.autograd.gradcheck(_Variance.apply, (first, *ys))
     assert torch.autograd.gradcheck(_PointMix.apply, (torch.randn(1, 2, 3, 4, 5, 6, **d), torch.rand(1, 3, 5, 6, **d)))
     assert torch.autograd.gradcheck(_ViewMix.apply, (torch.rand(1, 3, 5, 6, **d), torch.randn(1, 2, 5, 6, **d), *ys))
+    ys = [torch.randn(1, 4, 3, 5, 6, **d) for _ in range(2)]
+    for first in (torch.randn(1, 4, 1, 5, 6, **d), torch.randn(1, 4, 3, 5, 6, **d)):
+        for weights in (None, torch.rand(1, 2, 5, 6, **d) * 0.5):
+            assert torch.autograd.gradcheck(_GroupCorrelation.apply, (2, first, weights, *ys))
 
 
 @pytest.mark.parametrize("mode,visibility", [("both", False), ("3d", False), ("2d", False),
@@ -198,3 +210,80 @@ def test_visibility_ignores_a_source_that_sees_nothing(mode):
             torch.testing.assert_close(with_away, alone, atol=1e-5, rtol=1e-4)
             pss.visibility = False
             assert (pss(ref, [src, other], [H_src, H_away], hyps, centre) - alone).abs().max() > 0.1
+
+
+def test_pss_off_group_correlation_is_mean_of_grouped_products():
+    """``groups``: the cost is the mean over sources of the per-group mean of ref * Y_i."""
+    from sdlmvs_colmap.model.pss import group_correlation
+
+    h, w, C, D, G = 16, 16, 6, 4, 3
+    ref, s1, s2, Hs, hyps = _two_sources(6, h, w, C, D)
+    vol = PSS(C, mode="off", groups=G)(ref, [s1, s2], Hs, hyps, hyps.mean(1))
+    assert vol.shape == (1, G, D, h, w)
+    ys = [homography_warp(s, H, hyps) for s, H in zip((s1, s2), Hs)]
+    expected = torch.zeros(1, G, D, h, w)
+    for y in ys:
+        for g in range(G):
+            c = slice(g * C // G, (g + 1) * C // G)
+            expected[:, g] += (ref[:, c, None] * y[:, c]).mean(1) / len(ys)
+    torch.testing.assert_close(vol, expected, atol=1e-5, rtol=1e-4)
+    # a source equal to the reference correlates as the group's mean square, whatever D
+    self_corr = group_correlation(ref[:, :, None], [ref[:, :, None]], G)
+    torch.testing.assert_close(self_corr, (ref ** 2).view(1, G, C // G, h, w).mean(2)[:, :, None])
+
+
+@pytest.mark.parametrize("grad", [True, False])
+def test_group_correlation_compares_each_source_with_the_mix_without_it(grad):
+    """With PSS's view mixing, one source is compared with ``(F^_1 - w Y) / (1 - w)`` = ``F_1``:
+    the cost must not depend on the view weights (no ``w |Y|^2`` self term)."""
+    from sdlmvs_colmap.model.pss import group_correlation
+
+    torch.manual_seed(7)
+    h, w, C, D, G = 16, 24, 4, 5, 2
+    K, T_ref, T_src = _stereo_pair(h, w)
+    H = ref_to_src(K[None], T_ref[None], K[None], T_src[None])
+    ref, src = torch.randn(1, C, h, w), torch.randn(1, C, h, w)
+    hyps = torch.linspace(8.0, 14.0, D).view(1, D, 1, 1).expand(1, D, h, w).contiguous()
+    pss = PSS(C, mode="both", points=2, seed=3, groups=G)
+    with torch.no_grad():  # non-zero offsets and view logits
+        pss.head[-1].weight.normal_(0, 0.3)
+        pss.head[-1].bias.normal_(0, 0.3)
+        pss.ref_logit.bias.fill_(-1.0)
+    with torch.set_grad_enabled(grad):
+        vol = pss(ref, [src], [H], hyps, hyps.mean(1))
+        y, _ = pss.sample_source(ref, src, H, hyps, hyps.mean(1))
+        expected = group_correlation(ref[:, :, None], [y], G)
+    assert vol.shape == (1, G, D, h, w) and expected.abs().mean() > 0.01
+    torch.testing.assert_close(vol, expected, atol=1e-5, rtol=1e-4)
+
+
+def test_group_correlation_network_trains_and_infers():
+    """``SDLMVSConfig(cost="gwc")``: the 3D U-Nets take G channels, training and inference
+    (with memory bands) run, and the config survives a checkpoint round trip."""
+    from sdlmvs_colmap.errors import SdlmvsError
+    from sdlmvs_colmap.model import SDLMVS, SDLMVSConfig
+
+    config = SDLMVSConfig(cost="gwc", cost_groups=(4, 2, 2), pss_stages=(1, 2), pss_points=2)
+    net = SDLMVS(config)
+    assert [r.c0[0].in_channels for r in net.regularization] == [4, 2, 2]
+    assert SDLMVSConfig.from_dict(config.to_dict()) == config
+    old = {k: v for k, v in config.to_dict().items() if k not in ("cost", "cost_groups")}
+    assert SDLMVSConfig.from_dict(old).cost == "variance"   # checkpoints before the option
+    B, N, H, W = 1, 3, 64, 96
+    K = torch.tensor([[80.0, 0, (W - 1) / 2], [0, 80.0, (H - 1) / 2], [0, 0, 1]]).expand(B, N, 3, 3)
+    T = torch.eye(4).repeat(B, N, 1, 1)
+    T[:, 1, 0, 3], T[:, 2, 1, 3] = -2.0, 1.5
+    images = torch.rand(B, N, 3, H, W)
+    dmin, dmax = torch.tensor([8.0]), torch.tensor([20.0])
+    out = net(images, K, T, dmin, dmax)
+    sum(stage["depth"].mean() for stage in out["stages"]).backward()   # the cascade loss's terms
+    assert all(p.grad is not None for p in net.regularization.parameters())
+    net.eval()
+    with torch.no_grad():
+        whole = net(images, K, T, dmin, dmax)["depth"]
+        banded = net(images, K, T, dmin, dmax, volume_mb=0.05)["depth"]
+    assert torch.isfinite(whole).all() and ((whole >= 8.0) & (whole <= 20.0)).all()
+    torch.testing.assert_close(banded, whole, atol=1e-3, rtol=1e-4)
+    for bad in (dict(cost="ncc"), dict(cost="gwc", cost_groups=(3, 4, 4)), dict(cost="gwc", visibility=True)):
+        with pytest.raises(SdlmvsError):
+            SDLMVSConfig(**bad)

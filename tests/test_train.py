@@ -77,9 +77,12 @@ def test_train_cli_with_flight_augmentations(tiny_whu, tmp_path):
     # the shipped default's cheaper PSS layout is a CLI choice, stored in the config
     rc = main(["train", "--data", str(tiny_whu), "--out", str(tmp_path / "pss"), "--views", "3", "--steps", "1",
                "--crop", "64x32", "--pss-stages", "1,2", "--pss-points", "2", "--val-every", "100",
-               "--val-scenes", "1", "--val-crop", "64x32"])
+               "--val-scenes", "1", "--val-crop", "64x32", "--cost", "gwc", "--cost-groups", "4,2,2"])
     cfg = read_checkpoint(tmp_path / "pss" / "last.pt")["config"]
     assert rc == 0 and tuple(cfg["pss_stages"]) == (1, 2) and cfg["pss_points"] == 2
+    assert cfg["cost"] == "gwc" and tuple(cfg["cost_groups"]) == (4, 2, 2)
+    from sdlmvs_colmap.model import load_model
+    assert load_model(str(tmp_path / "pss" / "last.pt")).config.cost == "gwc"   # densify can use it
     with pytest.raises(SdlmvsError, match="min_views"):
         train(tiny_whu, tmp_path / "bad", TrainOptions(views=3, min_views=4, steps=1, crop=(64, 32)))
 

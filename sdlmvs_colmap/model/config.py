@@ -8,6 +8,7 @@ from ..errors import SdlmvsError
 
 PSS_MODES = ("off", "3d", "2d", "both")
 INTERVALS = ("clid", "sid", "uniform")
+COSTS = ("variance", "gwc")
 
 
 @dataclass
@@ -31,6 +32,10 @@ class SDLMVSConfig:
     pss_max_offset_px: float = 2.0      # bound of the 2D per-point offsets, pixels of the source
     pss_point_init_px: float = 1.0      # 2D points start at fixed random spots within this radius
     visibility: bool = False            # cost over the views that see each point (pss.py; ours)
+    # Cost volume: the paper's variance over the views, or a group-wise correlation (pss.py)
+    # with cost_groups channel groups per stage (the 3D U-Net then takes that many channels).
+    cost: str = "variance"
+    cost_groups: tuple[int, int, int] = (8, 4, 4)
     # DHD: range of stages 2 and 3 ("deformable" = D +- eta * sigma, else a fixed width).
     dhd_range: bool = True
     interval: str = "clid"
@@ -41,7 +46,7 @@ class SDLMVSConfig:
     seed: int = 0
 
     def __post_init__(self):
-        for name in ("planes", "feature_channels", "reg_channels", "loss_weights"):
+        for name in ("planes", "feature_channels", "reg_channels", "loss_weights", "cost_groups"):
             value = tuple(getattr(self, name))
             if len(value) != 3:
                 raise SdlmvsError(f"SDLMVSConfig.{name} needs 3 values (one per stage), got {value}")
@@ -60,6 +65,19 @@ class SDLMVSConfig:
             raise SdlmvsError(f"planes per stage must be multiples of 4, got {self.planes}")
         if self.pss_points < 1:
             raise SdlmvsError("pss_points must be >= 1")
+        if self.cost not in COSTS:
+            raise SdlmvsError(f"cost must be one of {COSTS}, got {self.cost!r}")
+        if self.cost == "gwc":
+            if any(g < 1 or c % g for g, c in zip(self.cost_groups, self.feature_channels)):
+                raise SdlmvsError(f"cost_groups {self.cost_groups} must divide feature_channels "
+                                  f"{self.feature_channels}")
+            if self.visibility:
+                raise SdlmvsError("cost='gwc' is implemented without visibility (an unseen sample "
+                                  "already correlates to zero)")
+
+    def cost_channels(self, stage: int) -> int:
+        """Channels of stage ``stage``'s (0-based) cost volume, the 3D U-Net's input."""
+        return self.cost_groups[stage] if self.cost == "gwc" else self.feature_channels[stage]
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

@@ -103,10 +103,11 @@ class SDLMVS(nn.Module):
         self.pss = nn.ModuleList(
             PSS(c, config.pss if k + 1 in config.pss_stages else "off", config.pss_points,
                 config.pss_max_shift_px, config.pss_max_shift_planes, config.pss_max_offset_px,
-                config.pss_point_init_px, seed=config.seed + k, visibility=config.visibility)
+                config.pss_point_init_px, seed=config.seed + k, visibility=config.visibility,
+                groups=config.cost_groups[k] if config.cost == "gwc" else None)
             for k, c in enumerate(config.feature_channels))
         self.regularization = nn.ModuleList(
-            CostRegularization(c, r) for c, r in zip(config.feature_channels, config.reg_channels))
+            CostRegularization(config.cost_channels(k), r) for k, r in enumerate(config.reg_channels))
         self.dhd = DHD(config)
 
     def forward(self, images: torch.Tensor, intrinsics: torch.Tensor, cam_from_world: torch.Tensor,
@@ -133,7 +134,9 @@ class SDLMVS(nn.Module):
                   for i in range(1, N)]
             with torch.autocast(images.device.type, enabled=False):
                 hyps, centre = self.dhd(k, depth_min, depth_max, (h, w), depth, sigma)
-            rows = band_rows(f.shape[2], hyps.shape[1], w, volume_mb)
+            # the correlation cost holds every source's volume at once (pss.py), variance one
+            held = f.shape[2] * (N - 1 if self.config.cost == "gwc" else 1)
+            rows = band_rows(held, hyps.shape[1], w, volume_mb)
             parts = [self._stage_band(k, f, Hs, hyps, centre, s0, s1, c0, c1)
                      for s0, s1, c0, c1 in bands(h, rows)]
             depth, sigma, conf = (torch.cat(maps, 1) for maps in zip(*parts))

@@ -16,6 +16,14 @@ Reading of the paper used here (its equations leave the tensor shapes open):
    weights ``w`` (softmax over the views). The cost volume is the variance of
    ``{F^_1, Y_2, ..., Y_N}``.
 
+Group-wise correlation (``SDLMVSConfig.cost = "gwc"``, our addition for issue 12's design
+question; the cost of GwcNet, Guo et al. 2019, as later MVS networks use it): the C channels are split into
+G groups and the cost is the mean over sources of the per-group mean of ``F^_1 * Y_i``,
+(B, G, D, h, w). Each source is compared with the reference mixed *without* it,
+``(F^_1 - w_i Y_i) / (1 - w_i)``: otherwise ``w_i |Y_i|^2`` would reward bright samples, not
+matching ones. A sample outside its source is zero and so correlates to zero ("no evidence"),
+where variance reads it as a feature.
+
 Visibility (``SDLMVSConfig.visibility``, our addition; off in the paper and in the stage-1-5
 weights): a source counts only where the frustum point projects inside it. The variance and
 the view weights of ``F^_1`` are then taken over the views that see each (plane, pixel),
@@ -51,10 +59,11 @@ class PSS(nn.Module):
 
     def __init__(self, channels: int, mode: str = "both", points: int = 4, max_shift_px: float = 2.0,
                  max_shift_planes: float = 1.0, max_offset_px: float = 2.0, point_init_px: float = 1.0,
-                 seed: int = 0, visibility: bool = False):
+                 seed: int = 0, visibility: bool = False, groups: int | None = None):
         super().__init__()
         self.mode = mode
         self.visibility = visibility
+        self.groups = groups  # None: variance cost; else group-wise correlation with this many groups
         self.use_3d = mode in ("3d", "both")
         self.use_2d = mode in ("2d", "both")
         self.points = points if self.use_2d else 1
@@ -80,7 +89,8 @@ class PSS(nn.Module):
 
     def forward(self, ref: torch.Tensor, srcs: list[torch.Tensor], Hs: list[torch.Tensor],
                 hyps: torch.Tensor, centre: torch.Tensor) -> torch.Tensor:
-        """Variance cost volume (B, C, D, h, w).
+        """Cost volume: variance (B, C, D, h, w), or with ``groups`` the group-wise
+        correlation (B, G, D, h, w).
 
         ref: (B, C, h, w) reference feature; srcs: N-1 source features (B, C, h, w);
         Hs: N-1 reference-to-source transforms (B, 4, 4) at this stage's resolution;
@@ -88,12 +98,14 @@ class PSS(nn.Module):
         predicted at.
         """
         n_views = len(srcs) + 1
-        if not torch.is_grad_enabled():
+        if self.groups is None and not torch.is_grad_enabled():
             return self._streamed(ref, srcs, Hs, hyps, centre)
         if self.visibility:
             return self._visible(ref, srcs, Hs, hyps, centre)
         if self.mode == "off":
             ys = (homography_warp(src, H, hyps) for src, H in zip(srcs, Hs))
+            if self.groups is not None:
+                return group_correlation(ref[:, :, None], list(ys), self.groups)
             return _variance(ref[:, :, None], ys, n_views)
         logits = [self.ref_logit(ref)[:, 0]]
         ys = []
@@ -101,7 +113,10 @@ class PSS(nn.Module):
             y, logit = self.sample_source(ref, src, H, hyps, centre)
             ys.append(y)
             logits.append(logit)
-        fused = _ViewMix.apply(torch.softmax(torch.stack(logits, 1), 1), ref, *ys)
+        w = torch.softmax(torch.stack(logits, 1), 1)
+        fused = _ViewMix.apply(w, ref, *ys)
+        if self.groups is not None:
+            return group_correlation(fused, ys, self.groups, w[:, 1:])
         return _variance(fused, ys, n_views)
 
     def _source(self, ref, src, H, hyps, centre, raw=None):
@@ -283,6 +298,84 @@ class _ViewMix(torch.autograd.Function):
         g_ys = [grad * weights[:, i, None, None] if ctx.needs_input_grad[i + 1] else None
                 for i in range(1, len(ys) + 1)]
         return (g_w, g_ref, *g_ys)
+
+
+def group_correlation(ref: torch.Tensor, ys: list[torch.Tensor], groups: int,
+                      weights: torch.Tensor | None = None) -> torch.Tensor:
+    """Group-wise correlation cost (B, G, D, h, w): the mean over the sources of
+    ``mean_{c in group g} ref_c * y_c``.
+
+    ref: (B, C, D or 1, h, w) reference feature (``F_1``, or PSS's mixed ``F^_1``); ys: the
+    N-1 source volumes (B, C, D, h, w); groups: G, a divisor of C. weights: (B, N-1, h, w),
+    the sources' shares of ``F^_1``; each source is then compared with
+    ``(F^_1 - w_i Y_i) / (1 - w_i)``, the reference mixed without it.
+    """
+    return _GroupCorrelation.apply(groups, ref, weights, *ys)
+
+
+class _GroupCorrelation(torch.autograd.Function):
+    """:func:`group_correlation` with a hand-written backward (autograd's chain of broadcast
+    products, divisions and group means costs several times the variance volume). Per source,
+    ``c_i = (a_i - w_i b_i) / (1 - w_i)`` with ``a_i = gmean(ref * y_i)`` and
+    ``b_i = gmean(y_i^2)`` (just ``a_i`` without weights); ``d c_i / d w_i = (a_i - b_i) / (1 - w_i)^2``.
+    Group sums run in at least float32 (bf16 features under autocast)."""
+
+    @staticmethod
+    def forward(ctx, groups, ref, weights, *ys):
+        dt = torch.promote_types(ref.dtype, torch.float32)
+        total, diffs = None, []
+        for i, y in enumerate(ys):
+            c = _group_mean(ref * y, groups).to(dt)
+            if weights is not None:
+                b = _group_mean(y * y, groups).to(dt)
+                if ctx.needs_input_grad[2]:
+                    diffs.append(c - b)  # a_i - b_i, for the weights' gradient
+                wi = weights[:, i, None, None].to(dt)
+                c = c.sub_(b.mul_(wi)).div_((1 - wi).clamp(min=1e-3))
+            total = c if total is None else total.add_(c)
+        ctx.groups, ctx.n = groups, len(ys)
+        ctx.save_for_backward(ref, weights, *ys, *diffs)
+        return total.div_(len(ys)).to(ref.dtype)
+
+    @staticmethod
+    def backward(ctx, grad):
+        ref, weights, *rest = ctx.saved_tensors
+        G, n = ctx.groups, ctx.n
+        ys, diffs = rest[:n], rest[n:]
+        k = ref.shape[1] // G
+        dt = torch.promote_types(ref.dtype, torch.float32)
+        grad = grad.to(dt)
+        ref_g = ref.unflatten(1, (G, k))  # (B, G, k, D or 1, h, w): grads broadcast over a group
+        g_ref, g_w, g_ys = None, [], []
+        for i, y in enumerate(ys):
+            y_g = y.unflatten(1, (G, k))
+            if weights is None:
+                gi = (grad / (n * k))[:, :, None]
+            else:
+                wi = weights[:, i, None, None].to(dt)
+                s = 1.0 / (1 - wi).clamp(min=1e-3)
+                gi = (grad * (s / (n * k)))[:, :, None]   # (B, G, 1, D, h, w)
+            if ctx.needs_input_grad[1]:
+                term = gi * y_g
+                if ref.shape[2] != y.shape[2]:            # a one-plane ref meets every plane
+                    term = term.sum(3, keepdim=True)
+                g_ref = term if g_ref is None else g_ref.add_(term)
+            if ctx.needs_input_grad[3 + i]:
+                g = gi * ref_g if weights is None else gi * (ref_g - 2 * wi[:, :, None] * y_g)
+                g_ys.append(g.flatten(1, 2).to(y.dtype))
+            else:
+                g_ys.append(None)
+            if weights is not None and ctx.needs_input_grad[2]:
+                unclamped = ((1 - wi) > 1e-3)[:, 0, 0]
+                g_w.append((grad * diffs[i]).flatten(1, 2).sum(1) * (s * s / n)[:, 0, 0] * unclamped)
+        g_w = torch.stack(g_w, 1).to(weights.dtype) if g_w else None
+        g_ref = None if g_ref is None else g_ref.flatten(1, 2).to(ref.dtype)
+        return (None, g_ref, g_w, *g_ys)
+
+
+def _group_mean(x: torch.Tensor, groups: int) -> torch.Tensor:
+    """(B, C, ...) -> (B, G, ...): the mean over each group of C / G channels."""
+    return x.unflatten(1, (groups, -1)).mean(2)
 
 
 def _variance(first: torch.Tensor, ys, n: int) -> torch.Tensor:
