@@ -5,7 +5,7 @@ at equal steps on the WHU-format test crops of family A (the training generator)
     nice -n 10 .venv/bin/python bench/cost_twins.py [--runs variance=training/twin_variance
         gwc=training/twin_gwc] [--steps 2500 5500] [--family both] [--views 3 5] [--limit 16]
 
-A run folder's step S is ``snapshots/step_00S.pt`` (model only, written every 250 steps), or
+A run folder's step S is ``snapshots/step_XXXXXX.pt`` (model only, written every 250 steps), or
 its ``last.pt`` when that holds step S. Per family, step and view count: the paper's four
 metrics of each run (``sdlmvs_colmap.evaluate``, also as ``seen``), the shipped reference and
 the floor once, and the ratios gwc / variance and each / floor. Each run's set-A validation
