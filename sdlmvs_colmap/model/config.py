@@ -75,9 +75,13 @@ class SDLMVSConfig:
                 raise SdlmvsError("cost='gwc' is implemented without visibility (an unseen sample "
                                   "already correlates to zero)")
 
+    def correlation_groups(self, stage: int) -> int | None:
+        """Channel groups of stage ``stage``'s (0-based) correlation cost; None for variance."""
+        return self.cost_groups[stage] if self.cost == "gwc" else None
+
     def cost_channels(self, stage: int) -> int:
         """Channels of stage ``stage``'s (0-based) cost volume, the 3D U-Net's input."""
-        return self.cost_groups[stage] if self.cost == "gwc" else self.feature_channels[stage]
+        return self.correlation_groups(stage) or self.feature_channels[stage]
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

@@ -104,7 +104,7 @@ class SDLMVS(nn.Module):
             PSS(c, config.pss if k + 1 in config.pss_stages else "off", config.pss_points,
                 config.pss_max_shift_px, config.pss_max_shift_planes, config.pss_max_offset_px,
                 config.pss_point_init_px, seed=config.seed + k, visibility=config.visibility,
-                groups=config.cost_groups[k] if config.cost == "gwc" else None)
+                groups=config.correlation_groups(k))
             for k, c in enumerate(config.feature_channels))
         self.regularization = nn.ModuleList(
             CostRegularization(config.cost_channels(k), r) for k, r in enumerate(config.reg_channels))
