@@ -91,6 +91,7 @@ def cascade_loss(outputs: dict, depth_gt: torch.Tensor, depth_min: torch.Tensor,
 
 
 PRECISIONS = ("auto", "fp32", "bf16", "fp16")
+MAX_SKIPPED = 20  # consecutive skipped updates that stop a run
 
 
 def resolve_precision(precision: str, device: torch.device) -> str:
@@ -113,8 +114,12 @@ def autocast(device: torch.device, precision: str):
 
 
 def train_step(model: SDLMVS, optimizer, scaler, batch: dict, device: torch.device, precision: str):
-    """One optimiser step on a batch; returns (loss, per-stage L1). The network runs under
-    :func:`autocast`, the loss in float32 (the depths leave the network in float32)."""
+    """One optimiser step on a batch; returns (loss, per-stage L1, stepped). The network runs
+    under :func:`autocast`, the loss in float32 (the depths leave the network in float32).
+    A non-finite loss or gradient skips the update (``stepped`` False), as fp16's GradScaler
+    does: one bad sample or kernel result would otherwise turn every weight and Adam moment NaN.
+    The BatchNorm statistics are put back too."""
+    buffers = [b.clone() for b in model.buffers()]
     with autocast(device, precision):
         out = model(batch["images"], batch["intrinsics"], batch["cam_from_world"], batch["depth_min"],
                     batch["depth_max"])
@@ -122,9 +127,17 @@ def train_step(model: SDLMVS, optimizer, scaler, batch: dict, device: torch.devi
                                    model.config.loss_weights)
     optimizer.zero_grad(set_to_none=True)
     scaler.scale(loss).backward()
+    if precision != "fp16":
+        grads = [p.grad for p in model.parameters() if p.grad is not None]
+        if not (torch.isfinite(loss) and all(torch.isfinite(g).all() for g in grads)):
+            optimizer.zero_grad(set_to_none=True)
+            with torch.no_grad():
+                for b, saved in zip(model.buffers(), buffers):
+                    b.copy_(saved)
+            return loss, per_stage, False
     scaler.step(optimizer)
     scaler.update()
-    return loss, per_stage
+    return loss, per_stage, True
 
 
 def _roots(data) -> list[Path]:
@@ -290,6 +303,7 @@ def train(data: str | os.PathLike | list, out_dir: str | os.PathLike, options: T
         write_json(out_dir / "history.json", history)
 
     model.train()
+    skipped = 0
     started = last_save = time.monotonic()
     items = _step_items(train_set, o.seed, step, o.steps, o.workers)
     bar = tqdm(total=o.steps, initial=step, desc=out_dir.name, unit="step", dynamic_ncols=True)
@@ -297,8 +311,15 @@ def train(data: str | os.PathLike | list, out_dir: str | os.PathLike, options: T
     try:
         while step < o.steps:
             b = _to(_batch(next(items)), device)
-            loss, per_stage = train_step(model, optimizer, scaler, b, device, precision)
+            loss, per_stage, stepped = train_step(model, optimizer, scaler, b, device, precision)
             step += 1
+            skipped = 0 if stepped else skipped + 1
+            if skipped:
+                logger.warning("step %d: non-finite loss or gradient, update skipped", step)
+            if skipped >= MAX_SKIPPED:
+                save()
+                raise SdlmvsError(f"{MAX_SKIPPED} steps in a row had a non-finite loss or gradient "
+                                  f"(step {step}); try --precision fp32")
             bar.update(1)
             bar.set_postfix(loss=f"{loss.item():.3f}", l1=f"{per_stage[-1]:.3f}")
             if val_set is not None and (step % o.val_every == 0 or step == o.steps):

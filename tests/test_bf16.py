@@ -121,3 +121,31 @@ def test_densify_precision_auto_is_bf16_only_where_it_is_fast():
     assert inference_precision("fp32", "cpu") == "fp32" and inference_precision("bf16", "cuda") == "bf16"
     with pytest.raises(SdlmvsError, match="precision"):
         inference_precision("fp16", "cpu")
+
+
+@pytest.fixture
+def one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # training runs one thread per net
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.mark.parametrize("shape", [(1, 4, 2, 32, 64), (1, 8, 2, 16, 32), (1, 16, 2, 8, 16)])
+def test_conv3d_bf16_weight_gradient_of_two_plane_volumes(shape, one_thread):
+    # torch 2.13's single-threaded oneDNN bf16 weight gradient of depth-2 volumes came out NaN
+    # or 1e36 on an AVX-512-BF16 CPU without AMX (AMD EPYC); stage 3's U-Net bottom is one
+    torch.manual_seed(0)
+    conv = Conv3d(shape[1], 16, 3, padding=1, bias=False)
+    for _ in range(4):
+        x = torch.randn(shape).abs().requires_grad_()  # as inside the net: input grads too
+        g = torch.randn(1, 16, *shape[2:]) * 1e-3
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            low = conv(x)
+        low.backward(g.to(low.dtype))
+        grad = conv.weight.grad.clone()
+        conv.weight.grad = None
+        conv(x).backward(g)
+        assert torch.isfinite(grad).all()
+        assert torch.allclose(grad, conv.weight.grad, rtol=0.05, atol=0.02 * conv.weight.grad.abs().max().item())
+        conv.weight.grad = None

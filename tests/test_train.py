@@ -6,7 +6,7 @@ from sdlmvs_colmap.errors import SdlmvsError
 from sdlmvs_colmap.model import SDLMVS, SDLMVSConfig
 from sdlmvs_colmap.model.data import DataOptions, WhuDataset
 from sdlmvs_colmap.model.weights import read_checkpoint
-from sdlmvs_colmap.train import TrainOptions, cascade_loss, train
+from sdlmvs_colmap.train import TrainOptions, cascade_loss, train, train_step
 
 
 def test_cascade_loss_weights_valid_pixels_only():
@@ -37,6 +37,25 @@ def test_overfits_one_tiny_sample(tiny_whu):
         opt.step()
         losses.append(loss.item())
     assert min(losses[-5:]) * 5 <= losses[0], losses
+
+
+def test_non_finite_gradients_skip_the_update(tiny_whu):
+    item = WhuDataset(tiny_whu, DataOptions(views=3, crop=(64, 32)))[0]
+    b = {k: v[None] for k, v in item.items() if torch.is_tensor(v)}
+    model = SDLMVS(SDLMVSConfig(planes=(8, 8, 4))).train()
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    scaler = torch.amp.GradScaler("cpu", enabled=False)
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    *_, stepped = train_step(model, opt, scaler, b, torch.device("cpu"), "fp32")
+    assert stepped
+    trained = {k: v.clone() for k, v in model.state_dict().items()}
+    assert any(not torch.equal(trained[k], v) for k, v in before.items())
+    bad = dict(b, images=b["images"].clone())
+    bad["images"][0, 1, :, 0, 0] = float("nan")      # one NaN pixel in a source
+    *_, stepped = train_step(model, opt, scaler, bad, torch.device("cpu"), "fp32")
+    assert not stepped
+    assert all(torch.equal(v, trained[k]) for k, v in model.state_dict().items())  # BatchNorm stats too
+    assert all(torch.isfinite(g["exp_avg"]).all() for g in opt.state.values())
 
 
 def test_train_resumes_and_embeds_config(tiny_whu, tmp_path):

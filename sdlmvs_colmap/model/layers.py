@@ -63,11 +63,21 @@ class Conv3d(nn.Conv3d):
     backward, see :class:`_OneDnnConv3d`). bfloat16 (CPU autocast) and other devices use
     PyTorch's kernels: for bf16 they are oneDNN already, forward and backward, and 2-4x
     faster than the float32 path above (the weight gradient as a forward convolution with a
-    volume-sized kernel is slow in bf16)."""
+    volume-sized kernel is slow in bf16). Exception: when training in bf16, volumes of depth
+    2 (the bottom of stage 3's U-Net) run in float32, because torch 2.13's single-threaded
+    oneDNN bf16 weight gradient of such volumes is NaN or 1e36 on AVX-512-BF16 CPUs without
+    AMX (tests/test_bf16.py); they are the smallest volumes of the network."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if (x.device.type == "cpu" and x.dtype == torch.float32 and not cpu_autocast_bf16()
-                and torch.backends.mkldnn.is_available()):
+        if x.device.type != "cpu" or not torch.backends.mkldnn.is_available():
+            return super().forward(x)
+        if cpu_autocast_bf16():
+            if not (x.shape[2] <= 2 and torch.is_grad_enabled()):
+                return super().forward(x)
+            x = x.float()
+            with torch.autocast("cpu", enabled=False):
+                return _OneDnnConv3d.apply(x.contiguous(), self.weight, self.bias, self.padding[0])
+        if x.dtype == torch.float32:
             return _OneDnnConv3d.apply(x.contiguous(), self.weight, self.bias, self.padding[0])
         return super().forward(x)
 
