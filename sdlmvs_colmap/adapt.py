@@ -43,7 +43,7 @@ from .model.network import STAGE_SCALES
 from .model.warping import pixel_grid, ref_to_src, sample
 from .model.warping import project as project_h
 from .model.weights import load_model, weights_checksum
-from .train import autocast, resolve_precision
+from .train import autocast, finite_gradients, resolve_precision
 from .views import ViewOptions, select_views
 
 
@@ -377,13 +377,17 @@ def adapt(ws: Path, out: Path, opts: AdaptOptions | None = None) -> AdaptResult:
 
     optimizer = torch.optim.Adam(model.parameters(), lr=o.lr)
     rng = np.random.default_rng([o.seed, 0])
-    curve, step, t_train = [], 0, time.monotonic()
+    curve, step, skipped, t_train = [], 0, 0, time.monotonic()
     while time.monotonic() - t_train < 60 * o.minutes and (o.max_steps is None or step < o.max_steps):
         loss, terms = adapt_loss(model, _batch(scene.draw(rng, o.views), device), o, precision)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        optimizer.step()
         step += 1
+        if not finite_gradients(model, loss):  # skip, as train does: NaN weights would densify nothing
+            skipped += 1
+            logger.warning("adapt step %d: non-finite loss or gradient, update skipped", step)
+            continue
+        optimizer.step()
         curve.append(float(loss.detach()))
         logger.debug("adapt step %d: loss %.4f %s", step, curve[-1], terms)
     loss_end, terms_end = _held_loss(model, held, o, precision)
@@ -392,7 +396,7 @@ def adapt(ws: Path, out: Path, opts: AdaptOptions | None = None) -> AdaptResult:
     model.eval()
     base = model.config.to_dict()
     record = {"weights": None if o.weights is None else str(o.weights), "weights_sha256": weights_checksum(o.weights),
-              "workspace": str(dense), "steps": step, "minutes": (time.monotonic() - t0) / 60,
+              "workspace": str(dense), "steps": step, "skipped_steps": skipped, "minutes": (time.monotonic() - t0) / 60,
               "train_minutes": (time.monotonic() - t_train) / 60, "crop": list(scene.crop), "precision": precision,
               "held_loss": {"start": loss_start, "end": loss_end},
               "held_terms": {"start": terms_start, "end": terms_end},

@@ -113,6 +113,12 @@ def autocast(device: torch.device, precision: str):
     return torch.autocast(device.type, dtype=dtype, enabled=precision != "fp32")
 
 
+def finite_gradients(model: torch.nn.Module, loss: torch.Tensor) -> bool:
+    """True when the loss and every parameter gradient are finite (after ``backward``)."""
+    return bool(torch.isfinite(loss)) and all(
+        bool(torch.isfinite(p.grad).all()) for p in model.parameters() if p.grad is not None)
+
+
 def train_step(model: SDLMVS, optimizer, scaler, batch: dict, device: torch.device, precision: str):
     """One optimiser step on a batch; returns (loss, per-stage L1, stepped). The network runs
     under :func:`autocast`, the loss in float32 (the depths leave the network in float32).
@@ -127,14 +133,12 @@ def train_step(model: SDLMVS, optimizer, scaler, batch: dict, device: torch.devi
                                    model.config.loss_weights)
     optimizer.zero_grad(set_to_none=True)
     scaler.scale(loss).backward()
-    if precision != "fp16":
-        grads = [p.grad for p in model.parameters() if p.grad is not None]
-        if not (torch.isfinite(loss) and all(torch.isfinite(g).all() for g in grads)):
-            optimizer.zero_grad(set_to_none=True)
-            with torch.no_grad():
-                for b, saved in zip(model.buffers(), buffers):
-                    b.copy_(saved)
-            return loss, per_stage, False
+    if precision != "fp16" and not finite_gradients(model, loss):
+        optimizer.zero_grad(set_to_none=True)
+        with torch.no_grad():
+            for b, saved in zip(model.buffers(), buffers):
+                b.copy_(saved)
+        return loss, per_stage, False
     scaler.step(optimizer)
     scaler.update()
     return loss, per_stage, True
