@@ -5,9 +5,10 @@ sees (+-2 rows) but less than the whole 3D U-Net's reach, so a band's depths dif
 whole-map pass where a far-away row would have tipped a plane. On the shipped weights the
 differences are tiny: we require median |d_band - d_whole| <= 0.05 % and the 99th percentile
 <= 0.5 % of the depth range (half the bf16 tolerance of ``test_bf16.py``), with every stage
-split into many bands.
+split into many bands, in float32 and under bf16 autocast.
 """
 import numpy as np
+import pytest
 import torch
 
 from sdlmvs_colmap.model import load_model
@@ -43,12 +44,28 @@ def test_shifted_transform_warps_a_band_like_the_whole_map():
     torch.testing.assert_close(band, whole[..., 12:24, :])
 
 
-def test_banded_depth_matches_the_whole_map(tiny_whu):
+def test_shifted_transform_keeps_float32_under_bf16_autocast():
+    # a drone photo's H: focal 800 px, a 20 m baseline at 80 m; a bf16 matmul would round it
+    K = torch.tensor([[[800.0, 0, 392], [0, 800, 296], [0, 0, 1]]])
+    T_src = torch.eye(4)[None].clone()
+    T_src[0, :3, 3] = torch.tensor([-20.0, 3.0, 0.5])
+    H = ref_to_src(K, torch.eye(4)[None], K, T_src)
+    S = torch.eye(4)[None].double()
+    S[0, 1, 2] = 36
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        shifted = shift_rows(H, 36)
+    assert shifted.dtype == torch.float32
+    torch.testing.assert_close(shifted.double(), H.double() @ S, rtol=1e-6, atol=1e-4)
+
+
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_banded_depth_matches_the_whole_map(tiny_whu, precision):
     item = WhuDataset(tiny_whu, DataOptions(views=5, crop=(256, 128)))[0]
     b = {k: v[None] for k, v in item.items() if torch.is_tensor(v)}
     model = load_model("default")
     args = (b["images"], b["intrinsics"], b["cam_from_world"], b["depth_min"], b["depth_max"])
-    with torch.no_grad():
+    # bf16: both passes in bf16 (densify's "auto" on CPUs with AMX / AVX-512-BF16)
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
         whole = model(*args)
         banded = model(*args, volume_mb=0.75)  # 4-row bands at stage 1, 12 at stage 3
     span = float(b["depth_max"][0] - b["depth_min"][0])

@@ -63,10 +63,13 @@ def bands(h: int, rows: int | None, halo: int = BAND_HALO):
 
 def shift_rows(H: torch.Tensor, rows: int) -> torch.Tensor:
     """``H`` (B, 4, 4) of :func:`ref_to_src` for a crop whose row 0 is row ``rows`` of the map:
-    ``(u d, (v + rows) d, d, 1) = S (u d, v d, d, 1)`` with ``S[1, 2] = rows``."""
-    S = torch.eye(4, dtype=H.dtype, device=H.device)
-    S[1, 2] = rows
-    return H @ S
+    ``(u d, (v + rows) d, d, 1) = S (u d, v d, d, 1)`` with ``S[1, 2] = rows``, so ``H S`` is
+    ``H`` with column 2 plus ``rows`` times column 1. Written out, not as a matmul: under
+    bf16 autocast a matmul rounds ``H`` to 8 mantissa bits, metres of error in every band
+    but the first (tests/test_bands.py)."""
+    out = H.clone()
+    out[..., 2] = H[..., 2] + rows * H[..., 1]
+    return out
 
 
 class SDLMVS(nn.Module):
