@@ -49,12 +49,18 @@ def dsm_raycast(K, T, size, dsm, transform, offset, near: float, far: float, ste
     return out.reshape(h, w)
 
 
-def errors(pred, gt, lo, hi) -> dict:
+def errors(pred, gt, lo, hi, conf, min_conf: float) -> dict:
+    """Error statistics over pixels with truth; ``confident_*``: those fusion would lift
+    (confidence >= ``min_conf``, FusionOptions.min_confidence)."""
     m = gt > 0
     e = np.abs(pred - gt)[m]
+    keep = conf[m] >= min_conf
     return {"n": int(m.sum()), "median": float(np.median(e)), "mae": float(e.mean()),
             "within_0.5m": float((e < 0.5).mean()), "within_2m": float((e < 2).mean()),
-            "outside_range": float(((gt < lo) | (gt > hi))[m].mean())}
+            "outside_range": float(((gt < lo) | (gt > hi))[m].mean()),
+            "confident": float(keep.mean()),
+            "confident_within_0.5m": float((e[keep] < 0.5).mean()) if keep.any() else None,
+            "within_0.5m_and_confident": float(((e < 0.5) & keep).mean())}
 
 
 def sources_seeing(K, T, depth_gt, sources) -> np.ndarray:
@@ -92,6 +98,8 @@ def main() -> None:
     ap.add_argument("--size", type=int, nargs=2, default=(784, 592), metavar=("W", "H"))
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--visibility", action="store_true", help="force the visibility-aware cost on")
+    ap.add_argument("--min-confidence", type=float, default=None,
+                    help="confidence fusion keeps (default: FusionOptions.min_confidence)")
     args = ap.parse_args()
 
     import pycolmap
@@ -99,6 +107,7 @@ def main() -> None:
     import torch
 
     from sdlmvs_colmap.densify import _read_rgb, _views_from_model, infer_depth
+    from sdlmvs_colmap.fusion import FusionOptions
     from sdlmvs_colmap.geometry import scale_centre_K, slab_depth_range
     from sdlmvs_colmap.model.weights import load_model
     from sdlmvs_colmap.views import ViewOptions, select_views
@@ -114,11 +123,13 @@ def main() -> None:
     if args.visibility:
         for pss in model.pss:
             pss.visibility = True
+    min_conf = FusionOptions.min_confidence if args.min_confidence is None else args.min_confidence
     w, h = args.size
     settings = [("no_slab", ViewOptions(slab=False))]
     settings += [(f"slab_{m:g}", ViewOptions(slab_margin=(ViewOptions.slab_margin[0], m))) for m in args.margins]
     truth, results = {}, {"work": str(args.work), "weights": args.weights, "size": [w, h],
-                          "visibility": bool(model.pss[0].visibility), "settings": {}}
+                          "visibility": bool(model.pss[0].visibility), "min_confidence": min_conf,
+                          "settings": {}}
     for key, vopts in settings:
         sel = select_views(rec, vopts)
         rows, pooled, t0 = {}, [], time.perf_counter()
@@ -129,19 +140,19 @@ def main() -> None:
             T = views[name].cam_from_world
             if name not in truth:
                 truth[name] = dsm_raycast(K, T, (w, h), dsm, transform, offset, 0.5 * s.depth_min, 2 * s.depth_max)
-            depth, _, _ = infer_depth(model, "cpu", [_read_rgb(dense / "images" / g) for g in group],
+            depth, conf, _ = infer_depth(model, "cpu", [_read_rgb(dense / "images" / g) for g in group],
                                       [views[g].K for g in group], [views[g].cam_from_world for g in group],
                                       (w, h), (s.depth_min, s.depth_max), slab=s.slab)
             lo, hi = slab_depth_range(K, T, s.slab, (w, h), (s.depth_min, s.depth_max))
-            rows[name] = errors(depth, truth[name], lo, hi)
+            rows[name] = errors(depth, truth[name], lo, hi, conf, min_conf)
             seen = sources_seeing(K, T, truth[name], [
                 (scale_centre_K(views[g].K, w / views[g].width, h / views[g].height), views[g].cam_from_world, (w, h))
                 for g in s.sources])
-            pooled.append((depth, truth[name], lo, hi, seen))
-        cat = [np.concatenate([p[i].ravel() for p in pooled]) for i in range(5)]
+            pooled.append((depth, truth[name], lo, hi, conf, seen))
+        cat = [np.concatenate([p[i].ravel() for p in pooled]) for i in range(6)]
         results["settings"][key] = {
             "per_image": rows, "seconds_per_image": (time.perf_counter() - t0) / len(args.images),
-            "pooled": errors(*cat[:4]), "pooled_by_sources": by_sources(cat[0], cat[1], cat[4])}
+            "pooled": errors(*cat[:5], min_conf), "pooled_by_sources": by_sources(cat[0], cat[1], cat[5])}
     print(json.dumps(results, indent=1))
 
 
