@@ -63,8 +63,11 @@ def main() -> None:
         copy = args.work / f"refilter_{n}{'_seeing' if args.filter_seeing else ''}" / "out"
         if not copy.exists():  # hard links: densify replaces files atomically, the run stays as it is
             shutil.copytree(out, copy, symlinks=True, copy_function=os.link)
-        # the run's own settings, but the filter's: densify refilters and keeps the network's maps
+        # the run's own settings (its weights too, or densify would redo every map with the
+        # default ones), but the filter's: densify refilters and keeps the network's maps
         densify(copy, DensifyOptions(views=done.get("views", 5), max_size=done.get("max_size", 800),
+                                     weights=done.get("weights", "default"),
+                                     precision=done.get("precision", "auto"),
                                      min_consistent=n, filter_seeing=args.filter_seeing, device="cpu"))
         out = copy
     rows = []
