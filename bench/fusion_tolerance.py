@@ -1,0 +1,71 @@
+"""Fusion's consistency tolerances vs the *filled* DSM, on finished ``end_to_end.py`` runs.
+
+    nice -n 5 .venv/bin/python bench/fusion_tolerance.py --work /tmp/e2e/A_rig [/tmp/e2e/A_rig_obl ...]
+        [--max-rel-depth 0.01 0.005] [--max-reproj 1.0 0.5]
+
+For each WORK (an ``end_to_end.py --work`` folder: ``flight/`` with the truth, ``out/`` with
+the densified workspace) and each combination, the product's own ``fuse`` and ``make_dsm``
+run as ``reconstruct`` runs them (the same ``FusionOptions`` for both, the other fields at
+their defaults) into ``WORK/fusion_tolerance/``, and the DSM is scored like
+``end_to_end.py`` scores ``out/dsm.tif`` (completeness@1 m, median |dz| over the inner
+footprint), with the cloud's unfilled 90th-percentile grid beside it. No network runs.
+``bench/completeness.py`` sweeps the other fusion switches on the grid only. Tune on family A;
+report family B with the chosen values only. Prints JSON.
+"""
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--work", type=Path, nargs="+", required=True)
+    ap.add_argument("--max-rel-depth", type=float, nargs="+", default=[0.01, 0.005])
+    ap.add_argument("--max-reproj", type=float, nargs="+", default=[1.0])
+    ap.add_argument("--buffer", type=float, default=2.0, help="as end_to_end.py --buffer")
+    ap.add_argument("--min-cover", type=int, default=3, help="as end_to_end.py --min-cover")
+    args = ap.parse_args()
+
+    from dsm_accuracy import inner_footprint_mask
+
+    from sdlmvs_colmap.dsm import DsmOptions, make_dsm
+    from sdlmvs_colmap.eval_dsm import EvalOptions, cloud_grid_vs_dsm, eval_dsm
+    from sdlmvs_colmap.fusion import FusionOptions, fuse, read_ply
+    from sdlmvs_colmap.georef import read_georef
+
+    runs = []
+    for work in args.work:
+        flight, out = work / "flight", work / "out"
+        truth = json.loads((flight / "truth.json").read_text())
+        mask = inner_footprint_mask(truth, flight / "dsm_gt.tif", work / "inner_mask.tif", args.min_cover)
+        offset = np.array(read_georef(out / "georef.json").offset, float)
+        weights = json.loads((out / "dense" / "stereo" / "densify.json").read_text()).get("weights")
+        dest = work / "fusion_tolerance"
+        dest.mkdir(exist_ok=True)
+        for rel, reproj in itertools.product(args.max_rel_depth, args.max_reproj):
+            t = time.perf_counter()
+            opts = FusionOptions(max_rel_depth=rel, max_reproj_px=reproj, write_laz=False)
+            ply, tif = dest / f"fused_{rel:g}_{reproj:g}.ply", dest / f"dsm_{rel:g}_{reproj:g}.tif"
+            fuse(out, ply, opts)
+            make_dsm(out, tif, DsmOptions(points=ply, fusion=opts))
+            dsm = eval_dsm(tif, flight / "dsm_gt.tif", EvalOptions(mask=mask, buffer_m=args.buffer))
+            grid = cloud_grid_vs_dsm(read_ply(ply).xyz + offset, flight / "dsm_gt.tif", mask=mask)
+            runs.append({"work": str(work), "weights": weights, "max_rel_depth": rel, "max_reproj_px": reproj,
+                         "seconds": round(time.perf_counter() - t, 1),
+                         "dsm": {k: dsm[k] for k in ("completeness_1m", "median_abs_dz", "mean_dz")},
+                         "grid90": {k: grid[k] for k in ("completeness_1m", "median_abs_dz")}})
+            print(json.dumps(runs[-1]), file=sys.stderr, flush=True)
+    print(json.dumps({"runs": runs}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
