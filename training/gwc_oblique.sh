@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The gwc cost twin (training/twin_gwc, step 5500) continued on oblique views: on the nadir
 # family-A flight it beats the shipped weights, on the oblique rig flight it loses to them
-# (docs/MODEL_CARD.md, "Cost twins"), and it never saw an oblique source or a scene-slab range,
+# (docs/MODEL_CARD.md, "Cost twins" and "Session 13"), and it never saw an oblique source or a
+# scene-slab range,
 # both of which densify hands it on such a flight. The twin's recipe (stage-4 augmentations,
 # bf16 where the CPU has it, lr 1e-4 as after its drop) plus set E (oblique sources) and, with
 # probability 0.5, per-pixel slab ranges; one core, into training/gwc_oblique (Adam state and
