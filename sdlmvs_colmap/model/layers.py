@@ -71,15 +71,16 @@ class Conv3d(nn.Conv3d):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if x.device.type != "cpu" or not torch.backends.mkldnn.is_available():
             return super().forward(x)
-        if cpu_autocast_bf16():
-            if not (x.shape[2] <= 2 and torch.is_grad_enabled()):
-                return super().forward(x)
-            x = x.float()
+        bf16 = cpu_autocast_bf16()
+        if bf16 and x.shape[2] <= 2 and torch.is_grad_enabled():
             with torch.autocast("cpu", enabled=False):
-                return _OneDnnConv3d.apply(x.contiguous(), self.weight, self.bias, self.padding[0])
-        if x.dtype == torch.float32:
-            return _OneDnnConv3d.apply(x.contiguous(), self.weight, self.bias, self.padding[0])
+                return self._onednn(x.float())
+        if x.dtype == torch.float32 and not bf16:
+            return self._onednn(x)
         return super().forward(x)
+
+    def _onednn(self, x: torch.Tensor) -> torch.Tensor:
+        return _OneDnnConv3d.apply(x.contiguous(), self.weight, self.bias, self.padding[0])
 
 
 def _conv3d(cin: int, cout: int) -> nn.Sequential:
