@@ -1,12 +1,14 @@
 """Fusion's consistency tolerances vs the *filled* DSM, on finished ``end_to_end.py`` runs.
 
     nice -n 5 .venv/bin/python bench/fusion_tolerance.py --work /tmp/e2e/A_rig [/tmp/e2e/A_rig_obl ...]
-        [--max-rel-depth 0.01 0.005] [--max-reproj 1.0 0.5]
+        [--max-rel-depth 0.01 0.005] [--max-reproj 1.0 0.5] [--max-rel-sigma off 0.005]
+        [--two-view-sigma off 0.002] [--sigma-weight-floor off 0.1]
 
 For each WORK (an ``end_to_end.py --work`` folder: ``flight/`` with the truth, ``out/`` with
 the densified workspace) and each combination, the product's own ``fuse`` and ``make_dsm``
 run as ``reconstruct`` runs them (the same ``FusionOptions`` for both, the other fields at
-their defaults) into ``WORK/fusion_tolerance/``, and the DSM is scored like
+their defaults; each cloud makes one DSM per ``--sigma-weight-floor``, i.e.
+``DsmOptions.sigma_weight_floor_m``) into ``WORK/fusion_tolerance/``, and the DSM is scored like
 ``end_to_end.py`` scores ``out/dsm.tif`` (completeness@1 m, median |dz| over the inner
 footprint), with the cloud's unfilled 90th-percentile grid beside it. No network runs.
 ``bench/completeness.py`` sweeps the other fusion switches on the grid only. Tune on family A;
@@ -31,6 +33,11 @@ def main() -> None:
     ap.add_argument("--work", type=Path, nargs="+", required=True)
     ap.add_argument("--max-rel-depth", type=float, nargs="+", default=[0.01, 0.005])
     ap.add_argument("--max-reproj", type=float, nargs="+", default=[1.0])
+    ap.add_argument("--max-rel-sigma", nargs="+", default=["off"], help="FusionOptions.max_rel_sigma; off = None")
+    ap.add_argument("--two-view-sigma", nargs="+", default=["off"],
+                    help="FusionOptions.two_view_max_rel_sigma; off = None")
+    ap.add_argument("--sigma-weight-floor", nargs="+", default=["off"],
+                    help="DsmOptions.sigma_weight_floor_m (metres); off = None")
     ap.add_argument("--buffer", type=float, default=2.0, help="as end_to_end.py --buffer")
     ap.add_argument("--min-cover", type=int, default=3, help="as end_to_end.py --min-cover")
     args = ap.parse_args()
@@ -51,19 +58,29 @@ def main() -> None:
         weights = json.loads((out / "dense" / "stereo" / "densify.json").read_text()).get("weights")
         dest = work / "fusion_tolerance"
         dest.mkdir(exist_ok=True)
-        for rel, reproj in itertools.product(args.max_rel_depth, args.max_reproj):
+        for rel, reproj, sig, two in itertools.product(args.max_rel_depth, args.max_reproj, args.max_rel_sigma,
+                                                        args.two_view_sigma):
             t = time.perf_counter()
-            opts = FusionOptions(max_rel_depth=rel, max_reproj_px=reproj, write_laz=False)
-            ply, tif = dest / f"fused_{rel:g}_{reproj:g}.ply", dest / f"dsm_{rel:g}_{reproj:g}.tif"
+            sigma = None if sig == "off" else float(sig)
+            two_view = None if two == "off" else float(two)
+            opts = FusionOptions(max_rel_depth=rel, max_reproj_px=reproj, max_rel_sigma=sigma,
+                                 two_view_max_rel_sigma=two_view, write_laz=False)
+            tag = f"{rel:g}_{reproj:g}_{sig}_{two}"
+            ply = dest / f"fused_{tag}.ply"
             fuse(out, ply, opts)
-            make_dsm(out, tif, DsmOptions(points=ply, fusion=opts))
-            dsm = eval_dsm(tif, flight / "dsm_gt.tif", EvalOptions(mask=mask, buffer_m=args.buffer))
             grid = cloud_grid_vs_dsm(read_ply(ply).xyz + offset, flight / "dsm_gt.tif", mask=mask)
-            runs.append({"work": str(work), "weights": weights, "max_rel_depth": rel, "max_reproj_px": reproj,
-                         "seconds": round(time.perf_counter() - t, 1),
-                         "dsm": {k: dsm[k] for k in ("completeness_1m", "median_abs_dz", "mean_dz")},
-                         "grid90": {k: grid[k] for k in ("completeness_1m", "median_abs_dz")}})
-            print(json.dumps(runs[-1]), file=sys.stderr, flush=True)
+            for floor in args.sigma_weight_floor:
+                tif = dest / f"dsm_{tag}_{floor}.tif"
+                make_dsm(out, tif, DsmOptions(points=ply, fusion=opts,
+                                              sigma_weight_floor_m=None if floor == "off" else float(floor)))
+                dsm = eval_dsm(tif, flight / "dsm_gt.tif", EvalOptions(mask=mask, buffer_m=args.buffer))
+                runs.append({"work": str(work), "weights": weights, "max_rel_depth": rel, "max_reproj_px": reproj,
+                             "max_rel_sigma": sigma, "two_view_max_rel_sigma": two_view,
+                             "sigma_weight_floor_m": None if floor == "off" else float(floor),
+                             "seconds": round(time.perf_counter() - t, 1),
+                             "dsm": {k: dsm[k] for k in ("completeness_1m", "median_abs_dz", "mean_dz")},
+                             "grid90": {k: grid[k] for k in ("completeness_1m", "median_abs_dz")}})
+                print(json.dumps(runs[-1]), file=sys.stderr, flush=True)
     print(json.dumps({"runs": runs}, indent=1))
 
 

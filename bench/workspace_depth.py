@@ -9,8 +9,11 @@ reruns with other weights share the flight and SfM), so the truth is ray-cast on
 kept), per photo and pooled by the camera's tilt off nadir (nadir <= 10 deg, oblique above).
 Per map: ``kept`` (fraction of truth pixels with a depth), ``within_0.5m`` among the kept,
 and ``good`` = within 0.5 m and kept, over all truth pixels (what fusion can turn into
-correct points). Where two runs differ end to end, this says whether the difference is the
-network's depth or what the filter lets through. Prints JSON.
+correct points). Photometric maps also get ``sigma_auc`` and ``confidence_auc``: how well
+low DHD sigma / high confidence pick the pixels within 0.5 m (ROC AUC, 0.5 = no better than
+chance, below 0.5 = backwards; pooled = mean over photos weighted by pixels). Where two runs
+differ end to end, this says whether the difference is the network's depth or what the
+filter lets through. Prints JSON.
 """
 from __future__ import annotations
 
@@ -24,19 +27,41 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
-def score(depth: np.ndarray, gt: np.ndarray) -> dict:
+def auc(positive: np.ndarray, score: np.ndarray) -> float | None:
+    """ROC AUC of ``score`` for the boolean labels ``positive`` (Mann-Whitney, ties averaged)."""
+    from scipy.stats import rankdata
+
+    n1, n0 = int(positive.sum()), int((~positive).sum())
+    if n1 == 0 or n0 == 0:
+        return None
+    r = rankdata(score)
+    return float((r[positive].sum() - n1 * (n1 + 1) / 2) / (n1 * n0))
+
+
+def score(depth: np.ndarray, gt: np.ndarray, sigma: np.ndarray | None = None,
+          confidence: np.ndarray | None = None) -> dict:
     m = gt > 0
     kept = m & (depth > 0)
     good = kept & (np.abs(depth - gt) < 0.5)
-    return {"n": int(m.sum()), "kept": float(kept.sum() / m.sum()),
-            "within_0.5m": float(good.sum() / max(kept.sum(), 1)), "good": float(good.sum() / m.sum())}
+    out = {"n": int(m.sum()), "kept": float(kept.sum() / m.sum()),
+           "within_0.5m": float(good.sum() / max(kept.sum(), 1)), "good": float(good.sum() / m.sum())}
+    if sigma is not None:
+        out["sigma_auc"] = auc(good[kept], -sigma[kept])
+    if confidence is not None:
+        out["confidence_auc"] = auc(good[kept], confidence[kept])
+    return out
 
 
 def pool(rows: list[dict]) -> dict:
     n = sum(r["n"] for r in rows)
     kept = sum(r["kept"] * r["n"] for r in rows)
     good = sum(r["good"] * r["n"] for r in rows)
-    return {"photos": len(rows), "n": n, "kept": kept / n, "within_0.5m": good / max(kept, 1), "good": good / n}
+    out = {"photos": len(rows), "n": n, "kept": kept / n, "within_0.5m": good / max(kept, 1), "good": good / n}
+    for key in ("sigma_auc", "confidence_auc"):
+        scored = [r for r in rows if r.get(key) is not None]
+        if scored:
+            out[key] = sum(r[key] * r["n"] for r in scored) / sum(r["n"] for r in scored)
+    return out
 
 
 def main() -> None:
@@ -77,7 +102,14 @@ def main() -> None:
         run = {}
         for kind, ws in by_type.items():
             views = {v.name: v for v in ws.views}
-            rows = {n: score(ws.read_depth(views[n]), truth[n]) for n in names if n in views}
+            rows = {}
+            for n in names:
+                if n not in views:
+                    continue
+                d = ws.read_depth(views[n])
+                extra = (ws.read_sigma(views[n], d.shape), ws.read_confidence(views[n], d.shape)) \
+                    if kind == "photometric" else (None, None)
+                rows[n] = score(d, truth[n], *extra)
             run[kind] = {"per_photo": rows, "pooled": {
                 "all": pool(list(rows.values())),
                 "nadir": pool([r for n, r in rows.items() if tilt[n] <= args.nadir_deg]),

@@ -84,6 +84,10 @@ class DsmOptions:
     survey_min_views: int = 2  # photos that must see a cell for it to count as surveyed
     survey_reach_m: float | None = 30.0  # open gaps are filled this far from data (water, margins stay empty)
     min_confidence_weight: float = 0.05  # c_min of the uncertainty model
+    # The cell's percentile weights points by 1 / max(sigma_z, this)^2 (rasterize); None: equal.
+    # bench/fusion_tolerance.py, completeness@1 m / median: family-A rig 90.2 -> 90.6 % /
+    # 0.103 -> 0.100 m (0.05 and 0.25 alike); held-out family-B rig 83.2 -> 83.7 % / 0.187 -> 0.182 m
+    sigma_weight_floor_m: float | None = 0.1
     points: Path | None = None  # a fused PLY; None = fuse the workspace now
     fusion: FusionOptions = field(default_factory=FusionOptions)
     images: bool = True  # also write the hillshade and colour-relief PNGs
@@ -154,11 +158,26 @@ def _cell_quantile(zs: np.ndarray, start: np.ndarray, counts: np.ndarray, q: flo
     return zs[lo] * (1 - frac) + zs[hi] * frac
 
 
+def _cell_weighted_quantile(zs: np.ndarray, ws: np.ndarray, start: np.ndarray, counts: np.ndarray,
+                            q: float) -> np.ndarray:
+    """Weighted q-quantile (0..1) per cell of values ``zs`` sorted within cells, weights ``ws`` > 0:
+    the first value whose cumulative weight in its cell reaches q x the cell's total."""
+    cum = np.cumsum(ws)
+    before = cum[start] - ws[start]
+    total = cum[start + counts - 1] - before
+    idx = np.searchsorted(cum, before + q * total, side="left")
+    return zs[np.clip(idx, start, start + counts - 1)]
+
+
 def rasterize(xyz: np.ndarray, sigma: np.ndarray, confidence: np.ndarray, gsd: float,
-              percentile: float = 75.0, min_confidence_weight: float = 0.05, grid: Raster | None = None) -> Raster:
+              percentile: float = 75.0, min_confidence_weight: float = 0.05, grid: Raster | None = None,
+              sigma_weight_floor_m: float | None = None) -> Raster:
     """Grid points (N, 3) in CRS coordinates into per-cell height and uncertainty (no filling).
 
     ``sigma`` (N,) vertical std in metres (NaN = unknown), ``confidence`` (N,) in [0, 1].
+    ``sigma_weight_floor_m``: the cell's percentile weights each point by
+    1 / max(sigma, floor)^2 (unknown sigma: the floor), so a few uncertain points
+    cannot move it; None: equal weights.
     ``grid``: use that raster's cells (its gsd, not ``gsd``) and drop the points outside it;
     by default the grid spans the points.
     """
@@ -191,15 +210,20 @@ def rasterize(xyz: np.ndarray, sigma: np.ndarray, confidence: np.ndarray, gsd: f
     order = np.lexsort((z, cell))
     cs, zs = cell[order], z[order]
     uniq, start, counts = np.unique(cs, return_index=True, return_counts=True)
-    h = _cell_quantile(zs, start, counts, percentile / 100.0)
+    s, c = sigma[order], confidence[order]
+    known = np.isfinite(s)
+    if sigma_weight_floor_m is None:
+        h = _cell_quantile(zs, start, counts, percentile / 100.0)
+    else:
+        floor = float(sigma_weight_floor_m)
+        weight = 1.0 / np.maximum(np.where(known, s, floor), floor).astype(np.float64) ** 2
+        h = _cell_weighted_quantile(zs, weight, start, counts, percentile / 100.0)
     med = _cell_quantile(zs, start, counts, 0.5)
     group = np.repeat(np.arange(len(uniq)), counts)
     dev = np.abs(zs - med[group])
     dev_sorted = dev[np.lexsort((dev, group))]
     spread = 1.4826 * _cell_quantile(dev_sorted, start, counts, 0.5)
 
-    s, c = sigma[order], confidence[order]
-    known = np.isfinite(s)
     var = np.where(known, s.astype(np.float64) ** 2 / np.maximum(c, min_confidence_weight), 0)
     n_known = np.bincount(group, weights=known, minlength=len(uniq))
     var_net = np.bincount(group, weights=var, minlength=len(uniq)) / np.maximum(n_known, 1)
@@ -282,7 +306,7 @@ def raster_with_support(r: Raster, support: FusedPoints | None, offset: np.ndarr
     if support is None or len(support) == 0:
         return r
     s = rasterize(support.xyz + offset, support.sigma, support.confidence, r.gsd, opts.percentile,
-                  opts.min_confidence_weight, grid=r)
+                  opts.min_confidence_weight, grid=r, sigma_weight_floor_m=opts.sigma_weight_floor_m)
     s = drop_islands(s, int(np.ceil(opts.min_island_m2 / r.gsd ** 2)))
     return add_support(r, s, opts.support_max_uncertainty_m)
 
@@ -582,7 +606,7 @@ def make_dsm(ws: str | Path, out_tif: str | Path, opts: DsmOptions | None = None
         points = remove_outliers(points, opts.fusion.outlier_neighbors, opts.fusion.outlier_std)
     gsd = opts.gsd if opts.gsd is not None else opts.gsd_factor * estimate_gsd(workspace)
     raster = rasterize(points.xyz + georef.offset, points.sigma, points.confidence, gsd,
-                       opts.percentile, opts.min_confidence_weight)
+                       opts.percentile, opts.min_confidence_weight, sigma_weight_floor_m=opts.sigma_weight_floor_m)
     raster = drop_islands(raster, int(np.ceil(opts.min_island_m2 / gsd ** 2)))
     if opts.fill:
         support = support_points(workspace, opts.fusion, opts.support_min_views)

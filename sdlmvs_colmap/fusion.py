@@ -1,8 +1,9 @@
 """Depth-map fusion: per-pixel multi-view geometric consistency -> coloured point cloud.
 
-For every reference view, each depth pixel p (confidence >= ``min_confidence``) is lifted to
-the world point X, projected into each source view j and compared with j's own depth there
-(the forward-backward check of MVSNet-style fusion):
+For every reference view, each depth pixel p (confidence >= ``min_confidence``, DHD sigma
+<= ``max_rel_sigma`` x depth) is lifted to the world point X, projected into each source
+view j and compared with j's own depth there (the forward-backward check of MVSNet-style
+fusion):
 
 * j's depth d_j at the nearest pixel to the projection is lifted back to X_j and projected
   into the reference; the reprojection error |p' - p| must be <= ``max_reproj_px`` and the
@@ -47,6 +48,17 @@ class FusionOptions:
     max_rel_depth: float = 0.01
     min_confidence: float = 0.2  # ignored without confidence maps; 0.5 drops a quarter of the
     # default network's good pixels (its CLID planes spread the mass): bench/end_to_end.py
+    # Pixels whose DHD sigma exceeds this fraction of their depth are dropped (None: off;
+    # ignored without sigma maps). Off: sigma separates the default network's right and wrong
+    # pixels well (AUC 0.93), but on the family-A rig every value lost more right points than
+    # wrong ones: 0.04 -> filled DSM 90.2 -> 90.8 %, unfilled grid90 60.0 -> 56.5 %; 0.01 ->
+    # 84.7 / 46.6 % (bench/fusion_tolerance.py --max-rel-sigma). The DSM weights by sigma instead.
+    max_rel_sigma: float | None = None
+    # Pixels whose DHD sigma is at most this fraction of their depth need only 2 agreeing views
+    # (None: min_views for all). Off: family-A rig at 0.008, filled DSM 90.6 -> 91.0 %, grid90
+    # 60.0 -> 61.4 %; held-out family-B rig 83.7 -> 82.7 % (median 0.182 -> 0.193 m), grid90
+    # 52.9 -> 54.0 % (bench/fusion_tolerance.py --two-view-sigma)
+    two_view_max_rel_sigma: float | None = None
     max_sources: int = 8  # most-overlapping source views checked per reference
     min_overlap: float = 0.05  # fraction of the reference that must land in a source
     outlier_neighbors: int = 16  # Open3D statistical outlier removal; 0 turns it off
@@ -181,6 +193,20 @@ def _normals_from_depth(cam: _Cam, depth: np.ndarray, idx: np.ndarray) -> np.nda
     return n.astype(np.float32)
 
 
+def read_reliable_depth(ws: DenseWorkspace, view: DenseView, opts: FusionOptions) -> np.ndarray:
+    """``view``'s depth map (h, w), 0 where the network's confidence is below
+    ``min_confidence`` or its DHD sigma above ``max_rel_sigma`` x depth (maps it lacks: no test)."""
+    d = ws.read_depth(view)
+    conf = ws.read_confidence(view, d.shape)
+    if conf is not None:
+        d[conf < opts.min_confidence] = 0
+    if opts.max_rel_sigma is not None:
+        sigma = ws.read_sigma(view, d.shape)
+        if sigma is not None:
+            d[sigma > opts.max_rel_sigma * d] = 0
+    return d
+
+
 def fuse_points(ws: DenseWorkspace | str | Path, opts: FusionOptions | None = None) -> FusedPoints:
     """Fuse the depth maps of a workspace into a point cloud (in memory, local frame)."""
     opts = opts or FusionOptions()
@@ -195,10 +221,7 @@ def fuse_points(ws: DenseWorkspace | str | Path, opts: FusionOptions | None = No
     # everything else is read per reference view.
     depths, cams = [], []
     for view in views:
-        d = ws.read_depth(view)
-        conf = ws.read_confidence(view, d.shape)
-        if conf is not None:
-            d[conf < opts.min_confidence] = 0
+        d = read_reliable_depth(ws, view, opts)
         depths.append(d)
         cams.append(_Cam(view, *d.shape))
     used = [np.zeros(d.shape, bool) for d in depths]
@@ -234,7 +257,12 @@ def fuse_points(ws: DenseWorkspace | str | Path, opts: FusionOptions | None = No
                 a[ok] += c[ok]
             sel = np.flatnonzero(ok)
             agreed.append((j, sel, flat[sel]))
-        keep = count >= (np.clip(can_see, 2, opts.min_views) if opts.seeing == "unoccluded" else opts.min_views)
+        need = np.clip(can_see, 2, opts.min_views) if opts.seeing == "unoccluded" else np.full_like(count, opts.min_views)
+        sigma_map = ws.read_sigma(view, depth.shape)
+        if opts.two_view_max_rel_sigma is not None and sigma_map is not None:
+            sure = sigma_map.ravel()[idx] <= opts.two_view_max_rel_sigma * d0
+            need = np.where(sure, np.minimum(need, 2), need)
+        keep = count >= need
         for j, sel, flat in agreed:
             used[j].ravel()[flat[keep[sel]]] = True
         n_keep = int(keep.sum())
@@ -250,7 +278,6 @@ def fuse_points(ws: DenseWorkspace | str | Path, opts: FusionOptions | None = No
             normal = normal_map.reshape(-1, 3)[k_idx].astype(np.float32) @ R  # camera -> world
         else:
             normal = _normals_from_depth(cam, depth, k_idx)
-        sigma_map = ws.read_sigma(view, depth.shape)
         if sigma_map is not None:
             M = cam.M[2]  # z of the world ray at camera-z 1
             rays_z = M[0] * u0[keep] + M[1] * v0[keep] + M[2]

@@ -24,7 +24,7 @@ import numpy as np
 from . import logger
 from .atomic import atomic_path
 from .errors import SdlmvsError
-from .fusion import FusionOptions, fuse_points, read_ply, remove_outliers
+from .fusion import FusionOptions, fuse_points, read_ply, read_reliable_depth, remove_outliers
 from .workspace import open_workspace
 
 SUFFIXES = (".ply", ".obj", ".glb")
@@ -71,10 +71,7 @@ def _tsdf(ws, opts: MeshOptions):
         device=o3c.Device("CPU:0"))
     trunc = opts.sdf_trunc_voxels
     for view in ws.views:
-        depth = ws.read_depth(view)
-        conf = ws.read_confidence(view, depth.shape)
-        if conf is not None:
-            depth[conf < opts.fusion.min_confidence] = 0
+        depth = read_reliable_depth(ws, view, opts.fusion)
         if not (depth > 0).any():
             continue
         h, w = depth.shape

@@ -83,6 +83,29 @@ def test_cell_statistics():
     assert unknown.uncertainty[0, 0] == 0.0
 
 
+def test_sigma_weighted_cell_percentile():
+    # a cell of four confident ground points and two uncertain ones 5 m above
+    z = np.array([0.0, 0.1, 0.2, 0.3, 5.0, 5.1])
+    xyz = np.c_[np.full(6, 0.5), np.full(6, 0.5), z]
+    sigma = np.array([0.1, 0.1, 0.1, 0.1, 2.0, 2.0])
+    conf = np.ones(6)
+    plain = rasterize(xyz, sigma, conf, gsd=1.0, percentile=75)
+    assert plain.height[0, 0] > 1.0  # the 75th percentile of six reaches the uncertain pair
+    weighted = rasterize(xyz, sigma, conf, gsd=1.0, percentile=75, sigma_weight_floor_m=0.05)
+    # weights 100 x 4 and 0.25 x 2: 75 % of the total weight is reached at the fourth point
+    assert weighted.height[0, 0] == pytest.approx(0.3)
+    # equal sigmas: a plain (stepped) percentile; unknown sigmas weigh as the floor
+    flat = rasterize(xyz, np.full(6, 0.1), conf, gsd=1.0, percentile=50, sigma_weight_floor_m=0.05)
+    assert flat.height[0, 0] == pytest.approx(0.2)
+    unknown = rasterize(xyz, np.r_[np.full(4, np.nan), 2.0, 2.0], conf, gsd=1.0, percentile=75,
+                        sigma_weight_floor_m=0.05)
+    assert unknown.height[0, 0] == pytest.approx(0.3)
+    # the floor caps a near-zero sigma's weight: such a point counts as one at the floor
+    capped = rasterize(xyz, np.r_[1e-6, np.full(5, 0.1)], conf, gsd=1.0, percentile=75, sigma_weight_floor_m=0.1)
+    even = rasterize(xyz, np.full(6, 0.1), conf, gsd=1.0, percentile=75, sigma_weight_floor_m=0.1)
+    assert capped.height[0, 0] == even.height[0, 0] == pytest.approx(5.0)
+
+
 def test_fill_gaps_fills_holes_not_the_outside():
     yy, xx = np.mgrid[0:20, 0:20].astype(np.float32)
     plane = 0.5 * xx + 0.25 * yy

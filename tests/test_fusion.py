@@ -9,8 +9,9 @@ import open3d as o3d
 import pytest
 
 from sdlmvs_colmap.errors import SdlmvsError
-from sdlmvs_colmap.fusion import FusionOptions, fuse, fuse_points, read_ply
+from sdlmvs_colmap.fusion import FusionOptions, fuse, fuse_points, read_ply, read_reliable_depth
 from sdlmvs_colmap.io.colmap_bin import read_array, write_array
+from sdlmvs_colmap.workspace import open_workspace
 
 from _dense_fixture import BOX, EPSG, OFFSET, gt_height, write_dense_workspace
 
@@ -87,6 +88,38 @@ def test_confidence_threshold(ws, tmp_path):
     with pytest.raises(SdlmvsError, match="no point passed"):
         fuse_points(root, FusionOptions(min_confidence=0.5))
     assert len(fuse_points(root, FusionOptions(min_confidence=0.3))) > 20000
+
+
+def test_sigma_threshold_drops_uncertain_pixels(ws, tmp_path):
+    root = shutil.copytree(ws, tmp_path / "ws")
+    # img_01 is 3 % too near and, on its left half, knows it (sigma 10 m)
+    depth_path = root / "dense/stereo/depth_maps/img_01.png.geometric.bin"
+    d = read_array(depth_path)
+    write_array(depth_path, np.where(d > 0, d * 0.97, 0))
+    sigma_path = root / "dense/stereo/sigma_maps/img_01.png.bin"
+    s = read_array(sigma_path).copy()
+    s[:, :80] = 10.0
+    write_array(sigma_path, s)
+    view = next(v for v in open_workspace(root).views if v.name == "img_01.png")
+    kept = read_reliable_depth(open_workspace(root), view, FusionOptions(max_rel_sigma=0.01))
+    assert (kept[:, :80] == 0).all() and (kept[:, 80:] > 0).mean() > 0.5
+    off = read_reliable_depth(open_workspace(root), view, FusionOptions())
+    assert (off[:, :80] > 0).mean() > 0.5  # off by default
+    # with tolerances loose enough to take the bad view, only its confident half comes in
+    loose = dict(min_views=2, max_rel_depth=0.05, max_reproj_px=50)
+    assert _on_surface(fuse_points(root, FusionOptions(**loose, max_rel_sigma=0.01))) > \
+        _on_surface(fuse_points(root, FusionOptions(**loose)))
+
+
+def test_confident_pixels_need_only_two_views(ws, tmp_path):
+    plain = fuse_points(ws, FusionOptions(min_views=4, seeing="all"))
+    assert plain.n_views.min() >= 4
+    # every sigma is 0.05 m, well under 1 % of the depth: all pixels are "sure"
+    sure = fuse_points(ws, FusionOptions(min_views=4, seeing="all", two_view_max_rel_sigma=0.01))
+    assert len(sure) > 1.05 * len(plain) and sure.n_views.min() == 2 and _on_surface(sure) > 0.999
+    # above the threshold nothing changes
+    strict = fuse_points(ws, FusionOptions(min_views=4, seeing="all", two_view_max_rel_sigma=1e-4))
+    assert len(strict) == len(plain)
 
 
 def test_too_few_views_is_a_clear_error(ws):

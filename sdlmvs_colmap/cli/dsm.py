@@ -7,17 +7,23 @@ from pathlib import Path
 ORDER = 44
 
 
-def parse_gsd(text: str) -> float | None:
-    """``--gsd``: "auto" (None) or a positive number of metres."""
-    if text == "auto":
-        return None
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"takes 'auto' or metres, not {text!r}") from None
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"must be positive, not {value}")
-    return value
+def _word_or_metres(word: str):
+    """An argparse type: ``word`` (None) or a positive number of metres."""
+    def parse(text: str) -> float | None:
+        if text == word:
+            return None
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"takes {word!r} or metres, not {text!r}") from None
+        if value <= 0:
+            raise argparse.ArgumentTypeError(f"must be positive, not {value}")
+        return value
+    return parse
+
+
+parse_gsd = _word_or_metres("auto")  # --gsd
+parse_off = _word_or_metres("off")  # --sigma-weight-floor
 
 
 def register(subparsers) -> None:
@@ -33,6 +39,8 @@ def register(subparsers) -> None:
     p.add_argument("--gsd", type=parse_gsd, default=None, metavar="auto|M",
                    help="cell size in metres (default auto: the depth maps' ground sample distance)")
     p.add_argument("--percentile", type=float, default=d.percentile, help="per-cell height percentile")
+    p.add_argument("--sigma-weight-floor", type=parse_off, default=d.sigma_weight_floor_m, metavar="off|M",
+                   help="weight points in a cell's percentile by 1/max(sigma, M)^2 (default %(default)s m)")
     p.add_argument("--no-fill", action="store_true", help="leave gaps as nodata")
     p.add_argument("--no-support", action="store_true",
                    help=f"fill empty cells by interpolation only, not first from the cloud fused with "
@@ -54,7 +62,7 @@ def run(args) -> int:
     from .fuse import fusion_options
 
     r = make_dsm(args.ws, args.output, DsmOptions(
-        gsd=args.gsd, percentile=args.percentile, fill=not args.no_fill,
+        gsd=args.gsd, percentile=args.percentile, sigma_weight_floor_m=args.sigma_weight_floor, fill=not args.no_fill,
         support_min_views=None if args.no_support else DsmOptions().support_min_views, fill_survey=not args.no_survey_fill,
         survey_reach_m=args.survey_reach, min_island_m2=args.min_island, points=args.points,
         fusion=fusion_options(args), images=not args.no_images))

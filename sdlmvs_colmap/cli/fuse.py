@@ -14,6 +14,10 @@ def add_fusion_arguments(p, d) -> None:
     g.add_argument("--max-reproj", type=float, default=d.max_reproj_px, help="reprojection error (px)")
     g.add_argument("--max-rel-depth", type=float, default=d.max_rel_depth, help="relative depth difference")
     g.add_argument("--min-confidence", type=float, default=d.min_confidence, help="network confidence")
+    g.add_argument("--max-rel-sigma", type=float, default=d.max_rel_sigma,
+                   help="drop pixels whose DHD sigma exceeds this fraction of their depth")
+    g.add_argument("--two-view-sigma", type=float, default=d.two_view_max_rel_sigma,
+                   help="pixels whose DHD sigma is at most this fraction of their depth need only 2 views")
     g.add_argument("--max-sources", type=int, default=d.max_sources, help="source views checked per image")
     g.add_argument("--outlier-neighbors", type=int, default=d.outlier_neighbors,
                    help="statistical outlier removal neighbours (0 = off)")
@@ -28,6 +32,7 @@ def fusion_options(args):
 
     return FusionOptions(min_views=args.min_views, max_reproj_px=args.max_reproj,
                          max_rel_depth=args.max_rel_depth, min_confidence=args.min_confidence,
+                         max_rel_sigma=args.max_rel_sigma, two_view_max_rel_sigma=args.two_view_sigma,
                          max_sources=args.max_sources, outlier_neighbors=args.outlier_neighbors,
                          depth_type=args.depth_type, seeing=args.seeing)
 
