@@ -2,13 +2,13 @@
 
     nice -n 5 .venv/bin/python bench/fusion_tolerance.py --work /tmp/e2e/A_rig [/tmp/e2e/A_rig_obl ...]
         [--max-rel-depth 0.01 0.005] [--max-reproj 1.0 0.5] [--max-rel-sigma off 0.005]
-        [--two-view-sigma off 0.002] [--sigma-weight-floor off 0.1]
+        [--two-view-sigma off 0.002] [--sigma-weight-floor off 0.1] [--percentile 75 90]
 
 For each WORK (an ``end_to_end.py --work`` folder: ``flight/`` with the truth, ``out/`` with
 the densified workspace) and each combination, the product's own ``fuse`` and ``make_dsm``
 run as ``reconstruct`` runs them (the same ``FusionOptions`` for both, the other fields at
-their defaults; each cloud makes one DSM per ``--sigma-weight-floor``, i.e.
-``DsmOptions.sigma_weight_floor_m``) into ``WORK/fusion_tolerance/``, and the DSM is scored like
+their defaults; each cloud makes one DSM per ``--sigma-weight-floor`` and
+``--percentile``, i.e. ``DsmOptions.sigma_weight_floor_m`` and ``percentile``) into ``WORK/fusion_tolerance/``, and the DSM is scored like
 ``end_to_end.py`` scores ``out/dsm.tif`` (completeness@1 m, median |dz| over the inner
 footprint), with the cloud's unfilled 90th-percentile grid beside it. No network runs.
 ``bench/completeness.py`` sweeps the other fusion switches on the grid only. Tune on family A;
@@ -38,6 +38,7 @@ def main() -> None:
                     help="FusionOptions.two_view_max_rel_sigma; off = None")
     ap.add_argument("--sigma-weight-floor", nargs="+", default=["off"],
                     help="DsmOptions.sigma_weight_floor_m (metres); off = None")
+    ap.add_argument("--percentile", type=float, nargs="+", default=[75.0], help="DsmOptions.percentile")
     ap.add_argument("--buffer", type=float, default=2.0, help="as end_to_end.py --buffer")
     ap.add_argument("--min-cover", type=int, default=3, help="as end_to_end.py --min-cover")
     args = ap.parse_args()
@@ -69,14 +70,14 @@ def main() -> None:
             ply = dest / f"fused_{tag}.ply"
             fuse(out, ply, opts)
             grid = cloud_grid_vs_dsm(read_ply(ply).xyz + offset, flight / "dsm_gt.tif", mask=mask)
-            for floor in args.sigma_weight_floor:
-                tif = dest / f"dsm_{tag}_{floor}.tif"
-                make_dsm(out, tif, DsmOptions(points=ply, fusion=opts,
+            for floor, pct in itertools.product(args.sigma_weight_floor, args.percentile):
+                tif = dest / f"dsm_{tag}_{floor}_{pct:g}.tif"
+                make_dsm(out, tif, DsmOptions(points=ply, fusion=opts, percentile=pct,
                                               sigma_weight_floor_m=None if floor == "off" else float(floor)))
                 dsm = eval_dsm(tif, flight / "dsm_gt.tif", EvalOptions(mask=mask, buffer_m=args.buffer))
                 runs.append({"work": str(work), "weights": weights, "max_rel_depth": rel, "max_reproj_px": reproj,
                              "max_rel_sigma": sigma, "two_view_max_rel_sigma": two_view,
-                             "sigma_weight_floor_m": None if floor == "off" else float(floor),
+                             "sigma_weight_floor_m": None if floor == "off" else float(floor), "percentile": pct,
                              "seconds": round(time.perf_counter() - t, 1),
                              "dsm": {k: dsm[k] for k in ("completeness_1m", "median_abs_dz", "mean_dz")},
                              "grid90": {k: grid[k] for k in ("completeness_1m", "median_abs_dz")}})
