@@ -257,7 +257,10 @@ def fuse_points(ws: DenseWorkspace | str | Path, opts: FusionOptions | None = No
                 a[ok] += c[ok]
             sel = np.flatnonzero(ok)
             agreed.append((j, sel, flat[sel]))
-        need = np.clip(can_see, 2, opts.min_views) if opts.seeing == "unoccluded" else np.full_like(count, opts.min_views)
+        if opts.seeing == "unoccluded":
+            need = np.clip(can_see, 2, opts.min_views)
+        else:
+            need = np.full_like(count, opts.min_views)
         sigma_map = ws.read_sigma(view, depth.shape)
         if opts.two_view_max_rel_sigma is not None and sigma_map is not None:
             sure = sigma_map.ravel()[idx] <= opts.two_view_max_rel_sigma * d0
