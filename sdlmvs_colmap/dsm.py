@@ -238,6 +238,13 @@ def rasterize(xyz: np.ndarray, sigma: np.ndarray, confidence: np.ndarray, gsd: f
                   float(gsd))
 
 
+def rasterize_cloud(points: FusedPoints, offset: np.ndarray, gsd: float, opts: DsmOptions,
+                    grid: Raster | None = None) -> Raster:
+    """:func:`rasterize` of a fused cloud (local frame + ``offset``) with ``opts``' cell statistics."""
+    return rasterize(points.xyz + offset, points.sigma, points.confidence, gsd, opts.percentile,
+                     opts.min_confidence_weight, grid=grid, sigma_weight_floor_m=opts.sigma_weight_floor_m)
+
+
 def delaunay_2d(points: np.ndarray):
     """``scipy.spatial.Delaunay`` of (N, 2) points with its barycentric transforms precomputed.
 
@@ -305,8 +312,7 @@ def raster_with_support(r: Raster, support: FusedPoints | None, offset: np.ndarr
     """``r`` (islands dropped) with the empty cells the support cloud (local frame + ``offset``) measures."""
     if support is None or len(support) == 0:
         return r
-    s = rasterize(support.xyz + offset, support.sigma, support.confidence, r.gsd, opts.percentile,
-                  opts.min_confidence_weight, grid=r, sigma_weight_floor_m=opts.sigma_weight_floor_m)
+    s = rasterize_cloud(support, offset, r.gsd, opts, grid=r)
     s = drop_islands(s, int(np.ceil(opts.min_island_m2 / r.gsd ** 2)))
     return add_support(r, s, opts.support_max_uncertainty_m)
 
@@ -605,8 +611,7 @@ def make_dsm(ws: str | Path, out_tif: str | Path, opts: DsmOptions | None = None
         points = fuse_points(workspace, opts.fusion)
         points = remove_outliers(points, opts.fusion.outlier_neighbors, opts.fusion.outlier_std)
     gsd = opts.gsd if opts.gsd is not None else opts.gsd_factor * estimate_gsd(workspace)
-    raster = rasterize(points.xyz + georef.offset, points.sigma, points.confidence, gsd,
-                       opts.percentile, opts.min_confidence_weight, sigma_weight_floor_m=opts.sigma_weight_floor_m)
+    raster = rasterize_cloud(points, np.asarray(georef.offset, float), gsd, opts)
     raster = drop_islands(raster, int(np.ceil(opts.min_island_m2 / gsd ** 2)))
     if opts.fill:
         support = support_points(workspace, opts.fusion, opts.support_min_views)

@@ -856,7 +856,7 @@ def _to_merged(pts, sim: Sim3):
 def _make_tiles(out: Path, blocks: list[Block], sims: list[Sim3], georef, core_centres, gsd: float, opts) -> dict:
     """Per block: its cloud in the merged frame, the core part as a LAZ (or PLY) tile; its DSM
     over the whole block (saved as dsm_block.tif, measured cells) and the filled core as a DSM tile."""
-    from .dsm import (DsmOptions, drop_islands, fill_gaps, raster_with_support, rasterize, support_points,
+    from .dsm import (DsmOptions, drop_islands, fill_gaps, raster_with_support, rasterize_cloud, support_points,
                       survey_footprint, write_cog, write_dsm_products)
     from .fusion import read_ply, write_laz, write_ply
     from .workspace import open_workspace
@@ -879,8 +879,7 @@ def _make_tiles(out: Path, blocks: list[Block], sims: list[Sim3], georef, core_c
             else:
                 write_ply(pts.subset(own), tiles / f"tile_{k:02d}.ply")
                 entry["ply"] = f"tiles/tile_{k:02d}.ply"
-        raster = rasterize(world, pts.sigma, pts.confidence, gsd, dopts.percentile, dopts.min_confidence_weight,
-                           sigma_weight_floor_m=dopts.sigma_weight_floor_m)
+        raster = rasterize_cloud(pts, offset, gsd, dopts)
         raster = drop_islands(raster, int(np.ceil(dopts.min_island_m2 / gsd ** 2)))
         write_cog(ws / "dsm_block.tif", np.where(np.isfinite(raster.height), raster.height, NODATA).astype(np.float32),
                   raster, georef.crs, NODATA)
