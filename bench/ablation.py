@@ -4,7 +4,7 @@ family A (the training generator) and / or family B (held out), 3 and 5 views.
 
     nice -n 10 .venv/bin/python bench/ablation.py [--family A|B|both] [--limit 16]
         [--test-root data/whu_test] [--test-root-b data/whu_test_b]
-        [--default PATH] [--baseline PATH] [--threads 2] [--size 768x384]
+        [--default PATH] [--baseline PATH] [--threads 2] [--size 768x384] [--refine]
 
 Test sets are written on first use: family A with seed 7000 (training data uses seeds 1000
 and 2000; scene names encode the seed, so the sets are disjoint), family B
@@ -14,7 +14,8 @@ object: per family, model and view count the four paper metrics, the targets (de
 <= 0.75 x baseline MAE, default MAE <= 0.25 m, default <0.6 m >= 90 %) and each network's
 MAE over the ZNCC floor's; each network also as ``seen`` (``sdlmvs_colmap.evaluate``: no depth
 where no source sees the pixel at its estimated depth, the floor's own rule) with the ratios
-taken on it too.
+taken on it too. ``--refine`` adds ``default_refined``: default's depth after densify's
+photometric refinement (``sdlmvs_colmap.refine``), what ``sdlmvs densify`` writes.
 """
 from __future__ import annotations
 
@@ -28,6 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))  # bench/classical_floo
 from classical_floor import evaluate_floor  # noqa: E402
 
 from sdlmvs_colmap.evaluate import EvalOptions, evaluate, format_table  # noqa: E402
+from sdlmvs_colmap.refine import RefineOptions  # noqa: E402
 
 TEST_SEED = 7000
 TEST_SEED_B = 9100
@@ -60,6 +62,12 @@ def run_family(root: Path, a: argparse.Namespace) -> tuple[dict, dict, dict]:
             flat[f"{name} {views}v"] = r
             flat[f"{name} {views}v seen"] = {**r["seen"], "n_images": r["n_images"],
                                              "seconds_per_image": r["seconds_per_image"]}
+    if a.refine:  # the depth densify writes: the network's, then its photometric refinement
+        for views in a.views:
+            r = evaluate(root, EvalOptions(views=views, weights=a.default, limit=a.limit, device=a.device,
+                                           threads=a.threads, refine=RefineOptions()))
+            table.setdefault("default_refined", {})[f"{views}_views"] = {**r, "weights": str(a.default)}
+            flat[f"default+refine {views}v"] = r
     for views, r in evaluate_floor(root, tuple(a.views), a.limit).items():
         table.setdefault("zncc_floor", {})[f"{views}_views"] = r
         flat[f"zncc {views}v"] = r
@@ -79,6 +87,11 @@ def run_family(root: Path, a: argparse.Namespace) -> tuple[dict, dict, dict]:
             "seen_mae_ratio_default_over_baseline": d["seen"]["mae"] / b["seen"]["mae"],
             "seen_default_acc_0.6m_ge_0.90": d["seen"]["acc_0.6m"] >= 0.90,
         }
+        if "default_refined" in table:
+            r = table["default_refined"][key]
+            targets[key].update({"mae_ratio_refined_over_zncc": r["mae"] / z["mae"],
+                                 "mae_ratio_refined_over_baseline": r["mae"] / b["mae"],
+                                 "refined_acc_0.6m_ge_0.90": r["acc_0.6m"] >= 0.90})
     return table, targets, flat
 
 
@@ -96,6 +109,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--views", type=int, nargs="+", default=[3, 5])
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--refine", action="store_true",
+                    help="also score default's depth after densify's photometric refinement (refine.py)")
     a = ap.parse_args(argv)
     size = tuple(int(v) for v in a.size.lower().split("x"))
     import torch

@@ -7,9 +7,9 @@ reruns with other weights share the flight and SfM), so the truth is ray-cast on
 (``slab_depth.dsm_raycast``) and reused. No network runs: this scores what densify wrote,
 ``photometric`` (the network's depth) and ``geometric`` (the pixels its multi-view check
 kept), per photo and pooled by the camera's tilt off nadir (nadir <= 10 deg, oblique above).
-Per map: ``kept`` (fraction of truth pixels with a depth), ``within_0.5m`` among the kept,
-and ``good`` = within 0.5 m and kept, over all truth pixels (what fusion can turn into
-correct points). Photometric maps also get ``sigma_auc`` and ``confidence_auc``: how well
+Per map: ``kept`` (fraction of truth pixels with a depth), ``within_0.5m`` and
+``within_0.1m`` among the kept, and ``good`` = within 0.5 m and kept, over all truth pixels
+(what fusion can turn into correct points). Photometric maps also get ``sigma_auc`` and ``confidence_auc``: how well
 low DHD sigma / high confidence pick the pixels within 0.5 m (ROC AUC, 0.5 = no better than
 chance, below 0.5 = backwards; pooled = mean over photos weighted by pixels). Where two runs
 differ end to end, this says whether the difference is the network's depth or what the
@@ -43,8 +43,10 @@ def score(depth: np.ndarray, gt: np.ndarray, sigma: np.ndarray | None = None,
     m = gt > 0
     kept = m & (depth > 0)
     good = kept & (np.abs(depth - gt) < 0.5)
+    fine = kept & (np.abs(depth - gt) < 0.1)
     out = {"n": int(m.sum()), "kept": float(kept.sum() / m.sum()),
-           "within_0.5m": float(good.sum() / max(kept.sum(), 1)), "good": float(good.sum() / m.sum())}
+           "within_0.5m": float(good.sum() / max(kept.sum(), 1)), "good": float(good.sum() / m.sum()),
+           "within_0.1m": float(fine.sum() / max(kept.sum(), 1))}
     if sigma is not None:
         out["sigma_auc"] = auc(good[kept], -sigma[kept])
     if confidence is not None:
@@ -56,7 +58,9 @@ def pool(rows: list[dict]) -> dict:
     n = sum(r["n"] for r in rows)
     kept = sum(r["kept"] * r["n"] for r in rows)
     good = sum(r["good"] * r["n"] for r in rows)
-    out = {"photos": len(rows), "n": n, "kept": kept / n, "within_0.5m": good / max(kept, 1), "good": good / n}
+    fine = sum(r["within_0.1m"] * r["kept"] * r["n"] for r in rows)
+    out = {"photos": len(rows), "n": n, "kept": kept / n, "within_0.5m": good / max(kept, 1), "good": good / n,
+           "within_0.1m": fine / max(kept, 1)}
     for key in ("sigma_auc", "confidence_auc"):
         scored = [r for r in rows if r.get(key) is not None]
         if scored:

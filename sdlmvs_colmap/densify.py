@@ -36,6 +36,7 @@ from .errors import SdlmvsError
 from .geometry import (backproject, colmap_to_centre_K, invert_rigid, project, rotate_180, scale_centre_K,
                        slab_depth_range)
 from .io.colmap_bin import read_array, write_array
+from .refine import RefineOptions, refine_with_images
 from .views import ViewOptions, ViewSelection, select_views
 
 
@@ -54,6 +55,8 @@ class DensifyOptions:
     filesystem every node sees). ``workers``: processes on this machine otherwise
     (:mod:`sdlmvs_colmap.pool`), the cores split between them; None picks one per core, at
     most 4, on a CPU with four images a worker to do (each holds its own network and bands).
+    ``refine``: the photometric refinement of each network map (:mod:`sdlmvs_colmap.refine`);
+    None keeps the network's depth as it is.
     ``precision``: "fp32", "bf16" (the network under bfloat16 autocast: depths within
     millimetres of fp32, ``tests/test_bf16.py``) or "auto": bf16 on CPUs with AMX or
     AVX-512-BF16 (1.1x faster there, ``bench/infer_speed.py``), fp32 elsewhere, CUDA included.
@@ -78,6 +81,7 @@ class DensifyOptions:
     # as FusionOptions.seeing): family-A oblique geometric maps fused, grid90 25.6 -> 31.2 %,
     # median 0.050 -> 0.054 m (bench/completeness.py --filter-seeing)
     filter_seeing: bool = True
+    refine: RefineOptions | None = field(default_factory=RefineOptions)
     precision: str = "auto"
     volume_mb: float | None = 128.0
     view_options: ViewOptions = field(default_factory=ViewOptions)
@@ -289,6 +293,7 @@ class DensifyJob:
     precision: str = "fp32"
     volume_mb: float | None = None
     filter_seeing: bool = True
+    refine: RefineOptions | None = None
 
     @property
     def stereo(self) -> Path:
@@ -313,7 +318,7 @@ class DensifyJob:
         group = [self.views[name]] + [self.views[s] for s in sel.sources]
         depth, conf, sigma, size = _run_network(self.model, self.device, group, self.dense, self.max_size,
                                                 (sel.depth_min, sel.depth_max), self.precision, self.volume_mb,
-                                                sel.slab)
+                                                sel.slab, self.refine)
         p = _paths(self.stereo, name)
         # the depth map last: once it exists, the image's other maps do too
         write_array(p["normal_photometric"], normals_from_depth(depth, _map_K(self.views[name], depth.shape)))
@@ -351,7 +356,7 @@ class DensifyJob:
 
 def _run_network(model, device: str, views: list[_View], dense: Path, max_size: int,
                  depth_range: tuple[float, float], precision: str = "fp32", volume_mb: float | None = None,
-                 slab: tuple | None = None):
+                 slab: tuple | None = None, refine: RefineOptions | None = None):
     """One network call: returns depth, confidence, sigma (h, w) and the input size (w, h)."""
     ref = views[0]
     size = network_size(ref.width, ref.height, max_size, model.stride)
@@ -363,13 +368,13 @@ def _run_network(model, device: str, views: list[_View], dense: Path, max_size: 
         rgbs.append(rgb)
     depth, conf, sigma = infer_depth(model, device, rgbs, [v.K for v in views],
                                      [v.cam_from_world for v in views], size, depth_range, precision, volume_mb,
-                                     slab)
+                                     slab, refine)
     return depth, conf, sigma, size
 
 
 def infer_depth(model, device: str, rgbs: list[np.ndarray], Ks: list[np.ndarray], Ts: list[np.ndarray],
                 size: tuple[int, int], depth_range: tuple[float, float], precision: str = "fp32",
-                volume_mb: float | None = None, slab: tuple | None = None):
+                volume_mb: float | None = None, slab: tuple | None = None, refine: RefineOptions | None = None):
     """Depth, confidence and sigma maps (h, w) of the reference ``rgbs[0]``.
 
     rgbs: (H_i, W_i, 3) uint8 RGB per view (reference first); Ks: pixel-centre K at each
@@ -380,6 +385,7 @@ def infer_depth(model, device: str, rgbs: list[np.ndarray], Ks: list[np.ndarray]
     "fp32" or "bf16" (autocast; the outputs are float32 either way). volume_mb: the
     network's band budget (``SDLMVS.forward``). slab: the reference's scene slab
     (:class:`~sdlmvs_colmap.views.ViewSelection`): per-pixel depth ranges inside ``depth_range``.
+    refine: then sharpen the depth against the same resized images (:mod:`sdlmvs_colmap.refine`).
     """
     import torch
 
@@ -412,7 +418,10 @@ def infer_depth(model, device: str, rgbs: list[np.ndarray], Ks: list[np.ndarray]
     conf = out["confidence"][0].float().cpu().numpy()
     sigma = out["sigma"][0].float().cpu().numpy()
     depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
-    return depth, conf.astype(np.float32), sigma.astype(np.float32)
+    sigma = sigma.astype(np.float32)
+    if refine is not None:
+        depth, _ = refine_with_images(depth, sigma, imgs, Ks, Ts, refine)
+    return depth, conf.astype(np.float32), sigma
 
 
 def _map_K(view: _View, shape: tuple[int, int]) -> np.ndarray:
@@ -473,6 +482,8 @@ def densify(ws: Path, opts: DensifyOptions = DensifyOptions(), model=None) -> De
                 # the file's checksum too: retrained "default" weights must not reuse old maps
                 "weights_sha256": weights_checksum(opts.weights) if model is None else None,
                 "views": opts.views, "max_size": opts.max_size, "slab": opts.view_options.slab}
+    # None for maps left unrefined, as every workspace before refinement existed
+    settings["refine"] = None if opts.refine is None else dataclasses.asdict(opts.refine)
     if precision != "fp32":  # only then: fp32 workspaces of earlier versions stay valid
         settings["precision"] = precision
     for sub in _MAP_DIRS:
@@ -497,7 +508,7 @@ def densify(ws: Path, opts: DensifyOptions = DensifyOptions(), model=None) -> De
     job = DensifyJob(dense=dense, views=views, selections=selections, max_size=opts.max_size,
                      device=device, weights=opts.weights, model=model, min_consistent=opts.min_consistent,
                      max_reproj_px=opts.max_reproj_px, max_rel_depth=opts.max_rel_depth, precision=precision,
-                     volume_mb=opts.volume_mb, filter_seeing=opts.filter_seeing)
+                     volume_mb=opts.volume_mb, filter_seeing=opts.filter_seeing, refine=opts.refine)
     to_filter = [n for n in names if refilter or n in todo or any(s in todo for s in selections[n].sources)
                  or not all(_paths(stereo, n)[k].exists() for k in _GEOMETRIC)]
     workers = 1 if opts.ray else _local_workers(opts, device, model, len(todo))

@@ -120,9 +120,11 @@ class _Worker:
     """Holds one job per process (the job loads its network once, on first use)."""
 
     def __init__(self, job, threads: int):
+        import cv2
         import torch
 
         torch.set_num_threads(threads)  # the same thread count gives the same floating-point sums
+        cv2.setNumThreads(threads)  # densify's refinement (refine.py): no oversubscription
         if not job.shared_dir.is_dir():
             raise SdlmvsError(f"{job.shared_dir} is not visible on Ray node {socket.gethostname()}: the "
                               "workspace must be on a filesystem every node mounts at the same path")

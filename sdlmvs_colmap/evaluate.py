@@ -23,6 +23,7 @@ import torch
 
 from . import logger
 from .errors import SdlmvsError
+from .refine import RefineOptions, refine_with_images
 
 METRICS = ("mae", "acc_0.6m", "acc_3interval", "completeness")
 
@@ -72,13 +73,16 @@ def sample_indices(n: int, limit: int) -> np.ndarray:
 @dataclass
 class EvalOptions:
     """views: 3 or 5 (reference + sources); limit: evaluate only the first N samples
-    (spread evenly over the set) when > 0; device: "cpu" or "cuda" (AMP on CUDA)."""
+    (spread evenly over the set) when > 0; device: "cpu" or "cuda" (AMP on CUDA); refine:
+    score the depth after densify's photometric refinement (:mod:`sdlmvs_colmap.refine`)
+    instead of the network's own."""
 
     views: int = 3
     weights: str | None = "default"
     limit: int = 0
     device: str = "cpu"
     threads: int | None = None
+    refine: RefineOptions | None = None
 
 
 def evaluate(data: str | os.PathLike, options: EvalOptions | None = None, model=None,
@@ -116,6 +120,11 @@ def evaluate(data: str | os.PathLike, options: EvalOptions | None = None, model=
         with torch.inference_mode(), torch.autocast(device.type, enabled=device.type == "cuda"):
             out = model(b["images"], b["intrinsics"], b["cam_from_world"], b["depth_min"], b["depth_max"])
         depth = out["depth"][0].float().cpu().numpy()
+        if o.refine is not None:
+            rgbs = (item["images"].permute(0, 2, 3, 1) * 255).round().clamp(0, 255).to(torch.uint8).numpy()
+            depth, _ = refine_with_images(depth, out["sigma"][0].float().cpu().numpy(), list(rgbs),
+                                          list(item["intrinsics"].double().numpy()),
+                                          list(item["cam_from_world"].double().numpy()), o.refine)
         seconds += time.perf_counter() - t0
         truth = (item["depth"].numpy(), float(item["depth_min"]), float(item["depth_max"]),
                  float(item["depth_interval"]))

@@ -49,9 +49,11 @@ class TaskGraph:
 
 def _init(job, threads: int) -> None:
     global _job
+    import cv2
     import torch
 
     torch.set_num_threads(threads)  # the same thread count gives the same floating-point sums
+    cv2.setNumThreads(threads)  # densify's refinement (refine.py): no oversubscription
     _job = job
 
 

@@ -34,6 +34,7 @@ from .gcp import load_gcps
 from .images import discover_images
 from .mesh import MeshOptions, mesh
 from .model.weights import resolve_weights, weights_checksum
+from .refine import RefineOptions
 from .sfm import SfmOptions, run_sfm
 from .split import SplitOptions
 from .undistort import UndistortOptions, undistort
@@ -67,6 +68,7 @@ class ReconstructOptions:
     workers: int | None = None  # densify's local processes (DensifyOptions.workers); None: auto
     precision: str = "auto"  # the network's arithmetic in adapt and densify (DensifyOptions.precision)
     slab: bool = True  # per-pixel depth ranges from the scene slab (ViewOptions.slab)
+    refine: bool = True  # densify's photometric refinement (DensifyOptions.refine, refine.py)
     sfm: SfmOptions = field(default_factory=SfmOptions)
     fusion: FusionOptions = field(default_factory=FusionOptions)
     # Photos per block: a flight with more photos takes the split-merge path (split.py).
@@ -277,7 +279,8 @@ def _run_stages(images: Path, out: Path, opts: ReconstructOptions, device: str, 
     dens = stage(3, "densify", lambda: densify(out, DensifyOptions(
         views=opts.views, max_size=depth_size, weights=weights, device=device, force=opts.force,
         ray=opts.ray, ray_workers=opts.ray_workers, ray_threads=opts.ray_threads, workers=opts.workers,
-        precision=opts.precision, view_options=ViewOptions(slab=opts.slab))))
+        precision=opts.precision, view_options=ViewOptions(slab=opts.slab),
+        refine=RefineOptions() if opts.refine else None)))
     fus = stage(4, "fuse", lambda: fuse(out, out / "fused.ply", opts.fusion), optional=True)
     mes = stage(5, "mesh", lambda: mesh(out, out / "mesh.ply", MeshOptions(method=opts.mesh_method,
                                                                          fusion=opts.fusion)), optional=True)

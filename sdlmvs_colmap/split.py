@@ -635,6 +635,7 @@ def run_split(images: Path, out: Path, opts, device: str, state: Path) -> dict:
     from .georef import Georef, read_georef, write_georef
     from .images import discover_images
     from .reconstruct import CPU_DEPTH_SIZE
+    from .refine import RefineOptions
     from .undistort import UndistortOptions, undistort
     from .views import ViewOptions
 
@@ -706,7 +707,8 @@ def run_split(images: Path, out: Path, opts, device: str, state: Path) -> dict:
         r["densify"] = _stage(bstate / "densify.json", lambda ws=ws: densify(ws, DensifyOptions(
             views=opts.views, max_size=depth_size, weights=weights, device=device, force=opts.force, ray=opts.ray,
             ray_workers=opts.ray_workers, ray_threads=opts.ray_threads, workers=opts.workers,
-            precision=opts.precision, view_options=ViewOptions(slab=opts.slab))))
+            precision=opts.precision, view_options=ViewOptions(slab=opts.slab),
+            refine=RefineOptions() if opts.refine else None)))
         results.append(r)
     fuse_todo = todo("fuse")
     if opts.ray and len(fuse_todo) > 1:  # fusion is serial per block: the blocks side by side

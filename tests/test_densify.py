@@ -47,9 +47,10 @@ class OracleModel(torch.nn.Module):
 
     stride = 16
 
-    def __init__(self, depth_fn):
+    def __init__(self, depth_fn, sigma=0.05):
         super().__init__()
         self.depth_fn = depth_fn
+        self.sigma = sigma
         self.calls = []
         self.ranges = []  # (depth_min, depth_max, true depth) per call
 
@@ -61,7 +62,7 @@ class OracleModel(torch.nn.Module):
         depth = torch.from_numpy(self.depth_fn(K, T, W, H))[None].float()
         self.ranges.append((depth_min, depth_max, depth))
         return {"depth": depth, "confidence": torch.full_like(depth, 0.9),
-                "sigma": torch.full_like(depth, 0.05), "stages": []}
+                "sigma": torch.full_like(depth, self.sigma), "stages": []}
 
 
 def build_workspace(root, depth_fn, colour_fn, centres, alt=60.0, width=160, height=120, focal=120.0,
@@ -119,7 +120,8 @@ def colmap_backproject(depth, cam):
 def test_depth_maps_agree_with_the_scene_in_colmap_convention(plane_ws):
     root, cams = plane_ws
     model = OracleModel(plane_raycast)
-    res = densify(root, DensifyOptions(views=3, max_size=96, device="cpu"), model=model)
+    # refine=None: the network's depth as it is (the refinement has tests of its own, test_refine.py)
+    res = densify(root, DensifyOptions(views=3, max_size=96, device="cpu", refine=None), model=model)
     assert sorted(res.computed) == [c["name"] for c in cams]
     # 160x120 with long side <= 96 and stride 16: 96 x 64 (anisotropic: 0.6 x 0.533)
     assert set(res.input_size.values()) == {(96, 64)}

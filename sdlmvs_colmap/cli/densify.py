@@ -36,6 +36,8 @@ def register(subparsers) -> None:
     p.add_argument("--no-slab", action="store_true",
                    help="one depth range per image, not per pixel from the scene slab (planes facing the "
                         "camera instead of parallel to the ground)")
+    p.add_argument("--no-refine", action="store_true",
+                   help="keep the network's depth: no ZNCC search inside its DHD range at full map resolution")
     p.set_defaults(func=run)
 
 
@@ -45,6 +47,7 @@ def run(args) -> int:
     if not args.debug:  # COLMAP's own per-image log lines; ours summarise them
         pycolmap.logging.minloglevel = int(pycolmap.logging.WARNING)
     from ..densify import DensifyOptions, densify
+    from ..refine import RefineOptions
     from ..views import ViewOptions
 
     densify(args.ws, DensifyOptions(views=args.views, max_size=args.max_size, weights=args.weights,
@@ -52,5 +55,6 @@ def run(args) -> int:
                                     volume_mb=args.volume_mb or None, ray=args.ray, ray_workers=args.ray_workers,
                                     ray_threads=args.ray_threads, workers=args.workers,
                                     filter_seeing=not args.no_filter_seeing,
+                                    refine=None if args.no_refine else RefineOptions(),
                                     view_options=ViewOptions(slab=not args.no_slab)))
     return 0
