@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from sdlmvs_colmap.evaluate import average, depth_metrics, sample_indices
+from sdlmvs_colmap.refine import source_rays
 
 _GREY = (0.299, 0.587, 0.114)
 
@@ -79,13 +80,8 @@ def plane_sweep_zncc(images, intrinsics, cam_from_world, planes, options: ZnccOp
     mu_r = box(ref)
     var_r = np.maximum(box(ref * ref) - mu_r * mu_r, 0)
     Ks, Ts = np.asarray(intrinsics, np.float64), np.asarray(cam_from_world, np.float64)
-    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
-    pix = np.stack([u.ravel(), v.ravel(), np.ones(h * w)])  # (3, HW)
-    maps = []  # source pixel ~ d * A p + b for reference pixel p on the plane at depth d
-    for s in range(1, max(counts) + 1):
-        rel = Ts[s] @ np.linalg.inv(Ts[0])
-        maps.append(((Ks[s] @ rel[:3, :3] @ np.linalg.inv(Ks[0]) @ pix).astype(np.float32).reshape(3, h, w),
-                     (Ks[s] @ rel[:3, 3]).astype(np.float32)))
+    # source pixel ~ d * A p + b for reference pixel p on the plane at depth d
+    maps = [source_rays(Ks[0], Ts[0], Ks[s], Ts[s], (h, w)) for s in range(1, max(counts) + 1)]
     best = {c: np.full((h, w), -np.inf, np.float32) for c in counts}
     best_d = {c: np.zeros((h, w), np.float32) for c in counts}
     eps2 = np.float32(o.eps ** 2)

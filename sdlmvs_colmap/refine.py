@@ -80,6 +80,7 @@ def zncc_refine(depth: np.ndarray, sigma: np.ndarray, ref: np.ndarray, sources: 
     mu_r = box(ref)
     var_r = np.maximum(box(ref * ref) - mu_r * mu_r, 0)
     d = depth.astype(np.float32)
+    has_depth = d > 0
     half = np.clip(o.sigmas * np.nan_to_num(sigma.astype(np.float32)), o.min_half_range * d, o.max_half_range * d)
     steps = np.linspace(-1, 1, o.hypotheses, dtype=np.float32)
     rays = [source_rays(K_ref, T_ref, K, T, (h, w)) for K, T in zip(K_srcs, T_srcs)]
@@ -95,7 +96,7 @@ def zncc_refine(depth: np.ndarray, sigma: np.ndarray, ref: np.ndarray, sources: 
             mx = (a[0] * dk + b[0]) / zs
             my = (a[1] * dk + b[1]) / zs
             sh, sw = src.shape
-            inside = (front & (mx >= -0.5) & (mx <= sw - 0.5) & (my >= -0.5) & (my <= sh - 0.5) & (d > 0))
+            inside = front & has_depth & (mx >= -0.5) & (mx <= sw - 0.5) & (my >= -0.5) & (my <= sh - 0.5)
             warped = cv2.remap(src, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
             mu_s = box(warped)
             var_s = np.maximum(box(warped * warped) - mu_s * mu_s, 0)
@@ -112,7 +113,7 @@ def zncc_refine(depth: np.ndarray, sigma: np.ndarray, ref: np.ndarray, sources: 
     inner = (best > 0) & (best < o.hypotheses - 1) & (curv < -1e-6)
     sub = np.where(inner, 0.5 * (s_lo - s_hi) / np.where(inner, curv, -1), 0)
     t_best = steps[best] + sub * (steps[1] - steps[0])
-    moved = (d > 0) & (s_best >= o.min_zncc) & (s_best > scores[o.hypotheses // 2])
+    moved = has_depth & (s_best >= o.min_zncc) & (s_best > scores[o.hypotheses // 2])
     out = np.where(moved, d + t_best * half, d).astype(np.float32)
     return out, moved
 
