@@ -25,6 +25,15 @@ from pathlib import Path
 import numpy as np
 
 
+def view_inputs(ws, views: dict, name: str, sources: list[str], shape: tuple[int, int]):
+    """RGB images, pixel-centre K and cam_from_world of ``name`` and its sources at a map's
+    (h, w), as densify hands them to ``refine.refine_with_images``."""
+    h, w = shape
+    group = [views[name]] + [views[s] for s in sources]
+    return ([ws.read_image(g, (h, w)) for g in group], [g.K_at(w, h) for g in group],
+            [g.cam_from_world for g in group])
+
+
 def main() -> None:
     from sdlmvs_colmap.refine import RefineOptions
 
@@ -64,11 +73,9 @@ def main() -> None:
         v = views[name]
         depth = ws.read_depth(v)
         h, w = depth.shape
-        group = [v] + [views[s] for s in info["sources"]]
         t = time.perf_counter()
         refined, moved = refine_with_images(depth, ws.read_sigma(v, depth.shape),
-                                            [ws.read_image(g, (h, w)) for g in group],
-                                            [g.K_at(w, h) for g in group], [g.cam_from_world for g in group], opts)
+                                            *view_inputs(ws, views, name, info["sources"], (h, w)), opts)
         rows[name] = {"moved": float(moved.mean()), "seconds": time.perf_counter() - t}
         K = v.K_at(w, h)
         write_array(ws.stereo / "normal_maps" / f"{name}.photometric.bin", normals_from_depth(refined, K))

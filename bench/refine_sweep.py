@@ -44,6 +44,7 @@ def main() -> None:
 
     import rasterio
 
+    from refine_stored import view_inputs
     from slab_depth import dsm_raycast
 
     from sdlmvs_colmap.refine import refine_with_images
@@ -69,9 +70,7 @@ def main() -> None:
         K = v.K_at(w, h)
         gt = dsm_raycast(K, v.cam_from_world, (w, h), dsm, transform, offset,
                          0.5 * float(depth[depth > 0].min()), 2.0 * float(depth.max()))
-        group = [v] + [views[s] for s in meta["images"][name]["sources"]]
-        rgbs = [ws.read_image(g, (h, w)) for g in group]
-        Ks, Ts = [g.K_at(w, h) for g in group], [g.cam_from_world for g in group]
+        rgbs, Ks, Ts = view_inputs(ws, views, name, meta["images"][name]["sources"], (h, w))
         sigma = ws.read_sigma(v, depth.shape)
         rows["network"].append(scores(depth, gt, depth))
         for key, opts in settings.items():
