@@ -35,7 +35,8 @@ def sfm_ws(tmp_path_factory):
     root = tmp_path_factory.mktemp("sfm")
     images = _small_copies(root / "photos")
     (images / "broken.jpg").write_bytes((images / PHOTOS[0]).read_bytes()[:5000])
-    res = run_sfm(images, root / "ws", SfmOptions(max_image_size=1000, max_num_features=4000))
+    # one thread: pycolmap's multi-threaded mapping is not repeatable under load (the scale moved)
+    res = run_sfm(images, root / "ws", SfmOptions(max_image_size=1000, max_num_features=4000, num_threads=1))
     return root, res
 
 
