@@ -68,7 +68,8 @@ def main() -> None:
         densify(copy, DensifyOptions(views=done.get("views", 5), max_size=done.get("max_size", 800),
                                      weights=done.get("weights", "default"),
                                      precision=done.get("precision", "auto"),
-                                     min_consistent=n, filter_seeing=args.filter_seeing, device="cpu"))
+                                     refine=_refine(done), min_consistent=n, filter_seeing=args.filter_seeing,
+                                     device="cpu"))
         out = copy
     rows = []
     for depth_type, min_views, min_conf, fseeing in itertools.product(
@@ -85,6 +86,13 @@ def main() -> None:
                      "cloud": cloud_vs_dsm(xyz, gt, mask=mask)})
     print(json.dumps({"work": str(args.work), "min_consistent": args.min_consistent,
                       "filter_seeing": args.filter_seeing, "runs": rows}, indent=1))
+
+
+def _refine(done: dict):
+    """The run's own refinement (another would make densify redo every map)."""
+    from sdlmvs_colmap.refine import RefineOptions
+
+    return None if done.get("refine") is None else RefineOptions(**done["refine"])
 
 
 if __name__ == "__main__":

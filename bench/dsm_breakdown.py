@@ -8,7 +8,9 @@ cell is "raised" when the true surface stands more than ``--raised`` metres abov
 (the truth's grey opening with a ``--ground-window`` square: buildings and trees narrower
 than that come off, slopes stay), else "ground"; and by the DSM's mask: nodata, measured or
 filled, or measured by the DSM's support cloud only (nearest cell). Per class and state: share, share within 1 m, median |dz| and mean dz.
-Prints JSON.
+Raised cells are split once more by the truth's roughness (standard deviation over
+``--rough-window`` cells): "raised_smooth" (below ``--rough`` metres: roofs) and
+"raised_rough" (canopies, roof edges, small structures). Prints JSON.
 """
 from __future__ import annotations
 
@@ -41,7 +43,8 @@ def _stats(dz: np.ndarray, n_class: int) -> dict:
             "median_abs_dz": float(np.median(np.abs(d))), "mean_dz": float(np.mean(d))}
 
 
-def breakdown(work: Path, dsm: Path, raised_m: float = 2.5, ground_window_m: float = 40.0) -> dict:
+def breakdown(work: Path, dsm: Path, raised_m: float = 2.5, ground_window_m: float = 40.0,
+              rough_m: float = 0.3, rough_window: int = 5) -> dict:
     """The JSON of this bench for ``dsm`` on the run ``work``."""
     import rasterio
     from rasterio.enums import Resampling
@@ -58,9 +61,13 @@ def breakdown(work: Path, dsm: Path, raised_m: float = 2.5, ground_window_m: flo
     region = np.isfinite(g) & (inner > 0)
     ground = ndimage.grey_opening(np.where(np.isfinite(g), g, np.nanmin(g)), size=max(3, int(ground_window_m / cell)))
     raised = g - ground > raised_m
+    filled_g = np.where(np.isfinite(g), g, ground)
+    mean = ndimage.uniform_filter(filled_g, rough_window)
+    rough = np.sqrt(np.maximum(ndimage.uniform_filter(filled_g ** 2, rough_window) - mean ** 2, 0)) >= rough_m
     out = {"work": str(work), "dsm": str(dsm), "raised_m": raised_m, "ground_window_m": ground_window_m,
-           "cells": int(region.sum())}
-    for name, cls in (("ground", region & ~raised), ("raised", region & raised)):
+           "rough_m": rough_m, "rough_window": rough_window, "cells": int(region.sum())}
+    for name, cls in (("ground", region & ~raised), ("raised", region & raised),
+                      ("raised_smooth", region & raised & ~rough), ("raised_rough", region & raised & rough)):
         n = int(cls.sum())
         dz = pred - g
         row = {"share": n / max(int(region.sum()), 1),
@@ -78,9 +85,11 @@ def main() -> None:
     ap.add_argument("--dsm", type=Path, default=None, help="default: WORK/out/dsm.tif")
     ap.add_argument("--raised", type=float, default=2.5, help="m above the ground that count as raised")
     ap.add_argument("--ground-window", type=float, default=40.0, help="m, the truth's opening window")
+    ap.add_argument("--rough", type=float, default=0.3, help="m, the truth's local std above which a raised cell is rough")
+    ap.add_argument("--rough-window", type=int, default=5, help="cells, the roughness window")
     args = ap.parse_args()
     print(json.dumps(breakdown(args.work, args.dsm or args.work / "out" / "dsm.tif", args.raised,
-                               args.ground_window), indent=1))
+                               args.ground_window, args.rough, args.rough_window), indent=1))
 
 
 if __name__ == "__main__":

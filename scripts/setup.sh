@@ -27,6 +27,12 @@ stamp_src=$(cat pyproject.toml constraints.txt | sha256sum | cut -c1-16)${SDLMVS
 if [ -f .venv/.install-stamp ] && [ "$(cat .venv/.install-stamp)" = "$stamp_src" ]; then
   exit 0
 fi
+# torch, Open3D and the rest unpack to about 3 GB; say so rather than fail halfway through pip
+free_mb=$(( $(df -Pk . | awk 'NR == 2 {print $4}') / 1024 ))
+if [ "$free_mb" -lt 5000 ]; then
+  echo "[setup] error: only ${free_mb} MiB free on $(pwd); the Python packages need about 5 GB" >&2
+  exit 1
+fi
 echo "[setup] installing Python packages into .venv (pinned by constraints.txt)" >&2
 cons=constraints.txt
 if [ -n "${SDLMVS_OWN_TORCH:-}" ]; then

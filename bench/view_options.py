@@ -1,0 +1,65 @@
+"""A finished run densified again with other source-view options (the network reruns).
+
+    nice -n 5 .venv/bin/python bench/view_options.py --work /tmp/e2e/A_rig --out /tmp/e2e/A_rig_axis25 \
+        --set axis_angle_sigma_deg=25 [--set coverage_decay=0.25 ...]
+
+WORK is an ``end_to_end.py --work`` folder. OUT gets a hard-linked copy of its workspace
+(densify replaces files atomically, so WORK stays as it is; ``flight/`` is linked), densified
+from scratch with the run's own densify settings (weights, views, map size, precision,
+refinement, filter) and ``ViewOptions`` changed by each ``--set FIELD=VALUE``. Score OUT's
+DSM with ``bench/fusion_tolerance.py --work OUT`` like any run. Tune on family A; report B
+with the chosen values only. Prints JSON: the options, densify's seconds and kept fractions,
+and how many photos got other sources.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import shutil
+from pathlib import Path
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--work", type=Path, required=True)
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--set", dest="sets", action="append", default=[], metavar="FIELD=VALUE",
+                    help="a ViewOptions field and its value (number or true/false)")
+    args = ap.parse_args()
+
+    from sdlmvs_colmap.densify import DensifyOptions, densify
+    from sdlmvs_colmap.refine import RefineOptions
+    from sdlmvs_colmap.views import ViewOptions
+
+    fields = {f.name: f for f in dataclasses.fields(ViewOptions)}
+    changes = {}
+    for item in args.sets:
+        key, _, value = item.partition("=")
+        if key not in fields:
+            raise SystemExit(f"--set {item}: ViewOptions has no field {key!r}")
+        changes[key] = value.lower() == "true" if value.lower() in ("true", "false") else float(value)
+    meta = json.loads((args.work / "out" / "dense" / "stereo" / "densify.json").read_text())
+    if args.out.exists():
+        shutil.rmtree(args.out)
+    args.out.mkdir(parents=True)
+    (args.out / "flight").symlink_to((args.work / "flight").resolve())
+    shutil.copytree(args.work / "out", args.out / "out", symlinks=True, copy_function=os.link)
+    view_options = dataclasses.replace(ViewOptions(slab=meta["slab"]), **changes)
+    res = densify(args.out / "out", DensifyOptions(
+        views=meta["views"], max_size=meta["max_size"], weights=meta["weights"],
+        refine=None if meta.get("refine") is None else RefineOptions(**meta["refine"]),
+        precision=meta.get("precision", "fp32"), min_consistent=meta["min_consistent"],
+        max_reproj_px=meta["max_reproj_px"], max_rel_depth=meta["max_rel_depth"],
+        filter_seeing=meta.get("filter_seeing", False), view_options=view_options, force=True))
+    after = json.loads((args.out / "out" / "dense" / "stereo" / "densify.json").read_text())["images"]
+    other = sum(after[n]["sources"] != meta["images"][n]["sources"] for n in after if n in meta["images"])
+    print(json.dumps({"work": str(args.work), "out": str(args.out), "view_options": changes,
+                      "seconds": res.seconds, "valid_photometric": res.mean_valid_photometric,
+                      "valid_geometric": res.mean_valid_geometric, "photos_with_other_sources": other,
+                      "photos": len(after)}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
