@@ -7,6 +7,25 @@ from pathlib import Path
 DENSE_STAGES = ("adapt", "densify", "fuse", "mesh", "dsm")
 
 
+def densify_options_of(meta: dict, **changes):
+    """The ``DensifyOptions`` a finished run's ``stereo/densify.json`` (``meta``) records, with
+    ``changes``. Absent keys mean what densify leaves out: fp32, no filter_seeing, no
+    refinement. Densify run with these on a copy of the run refilters and reuses every map."""
+    import dataclasses
+
+    from sdlmvs_colmap.densify import DensifyOptions
+    from sdlmvs_colmap.refine import RefineOptions
+    from sdlmvs_colmap.views import ViewOptions
+
+    opts = DensifyOptions(
+        views=meta["views"], max_size=meta["max_size"], weights=meta["weights"],
+        refine=None if meta.get("refine") is None else RefineOptions(**meta["refine"]),
+        precision=meta.get("precision", "fp32"), min_consistent=meta["min_consistent"],
+        max_reproj_px=meta["max_reproj_px"], max_rel_depth=meta["max_rel_depth"],
+        filter_seeing=bool(meta.get("filter_seeing")), view_options=ViewOptions(slab=meta.get("slab", True)))
+    return dataclasses.replace(opts, **changes)
+
+
 def copy_sparse_run(src: Path, dst: Path) -> None:
     """Copy the finished run ``src`` to ``dst`` without its dense products, so a rerun of
     ``reconstruct`` (same photos) resumes after undistort: same poses, new dense step."""

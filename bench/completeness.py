@@ -56,20 +56,17 @@ def main() -> None:
         import os
         import shutil
 
-        from sdlmvs_colmap.densify import DensifyOptions, densify
+        from _reuse import densify_options_of
+
+        from sdlmvs_colmap.densify import densify
 
         done = json.loads((out / "dense" / "stereo" / "densify.json").read_text())
         n = args.min_consistent if args.min_consistent is not None else done.get("min_consistent", 2)
         copy = args.work / f"refilter_{n}{'_seeing' if args.filter_seeing else ''}" / "out"
         if not copy.exists():  # hard links: densify replaces files atomically, the run stays as it is
             shutil.copytree(out, copy, symlinks=True, copy_function=os.link)
-        # the run's own settings (its weights too, or densify would redo every map with the
-        # default ones), but the filter's: densify refilters and keeps the network's maps
-        densify(copy, DensifyOptions(views=done.get("views", 5), max_size=done.get("max_size", 800),
-                                     weights=done.get("weights", "default"),
-                                     precision=done.get("precision", "auto"),
-                                     refine=_refine(done), min_consistent=n, filter_seeing=args.filter_seeing,
-                                     device="cpu"))
+        # the run's own settings but the filter's: densify refilters and keeps the network's maps
+        densify(copy, densify_options_of(done, min_consistent=n, filter_seeing=args.filter_seeing, device="cpu"))
         out = copy
     rows = []
     for depth_type, min_views, min_conf, fseeing in itertools.product(
@@ -86,13 +83,6 @@ def main() -> None:
                      "cloud": cloud_vs_dsm(xyz, gt, mask=mask)})
     print(json.dumps({"work": str(args.work), "min_consistent": args.min_consistent,
                       "filter_seeing": args.filter_seeing, "runs": rows}, indent=1))
-
-
-def _refine(done: dict):
-    """The run's own refinement (another would make densify redo every map)."""
-    from sdlmvs_colmap.refine import RefineOptions
-
-    return None if done.get("refine") is None else RefineOptions(**done["refine"])
 
 
 if __name__ == "__main__":

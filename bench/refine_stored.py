@@ -48,10 +48,11 @@ def main() -> None:
 
     import pycolmap
 
-    from sdlmvs_colmap.densify import DensifyOptions, densify, normals_from_depth
+    from _reuse import densify_options_of
+
+    from sdlmvs_colmap.densify import densify, normals_from_depth
     from sdlmvs_colmap.io.colmap_bin import write_array
     from sdlmvs_colmap.refine import refine_with_images
-    from sdlmvs_colmap.views import ViewOptions
     from sdlmvs_colmap.workspace import open_workspace
 
     pycolmap.logging.minloglevel = int(pycolmap.logging.WARNING)
@@ -84,11 +85,7 @@ def main() -> None:
             (ws.stereo / kind / f"{name}.geometric.bin").unlink(missing_ok=True)
     meta["refine"] = dataclasses.asdict(opts)
     (ws.stereo / "densify.json").write_text(json.dumps(meta, indent=2))
-    res = densify(args.out / "out", DensifyOptions(
-        views=meta["views"], max_size=meta["max_size"], weights=meta["weights"], refine=opts,
-        precision=meta.get("precision", "fp32"), min_consistent=meta["min_consistent"],
-        max_reproj_px=meta["max_reproj_px"], max_rel_depth=meta["max_rel_depth"],
-        filter_seeing=meta.get("filter_seeing", False), view_options=ViewOptions(slab=meta["slab"])))
+    res = densify(args.out / "out", densify_options_of(meta, refine=opts))
     if res.computed:
         raise SystemExit(f"densify recomputed {len(res.computed)} maps: the settings did not match")
     print(json.dumps({"work": str(args.work), "out": str(args.out), "refine": dataclasses.asdict(opts),

@@ -29,8 +29,9 @@ def main() -> None:
                     help="a ViewOptions field and its value (number or true/false)")
     args = ap.parse_args()
 
-    from sdlmvs_colmap.densify import DensifyOptions, densify
-    from sdlmvs_colmap.refine import RefineOptions
+    from _reuse import densify_options_of
+
+    from sdlmvs_colmap.densify import densify
     from sdlmvs_colmap.views import ViewOptions
 
     fields = {f.name: f for f in dataclasses.fields(ViewOptions)}
@@ -46,13 +47,9 @@ def main() -> None:
     args.out.mkdir(parents=True)
     (args.out / "flight").symlink_to((args.work / "flight").resolve())
     shutil.copytree(args.work / "out", args.out / "out", symlinks=True, copy_function=os.link)
-    view_options = dataclasses.replace(ViewOptions(slab=meta["slab"]), **changes)
-    res = densify(args.out / "out", DensifyOptions(
-        views=meta["views"], max_size=meta["max_size"], weights=meta["weights"],
-        refine=None if meta.get("refine") is None else RefineOptions(**meta["refine"]),
-        precision=meta.get("precision", "fp32"), min_consistent=meta["min_consistent"],
-        max_reproj_px=meta["max_reproj_px"], max_rel_depth=meta["max_rel_depth"],
-        filter_seeing=meta.get("filter_seeing", False), view_options=view_options, force=True))
+    opts = densify_options_of(meta, force=True)
+    res = densify(args.out / "out", dataclasses.replace(
+        opts, view_options=dataclasses.replace(opts.view_options, **changes)))
     after = json.loads((args.out / "out" / "dense" / "stereo" / "densify.json").read_text())["images"]
     other = sum(after[n]["sources"] != meta["images"][n]["sources"] for n in after if n in meta["images"])
     print(json.dumps({"work": str(args.work), "out": str(args.out), "view_options": changes,
