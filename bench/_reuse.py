@@ -26,6 +26,18 @@ def densify_options_of(meta: dict, **changes):
     return dataclasses.replace(opts, **changes)
 
 
+def linked_copy(work: Path, out: Path) -> None:
+    """``out``: a hard-linked copy of the finished run ``work``'s ``out/`` with ``flight/``
+    linked. Densify and adapt replace files atomically, so ``work`` stays as it is."""
+    import os
+
+    if out.exists():
+        shutil.rmtree(out)
+    out.mkdir(parents=True)
+    (out / "flight").symlink_to((work / "flight").resolve())
+    shutil.copytree(work / "out", out / "out", symlinks=True, copy_function=os.link)
+
+
 def copy_sparse_run(src: Path, dst: Path) -> None:
     """Copy the finished run ``src`` to ``dst`` without its dense products, so a rerun of
     ``reconstruct`` (same photos) resumes after undistort: same poses, new dense step."""

@@ -8,7 +8,8 @@ Renders a flight (``write_flight``, seed 777, disjoint from the training seeds; 
 points drawn from the true surface (kept only where no camera sees them occluded, moved by
 ``--point-noise`` metres), so SfM errors are out of the loop as in ``flight_depth.py``.
 Then ``densify`` with the starting weights, ``adapt --minutes M`` on the same workspace
-and ``densify`` with the adapted weights. For each it prints, over pixels whose true depth
+(learning from those filtered maps too, unless ``--w-pseudo 0``) and ``densify`` with the
+adapted weights. For each it prints, over pixels whose true depth
 lies inside densify's range: MAE, median and the share within 0.6 m of the network's depth
 (``raw``), the same for the geometric-filtered maps (``filtered``) and ``completeness``:
 the share of those pixels with a filtered depth within 0.6 m of the truth. ``--family B``
@@ -109,6 +110,9 @@ def main() -> None:
     ap.add_argument("--lr", type=float, default=None, help="adapt learning rate (default: AdaptOptions')")
     ap.add_argument("--w-photometric", type=float, default=None,
                     help="weight of the photometric loss (default: AdaptOptions'; 0 for the ablation)")
+    ap.add_argument("--w-pseudo", type=float, default=None,
+                    help="weight of the loss against the first densify's filtered maps (default: "
+                         "AdaptOptions'; 0: without them, as before session 17)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--family", choices=("A", "B"), default="A")
     ap.add_argument("--oblique", action="store_true")
@@ -158,14 +162,14 @@ def main() -> None:
     results[args.weights] = {**score(ws, by_name), "densify_seconds": time.perf_counter() - t}
     adapted = args.work / f"adapt_weights{tag}" / "adapted.pt"
     a_opts = AdaptOptions(minutes=args.minutes, weights=args.weights, max_size=size, device="cpu")
-    changed = {"lr": args.lr, "w_photometric": args.w_photometric}
+    changed = {"lr": args.lr, "w_photometric": args.w_photometric, "w_pseudo": args.w_pseudo}
     a_opts = dataclasses.replace(a_opts, **{k: v for k, v in changed.items() if v is not None})
     res = adapt(ws, adapted, a_opts)
     t = time.perf_counter()
     densify(ws, dataclasses.replace(dens, weights=str(adapted)))
     results["adapted"] = {**score(ws, by_name), "densify_seconds": time.perf_counter() - t,
                           "adapt": {"steps": res.steps, "minutes": res.minutes, "lr": a_opts.lr,
-                                    "w_photometric": a_opts.w_photometric,
+                                    "w_photometric": a_opts.w_photometric, "w_pseudo": a_opts.w_pseudo,
                                     "held_loss": [res.loss_start, res.loss_end],
                                     "held_terms_start": res.terms_start, "held_terms_end": res.terms_end}}
     print(json.dumps(results, indent=2))

@@ -16,8 +16,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
-import shutil
 from pathlib import Path
 
 
@@ -29,7 +27,7 @@ def main() -> None:
                     help="a ViewOptions field and its value (number or true/false)")
     args = ap.parse_args()
 
-    from _reuse import densify_options_of
+    from _reuse import densify_options_of, linked_copy
 
     from sdlmvs_colmap.densify import densify
     from sdlmvs_colmap.views import ViewOptions
@@ -42,11 +40,7 @@ def main() -> None:
             raise SystemExit(f"--set {item}: ViewOptions has no field {key!r}")
         changes[key] = value.lower() == "true" if value.lower() in ("true", "false") else float(value)
     meta = json.loads((args.work / "out" / "dense" / "stereo" / "densify.json").read_text())
-    if args.out.exists():
-        shutil.rmtree(args.out)
-    args.out.mkdir(parents=True)
-    (args.out / "flight").symlink_to((args.work / "flight").resolve())
-    shutil.copytree(args.work / "out", args.out / "out", symlinks=True, copy_function=os.link)
+    linked_copy(args.work, args.out)
     opts = densify_options_of(meta, force=True)
     res = densify(args.out / "out", dataclasses.replace(
         opts, view_options=dataclasses.replace(opts.view_options, **changes)))

@@ -3,7 +3,7 @@
 The network is fine-tuned on random crops of the dense workspace's undistorted images with
 their COLMAP poses, fed as ``densify.infer_depth`` feeds it (each view resized so its long
 side is ``max_size``, K following the resize, sources from the opposite flight line turned
-by 180 degrees), with three losses:
+by 180 degrees), with four losses:
 
 * **photometric** (``w_photometric``): every source is warped into the reference with the
   predicted depth (``model.warping``); per pixel ``alpha (1 - SSIM) / 2 + (1 - alpha) L1``
@@ -13,9 +13,16 @@ by 180 degrees), with three losses:
 * **multi-view consistency** (``w_consistency``): each step is a batch of two, the
   reference and its best source each as the reference of its own sample; the depth of one,
   carried into the other's camera, must match the other's prediction there (relative error,
-  truncated so occlusions cost a constant, not a gradient);
+  truncated so occlusions cost a constant, not a gradient). Off by default: it makes wrong
+  depths agree too, and then fusion's multi-view check lets them through;
 * **sparse** (``w_sparse``): COLMAP's tie points seen by the reference supervise the depth
-  of every cascade stage (L1 on log depth, weighted like the training loss).
+  of every cascade stage (L1 on log depth, weighted like the training loss);
+* **pseudo** (``w_pseudo``): where the workspace was densified before, its filtered depth
+  maps (``*.geometric.bin``: refined, confirmed by the multi-view check), away from depth
+  edges and where DHD's sigma is small, supervise every stage like the tie points: a few
+  thousand pixels a crop instead of a few dozen. Self-training on filtered depth as in
+  KD-MVS / self-supervised CVP-MVSNet; ``reconstruct --adapt`` therefore densifies, adapts,
+  then densifies again.
 
 Batch-norm statistics stay frozen (a batch of two crops of one scene would overwrite them);
 only the weights move, with Adam at a small learning rate, for a wall-clock budget. The
@@ -39,6 +46,7 @@ from .atomic import atomic_path, write_json
 from .densify import _read_rgb, _views_from_model, find_dense_workspace, network_size, resolve_device
 from .errors import SdlmvsError
 from .geometry import invert_rigid, project, rotate_180, scale_centre_K, slab_depth_range
+from .io.colmap_bin import read_array
 from .model.network import STAGE_SCALES
 from .model.warping import pixel_grid, ref_to_src, sample
 from .model.warping import project as project_h
@@ -63,11 +71,26 @@ class AdaptOptions:
     views: int = 3
     crop: tuple[int, int] = (256, 128)
     max_size: int = 1600
-    lr: float = 1e-4
+    lr: float = 3e-4
     max_steps: int | None = None
     w_photometric: float = 1.0
-    w_consistency: float = 0.5
+    # Off: it teaches the views to agree wherever they are, wrong pixels included, and fusion's
+    # check relies on independent views. Family-A rig, pseudo labels on (bench/adapt_stored.py):
+    # filled DSM 91.2 % at 0.5, 91.8 % at 0 (91.6 % unadapted)
+    w_consistency: float = 0.0
     w_sparse: float = 0.1
+    # 0 or no filtered maps in the workspace: off. Family-A rig, 5 min, every label and
+    # w_consistency 0.5 (bench/adapt_stored.py): raw maps within 0.5 m 73.3 % unadapted ->
+    # 74.2 (w_pseudo 1, lr 1e-4) / 75.0 (10, 3e-4) / 73.1 % (10, 1e-3)
+    w_pseudo: float = 10.0
+    pseudo_pixels: int = 4096  # filtered pixels a crop contributes to the pseudo term, at most
+    # Pseudo labels only where the 3 x 3 neighbourhood is filtered too and spans at most
+    # ``pseudo_max_step`` of the depth (depth edges of filtered maps are fattened), and where
+    # DHD's sigma is at most ``pseudo_max_rel_sigma`` of it (None: off). A wrong label that the
+    # views agree on teaches them to agree on it: on the family-A rig these keep 65 % of the
+    # filtered pixels, 98.3 % of them within 0.5 m against 92.4 % of all.
+    pseudo_max_step: float | None = 0.01
+    pseudo_max_rel_sigma: float | None = 0.003
     ssim_alpha: float = 0.85
     consistency_cap: float = 0.05  # relative depth error above which a pixel counts as occluded
     max_point_error_px: float = 2.0  # tie points with a larger reprojection error are not used
@@ -94,12 +117,14 @@ class AdaptResult:
 
 @dataclass
 class _Frame:
-    """One view as the network sees it: image (h, w, 3) uint8, pixel-centre K at h x w, 4x4 T."""
+    """One view as the network sees it: image (h, w, 3) uint8, pixel-centre K at h x w, 4x4 T,
+    and the workspace's filtered depth (h, w) at that size (0 = none) where it has one."""
 
     name: str
     rgb: np.ndarray
     K: np.ndarray
     T: np.ndarray
+    depth: np.ndarray | None = None
 
 
 def ssim(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
@@ -199,6 +224,17 @@ def tie_points(rec, max_error_px: float) -> dict[str, np.ndarray]:
     return out
 
 
+def smooth_interior(depth: np.ndarray, max_step: float) -> np.ndarray:
+    """(H, W) bool: pixels of ``depth`` (0 = none) whose 3 x 3 neighbourhood all has a depth
+    spanning at most ``max_step`` x their own (no depth edge, no map border next to them)."""
+    from scipy import ndimage
+
+    valid = depth > 0
+    hi = ndimage.maximum_filter(np.where(valid, depth, np.inf), 3, mode="constant", cval=np.inf)
+    lo = ndimage.minimum_filter(np.where(valid, depth, 0), 3, mode="constant", cval=0)
+    return valid & (lo > 0) & np.isfinite(hi) & (hi - lo <= max_step * depth)
+
+
 def orient(frames: list[_Frame]) -> list[_Frame]:
     """Sources whose image x axis opposes the reference's turned by 180 degrees (as
     ``densify.infer_depth`` does: the CNN features are not rotation-equivariant)."""
@@ -207,7 +243,8 @@ def orient(frames: list[_Frame]) -> list[_Frame]:
         if float(np.dot(f.T[0, :3], frames[0].T[0, :3])) < 0:
             h, w = f.rgb.shape[:2]
             K, T = rotate_180(f.K, f.T, w, h)
-            f = _Frame(f.name, np.ascontiguousarray(f.rgb[::-1, ::-1]), K, T)
+            depth = None if f.depth is None else np.ascontiguousarray(f.depth[::-1, ::-1])
+            f = _Frame(f.name, np.ascontiguousarray(f.rgb[::-1, ::-1]), K, T, depth)
         out.append(f)
     return out
 
@@ -226,7 +263,8 @@ def crop_around(frames: list[_Frame], point: np.ndarray, crop: tuple[int, int]) 
         K = f.K.copy()
         K[0, 2] -= x0
         K[1, 2] -= y0
-        out.append(_Frame(f.name, f.rgb[y0:y0 + ch, x0:x0 + cw], K, f.T))
+        depth = None if f.depth is None else f.depth[y0:y0 + ch, x0:x0 + cw]
+        out.append(_Frame(f.name, f.rgb[y0:y0 + ch, x0:x0 + cw], K, f.T, depth))
     return out
 
 
@@ -244,6 +282,11 @@ class _Scene:
         if not self.names:
             raise SdlmvsError("no image has a source view with enough parallax; nothing to adapt on")
         self.points = tie_points(rec, opts.max_point_error_px)
+        maps = dense / "stereo" / "depth_maps"
+        self.pseudo = {n: maps / f"{n}.geometric.bin" for n in self.views} if opts.w_pseudo > 0 else {}
+        self.pseudo = {n: p for n, p in self.pseudo.items() if p.exists()}
+        self.pseudo_pixels = opts.pseudo_pixels
+        self.pseudo_max_step, self.pseudo_max_rel_sigma = opts.pseudo_max_step, opts.pseudo_max_rel_sigma
         self.max_size = opts.max_size
         sizes = [network_size(v.width, v.height, opts.max_size, 16) for v in self.views.values()]
         # the crop fits every view; multiples of the network stride
@@ -255,8 +298,25 @@ class _Scene:
             v = self.views[name]
             w, h = network_size(v.width, v.height, self.max_size, 16)
             rgb = cv2.resize(_read_rgb(self.dense / "images" / name), (w, h), interpolation=cv2.INTER_AREA)
-            self._cache[name] = _Frame(name, rgb, scale_centre_K(v.K, w / v.width, h / v.height), v.cam_from_world)
+            depth = None
+            if name in self.pseudo:  # depth is metric z: a nearest resize keeps its values
+                depth = cv2.resize(self._labels(name), (w, h), interpolation=cv2.INTER_NEAREST)
+            self._cache[name] = _Frame(name, rgb, scale_centre_K(v.K, w / v.width, h / v.height),
+                                       v.cam_from_world, depth)
         return self._cache[name]
+
+    def _labels(self, name: str) -> np.ndarray:
+        """The image's filtered depth map, 0 where it makes no pseudo label (AdaptOptions)."""
+        depth = read_array(self.pseudo[name])
+        keep = depth > 0
+        if self.pseudo_max_step is not None:
+            keep &= smooth_interior(depth, self.pseudo_max_step)
+        sigma_path = self.dense / "stereo" / "sigma_maps" / f"{name}.bin"
+        if self.pseudo_max_rel_sigma is not None and sigma_path.exists():
+            sigma = read_array(sigma_path)
+            if sigma.shape == depth.shape:
+                keep &= sigma <= self.pseudo_max_rel_sigma * depth
+        return np.where(keep, depth, 0).astype(np.float32)
 
     def draw(self, rng: np.random.Generator, views: int) -> list[tuple[list[_Frame], np.ndarray, np.ndarray]]:
         """Two samples around one random world point: a random reference with its sources, and
@@ -274,7 +334,8 @@ class _Scene:
         out = []
         for order in (group, [group[1], group[0]] + group[2:]):
             frames = crop_around(orient([self.frame(n) for n in order]), point, self.crop)
-            out.append((frames, self._depth_range(frames[0]), self._crop_points(frames[0])))
+            out.append((frames, self._depth_range(frames[0]), self._crop_points(frames[0]),
+                        self._pseudo_points(frames[0], rng)))
         return out
 
     def _depth_range(self, f: _Frame) -> np.ndarray:
@@ -289,17 +350,28 @@ class _Scene:
         keep = (z > 0) & (u >= 0) & (v >= 0) & (u <= w - 1) & (v <= h - 1)
         return np.stack([u[keep], v[keep], z[keep]], 1)
 
+    def _pseudo_points(self, f: _Frame, rng: np.random.Generator) -> np.ndarray:
+        """Up to ``pseudo_pixels`` of the crop's filtered depth as (u, v, z), drawn at random."""
+        if f.depth is None:
+            return np.zeros((0, 3))
+        v, u = np.nonzero(f.depth > 0)
+        if len(u) > self.pseudo_pixels:
+            pick = rng.choice(len(u), self.pseudo_pixels, replace=False)
+            u, v = u[pick], v[pick]
+        return np.stack([u, v, f.depth[v, u]], 1).astype(np.float64)
+
 
 def _batch(samples, device) -> dict:
-    """Network inputs (B = len(samples)) and tie points of the drawn samples."""
-    images = np.stack([np.stack([f.rgb for f in fr]) for fr, _, _ in samples])  # (B, N, h, w, 3)
+    """Network inputs (B = len(samples)), tie points and pseudo labels of the drawn samples."""
+    images = np.stack([np.stack([f.rgb for f in s[0]]) for s in samples])  # (B, N, h, w, 3)
     return {
         "images": torch.from_numpy(images).permute(0, 1, 4, 2, 3).float().div(255.0).to(device),
-        "intrinsics": torch.from_numpy(np.stack([[f.K for f in fr] for fr, _, _ in samples])).float().to(device),
-        "cam_from_world": torch.from_numpy(np.stack([[f.T for f in fr] for fr, _, _ in samples])).float().to(device),
-        "depth_min": torch.from_numpy(np.stack([r[0] for _, r, _ in samples])).to(device),
-        "depth_max": torch.from_numpy(np.stack([r[1] for _, r, _ in samples])).to(device),
-        "points": [torch.from_numpy(p).float().to(device) for _, _, p in samples],
+        "intrinsics": torch.from_numpy(np.stack([[f.K for f in s[0]] for s in samples])).float().to(device),
+        "cam_from_world": torch.from_numpy(np.stack([[f.T for f in s[0]] for s in samples])).float().to(device),
+        "depth_min": torch.from_numpy(np.stack([s[1][0] for s in samples])).to(device),
+        "depth_max": torch.from_numpy(np.stack([s[1][1] for s in samples])).to(device),
+        "points": [torch.from_numpy(s[2]).float().to(device) for s in samples],
+        "pseudo": [torch.from_numpy(s[3]).float().to(device) for s in samples],
     }
 
 
@@ -314,14 +386,15 @@ def adapt_loss(model, batch: dict, opts: AdaptOptions, precision: str = "fp32") 
     N = K.shape[1]
     Hs = [ref_to_src(K[:, 0], T[:, 0], K[:, i], T[:, i]) for i in range(1, N)]
     terms = {"photometric": photometric_loss(batch["images"], depth, Hs, opts.ssim_alpha),
-             "sparse": sparse_loss(out["stages"], batch["points"], model.config.loss_weights)}
+             "sparse": sparse_loss(out["stages"], batch["points"], model.config.loss_weights),
+             "pseudo": sparse_loss(out["stages"], batch["pseudo"], model.config.loss_weights)}
     # sample 1's reference is sample 0's first source: carry each depth map into the other
     H01 = ref_to_src(K[:1, 0], T[:1, 0], K[1:, 0], T[1:, 0])
     H10 = ref_to_src(K[1:, 0], T[1:, 0], K[:1, 0], T[:1, 0])
     terms["consistency"] = (consistency_loss(depth[:1], depth[1:], H01, opts.consistency_cap)
                             + consistency_loss(depth[1:], depth[:1], H10, opts.consistency_cap)) / 2
     loss = (opts.w_photometric * terms["photometric"] + opts.w_consistency * terms["consistency"]
-            + opts.w_sparse * terms["sparse"])
+            + opts.w_sparse * terms["sparse"] + opts.w_pseudo * terms["pseudo"])
     return loss, {k: float(v.detach()) for k, v in terms.items()}
 
 
@@ -372,8 +445,9 @@ def adapt(ws: Path, out: Path, opts: AdaptOptions | None = None) -> AdaptResult:
     model.train()
     _freeze_batchnorm(model)
     loss_start, terms_start = _held_loss(model, held, o, precision)
-    logger.info("adapting %s on %d images of %s for %.1f min (%s, %s, crop %dx%d); held loss %.4f",
-                o.weights, len(scene.names), dense, o.minutes, device, precision, *scene.crop, loss_start)
+    logger.info("adapting %s on %d images of %s for %.1f min (%s, %s, crop %dx%d, %d filtered depth maps); "
+                "held loss %.4f", o.weights, len(scene.names), dense, o.minutes, device, precision, *scene.crop,
+                len(scene.pseudo), loss_start)
 
     optimizer = torch.optim.Adam(model.parameters(), lr=o.lr)
     rng = np.random.default_rng([o.seed, 0])
@@ -398,6 +472,7 @@ def adapt(ws: Path, out: Path, opts: AdaptOptions | None = None) -> AdaptResult:
     record = {"weights": None if o.weights is None else str(o.weights), "weights_sha256": weights_checksum(o.weights),
               "workspace": str(dense), "steps": step, "skipped_steps": skipped, "minutes": (time.monotonic() - t0) / 60,
               "train_minutes": (time.monotonic() - t_train) / 60, "crop": list(scene.crop), "precision": precision,
+              "pseudo_maps": len(scene.pseudo),
               "held_loss": {"start": loss_start, "end": loss_end},
               "held_terms": {"start": terms_start, "end": terms_end},
               # first / last tenth of the steps: the noisy per-crop training loss, smoothed

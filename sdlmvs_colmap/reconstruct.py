@@ -223,6 +223,15 @@ def reconstruct(images: Path, out: Path, opts: ReconstructOptions | None = None)
     return ReconstructResult(out=out, report=report)
 
 
+def densify_options(opts: ReconstructOptions, depth_size: int, weights: str | None, device: str) -> DensifyOptions:
+    """The densify stage's options (``weights``: the given or the adapted ones)."""
+    return DensifyOptions(
+        views=opts.views, max_size=depth_size, weights=weights, device=device, force=opts.force,
+        ray=opts.ray, ray_workers=opts.ray_workers, ray_threads=opts.ray_threads, workers=opts.workers,
+        precision=opts.precision, view_options=ViewOptions(slab=opts.slab),
+        refine=RefineOptions() if opts.refine else None)
+
+
 def _run_stages(images: Path, out: Path, opts: ReconstructOptions, device: str, state: Path) -> dict:
     progress = _Progress()
     stages: dict[str, dict] = {}
@@ -272,15 +281,14 @@ def _run_stages(images: Path, out: Path, opts: ReconstructOptions, device: str, 
     logger.info("depth maps at %d px on the long side (%s)", depth_size, device)
     weights = opts.weights
     if opts.adapt_minutes:
+        # adapt learns from filtered depth maps: densify with the given weights first; the
+        # densify stage then recomputes every map with the adapted weights
+        stage(3, "densify_for_adapt", lambda: densify(out, densify_options(opts, depth_size, opts.weights, device)))
         weights = str(out / "adapt" / "weights.pt")
-        stage(2, "adapt", lambda: adapt(out, Path(weights), AdaptOptions(
+        stage(3, "adapt", lambda: adapt(out, Path(weights), AdaptOptions(
             minutes=opts.adapt_minutes, weights=opts.weights, max_size=depth_size, device=device,
             precision=opts.precision)))
-    dens = stage(3, "densify", lambda: densify(out, DensifyOptions(
-        views=opts.views, max_size=depth_size, weights=weights, device=device, force=opts.force,
-        ray=opts.ray, ray_workers=opts.ray_workers, ray_threads=opts.ray_threads, workers=opts.workers,
-        precision=opts.precision, view_options=ViewOptions(slab=opts.slab),
-        refine=RefineOptions() if opts.refine else None)))
+    dens = stage(3, "densify", lambda: densify(out, densify_options(opts, depth_size, weights, device)))
     fus = stage(4, "fuse", lambda: fuse(out, out / "fused.ply", opts.fusion), optional=True)
     mes = stage(5, "mesh", lambda: mesh(out, out / "mesh.ply", MeshOptions(method=opts.mesh_method,
                                                                          fusion=opts.fusion)), optional=True)

@@ -631,13 +631,11 @@ def run_split(images: Path, out: Path, opts, device: str, state: Path) -> dict:
     """The split-merge flow for ``reconstruct`` (``opts``: ReconstructOptions with ``split``).
     Returns the report (also written to ``out/report.json``)."""
     from .adapt import AdaptOptions, adapt
-    from .densify import DensifyOptions, densify
+    from .densify import densify
     from .georef import Georef, read_georef, write_georef
     from .images import discover_images
-    from .reconstruct import CPU_DEPTH_SIZE
-    from .refine import RefineOptions
+    from .reconstruct import CPU_DEPTH_SIZE, densify_options
     from .undistort import UndistortOptions, undistort
-    from .views import ViewOptions
 
     sopts: SplitOptions = opts.split_options or SplitOptions()
     sopts = SplitOptions(**{**asdict(sopts), "photos_per_block": opts.split})
@@ -699,16 +697,15 @@ def run_split(images: Path, out: Path, opts, device: str, state: Path) -> dict:
         r["undistort"] = _stage(bstate / "undistort.json",
                                 lambda ws=ws: undistort(ws, UndistortOptions(max_size=opts.max_size, force=opts.force)))
         if opts.adapt_minutes and k == 0:
-            # one adaptation, on the first block's photos and poses, serves every block: the
-            # photos of one flight share camera, light and scene type
+            # one adaptation, on the first block's photos, poses and filtered depth, serves
+            # every block: the photos of one flight share camera, light and scene type
+            r["densify_for_adapt"] = _stage(bstate / "densify_for_adapt.json", lambda ws=ws: densify(
+                ws, densify_options(opts, depth_size, opts.weights, device)))
             r["adapt"] = _stage(bstate / "adapt.json", lambda ws=ws: adapt(ws, Path(weights), AdaptOptions(
                 minutes=opts.adapt_minutes, weights=opts.weights, max_size=depth_size, device=device,
                 precision=opts.precision)))
-        r["densify"] = _stage(bstate / "densify.json", lambda ws=ws: densify(ws, DensifyOptions(
-            views=opts.views, max_size=depth_size, weights=weights, device=device, force=opts.force, ray=opts.ray,
-            ray_workers=opts.ray_workers, ray_threads=opts.ray_threads, workers=opts.workers,
-            precision=opts.precision, view_options=ViewOptions(slab=opts.slab),
-            refine=RefineOptions() if opts.refine else None)))
+        r["densify"] = _stage(bstate / "densify.json", lambda ws=ws: densify(
+            ws, densify_options(opts, depth_size, weights, device)))
         results.append(r)
     fuse_todo = todo("fuse")
     if opts.ray and len(fuse_todo) > 1:  # fusion is serial per block: the blocks side by side

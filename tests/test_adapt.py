@@ -1,5 +1,6 @@
 """adapt: self-supervised fine-tuning on a tiny analytic dense workspace (box on a checker plane)."""
 import json
+from dataclasses import replace as dataclasses_replace
 
 import numpy as np
 import pytest
@@ -68,8 +69,9 @@ def test_photometric_and_consistency_losses_vanish_at_the_true_depth(scene):
 def test_adapt_lowers_its_loss_and_densify_uses_the_weights(scene, tmp_path, precision):
     root, _ = scene
     out = tmp_path / "w" / "adapted.pt"
+    # the photometric and tie-point terms (the other param's densify left maps: not used here)
     opts = AdaptOptions(minutes=60.0, max_steps=8, crop=(128, 96), max_size=320, lr=1e-3, held_crops=2,
-                        device="cpu", precision=precision)
+                        device="cpu", precision=precision, w_pseudo=0.0)
     res = adapt(root, out, opts)
     assert res.steps == 8
     assert res.loss_end < res.loss_start
@@ -81,6 +83,91 @@ def test_adapt_lowers_its_loss_and_densify_uses_the_weights(scene, tmp_path, pre
     assert len(ds.computed) == len(CENTRES) and ds.mean_valid_photometric > 0.5
     info = json.loads((root / "dense" / "stereo" / "densify.json").read_text())
     assert info["weights"] == str(out)
+
+
+def write_filtered_maps(root, cams, keep=0.5, seed=1):
+    """Stored "geometric" maps: the true depth at a random ``keep`` of the pixels, 0 elsewhere
+    (as densify's multi-view check leaves them)."""
+    from sdlmvs_colmap.io.colmap_bin import write_array
+
+    rng = np.random.default_rng(seed)
+    maps = root / "dense" / "stereo" / "depth_maps"
+    maps.mkdir(parents=True, exist_ok=True)
+    for c in cams:
+        d, _, _ = raycast(c["K"], c["cam_from_world"], W, H)
+        write_array(maps / f"{c['name']}.geometric.bin", np.where(rng.random(d.shape) < keep, d, 0))
+
+
+def test_pseudo_labels_are_the_filtered_depth_at_the_crop_pixels(tmp_path):
+    """Each (u, v, z) the pseudo term supervises is the stored depth of the pixel the crop's
+    reference sees there: resize, crop and K stay in step (checked by ray casting the crop)."""
+    from sdlmvs_colmap.adapt import _Scene
+
+    root, cams = write_scene(tmp_path)
+    write_filtered_maps(root, cams)
+    scene = _Scene(root / "dense", AdaptOptions(crop=(128, 96), max_size=W, pseudo_pixels=500,
+                                                pseudo_max_step=None))
+    assert len(scene.pseudo) == len(cams)
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        for frames, _, _, pseudo in scene.draw(rng, 3):
+            assert 0 < len(pseudo) <= 500
+            truth, _, _ = raycast(frames[0].K, frames[0].T, 128, 96)
+            u, v = pseudo[:, 0].astype(int), pseudo[:, 1].astype(int)
+            np.testing.assert_allclose(pseudo[:, 2], truth[v, u], rtol=1e-5)
+
+
+def test_smooth_interior_drops_depth_edges_and_holes():
+    from sdlmvs_colmap.adapt import smooth_interior
+
+    d = np.full((6, 8), 100.0, np.float32)
+    d[:, 5:] = 110.0  # a 10 % step between columns 4 and 5
+    d[2, 2] = 0.0  # an unfiltered pixel
+    keep = smooth_interior(d, 0.01)
+    assert not keep[0].any() and not keep[-1].any() and not keep[:, 0].any()  # map border
+    assert not keep[:, 4:6].any()  # both sides of the step
+    assert not keep[1:4, 1:4].any()  # the hole and its neighbours
+    assert keep[4, 2] and keep[3, 6]
+    assert smooth_interior(d, 0.2)[:, 4:6][1:-1].all()  # a step below the threshold stays
+
+
+def test_pseudo_labels_leave_out_depth_edges_and_uncertain_pixels(tmp_path):
+    from sdlmvs_colmap.adapt import _Scene
+    from sdlmvs_colmap.io.colmap_bin import write_array
+
+    root, cams = write_scene(tmp_path)
+    write_filtered_maps(root, cams, keep=1.0)
+    name = cams[0]["name"]
+    depth, _, _ = raycast(cams[0]["K"], cams[0]["cam_from_world"], W, H)
+    sigma = np.full(depth.shape, 0.001, np.float32) * depth
+    sigma[:, : W // 2] *= 10  # left half uncertain
+    (root / "dense" / "stereo" / "sigma_maps").mkdir(parents=True)
+    write_array(root / "dense" / "stereo" / "sigma_maps" / f"{name}.bin", sigma)
+    scene = _Scene(root / "dense", AdaptOptions(max_size=W))
+    labels = scene._labels(name)
+    assert not labels[:, : W // 2].any()  # sigma above 0.3 % of the depth
+    assert (labels[1:-1, W // 2 + 1:-1] > 0).mean() > 0.8  # mostly flat ground
+    jump = np.abs(np.diff(depth, axis=1)) > 0.05 * depth[:, 1:]  # the box's walls and roof edge
+    jump[:, : W // 2] = False
+    rows, cols = np.nonzero(jump)
+    assert len(rows) and not labels[rows, cols].any() and not labels[rows, cols + 1].any()
+    assert (scene._labels(cams[1]["name"]) > 0).mean() > 0.8  # no sigma map: no sigma gate
+
+
+def test_adapt_learns_from_the_filtered_maps(tmp_path):
+    """With stored filtered maps the pseudo term is in the loss and training lowers it;
+    ``w_pseudo=0`` leaves the maps unread."""
+    root, cams = write_scene(tmp_path)
+    write_filtered_maps(root, cams, keep=1.0)
+    opts = AdaptOptions(minutes=60.0, max_steps=8, crop=(128, 96), max_size=320, lr=1e-3, held_crops=2,
+                        device="cpu", precision="fp32", w_photometric=0.0, w_consistency=0.0, w_sparse=0.0)
+    res = adapt(root, tmp_path / "w.pt", opts)
+    assert json.loads((tmp_path / "adapt.json").read_text())["pseudo_maps"] == len(cams)
+    assert res.terms_end["pseudo"] < res.terms_start["pseudo"]
+    assert res.loss_start == pytest.approx(opts.w_pseudo * res.terms_start["pseudo"])
+    off = adapt(root, tmp_path / "off" / "w.pt", dataclasses_replace(opts, w_pseudo=0.0, w_photometric=1.0))
+    assert json.loads((tmp_path / "off" / "adapt.json").read_text())["pseudo_maps"] == 0
+    assert off.terms_start["pseudo"] == 0
 
 
 def test_adapt_is_deterministic(scene, tmp_path):
@@ -108,8 +195,9 @@ def test_no_dense_workspace_is_a_one_line_error(tmp_path, capsys):
     assert not (tmp_path / "w.pt").exists()
 
 
-def test_reconstruct_adapts_between_undistort_and_densify(tmp_path, monkeypatch):
-    """``reconstruct --adapt M``: one stage after undistort; densify gets the adapted weights."""
+def test_reconstruct_densifies_adapts_and_densifies_again(tmp_path, monkeypatch):
+    """``reconstruct --adapt M``: densify with the given weights (adapt's filtered maps), adapt,
+    then densify with the adapted weights; each a resumable stage."""
     from dataclasses import make_dataclass
 
     import cv2
@@ -134,7 +222,9 @@ def test_reconstruct_adapts_between_undistort_and_densify(tmp_path, monkeypatch)
 
     def fake_densify(ws, opts):
         calls.append(("densify", opts.weights))
-        raise SdlmvsError("stop here")
+        if opts.weights != "default":
+            raise SdlmvsError("stop here")
+        return {}
 
     monkeypatch.setattr(rc, "run_sfm", fake_sfm)
     monkeypatch.setattr(rc, "undistort", lambda out, opts: calls.append("undistort") or {})
@@ -144,8 +234,13 @@ def test_reconstruct_adapts_between_undistort_and_densify(tmp_path, monkeypatch)
     with pytest.raises(SdlmvsError, match="stop here"):
         rc.reconstruct(images, out, rc.ReconstructOptions(adapt_minutes=2.0, device="cpu"))
     weights = str(out / "adapt" / "weights.pt")
-    assert calls == ["sfm", "undistort", ("adapt", 2.0, "default", out / "adapt" / "weights.pt"),
-                     ("densify", weights)]
+    assert calls == ["sfm", "undistort", ("densify", "default"),
+                     ("adapt", 2.0, "default", out / "adapt" / "weights.pt"), ("densify", weights)]
     assert (out / ".sdlmvs" / "adapt.json").exists()  # resumable like every stage
+    assert (out / ".sdlmvs" / "densify_for_adapt.json").exists()
+    calls.clear()
+    with pytest.raises(SdlmvsError, match="stop here"):  # a rerun resumes at the last densify
+        rc.reconstruct(images, out, rc.ReconstructOptions(adapt_minutes=2.0, device="cpu"))
+    assert calls == [("densify", weights)]
     args = build_parser().parse_args(["reconstruct", str(images), "-o", str(out), "--adapt", "2"])
     assert args.adapt == 2.0

@@ -21,6 +21,9 @@ def register(subparsers) -> None:
     p.add_argument("--max-size", type=int, default=d.max_size,
                    help="long side the images are resized to (use densify's --max-size)")
     p.add_argument("--lr", type=float, default=d.lr, help="Adam learning rate")
+    p.add_argument("--pseudo-weight", type=float, default=d.w_pseudo,
+                   help="weight of the loss against the workspace's filtered depth maps, where a densify "
+                        "made them (0: photometric, consistency and tie-point losses only)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--device", default=d.device, help="auto, cpu or cuda")
     p.add_argument("--precision", choices=("auto", "fp32", "bf16"), default=d.precision,
@@ -32,6 +35,6 @@ def run(args) -> int:
     from ..adapt import AdaptOptions, adapt
 
     adapt(args.ws, args.output, AdaptOptions(minutes=args.minutes, weights=args.weights, views=args.views,
-                                             max_size=args.max_size, lr=args.lr, threads=args.threads,
-                                             device=args.device, precision=args.precision))
+                                             max_size=args.max_size, lr=args.lr, w_pseudo=args.pseudo_weight,
+                                             threads=args.threads, device=args.device, precision=args.precision))
     return 0

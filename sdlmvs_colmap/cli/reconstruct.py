@@ -25,7 +25,8 @@ def register(subparsers) -> None:
     p.add_argument("--fixed-intrinsics", action="store_true",
                    help="sfm keeps the EXIF focal length and zero distortion (a calibrated camera)")
     p.add_argument("--adapt", type=float, default=None, metavar="MINUTES",
-                   help="fine-tune the network on these photos (self-supervised) for MINUTES before densify")
+                   help="fine-tune the network for MINUTES on these photos and the depth a first densify "
+                        "confirms (self-supervised), then densify again with it")
     p.add_argument("--ray", metavar="ADDRESS|local", default=None,
                    help="densify (and with --split the blocks' SfM) on Ray ('local' or a running cluster's "
                         "HOST:PORT), see `sdlmvs densify --help`")
