@@ -334,8 +334,10 @@ class _Scene:
         out = []
         for order in (group, [group[1], group[0]] + group[2:]):
             frames = crop_around(orient([self.frame(n) for n in order]), point, self.crop)
+            # its own stream: how many labels a crop has must not change the crops drawn after it
+            pick = np.random.default_rng(rng.integers(2 ** 63))
             out.append((frames, self._depth_range(frames[0]), self._crop_points(frames[0]),
-                        self._pseudo_points(frames[0], rng)))
+                        self._pseudo_points(frames[0], pick)))
         return out
 
     def _depth_range(self, f: _Frame) -> np.ndarray:

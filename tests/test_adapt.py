@@ -115,6 +115,13 @@ def test_pseudo_labels_are_the_filtered_depth_at_the_crop_pixels(tmp_path):
             truth, _, _ = raycast(frames[0].K, frames[0].T, 128, 96)
             u, v = pseudo[:, 0].astype(int), pseudo[:, 1].astype(int)
             np.testing.assert_allclose(pseudo[:, 2], truth[v, u], rtol=1e-5)
+    # the crops drawn do not depend on the labels (the held crops compare runs)
+    plain = _Scene(root / "dense", AdaptOptions(crop=(128, 96), max_size=W, w_pseudo=0.0))
+    r1, r2 = np.random.default_rng(5), np.random.default_rng(5)
+    for _ in range(3):
+        for (fa, _, _, pa), (fb, _, _, pb) in zip(scene.draw(r1, 3), plain.draw(r2, 3)):
+            assert len(pa) and not len(pb)
+            np.testing.assert_array_equal(fa[0].K, fb[0].K)
 
 
 def test_smooth_interior_drops_depth_edges_and_holes():
