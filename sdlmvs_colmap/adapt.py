@@ -88,7 +88,7 @@ class AdaptOptions:
     # ``pseudo_max_step`` of the depth (depth edges of filtered maps are fattened), and where
     # DHD's sigma is at most ``pseudo_max_rel_sigma`` of it (None: off). A wrong label that the
     # views agree on teaches them to agree on it: on the family-A rig these keep 65 % of the
-    # filtered pixels, 98.3 % of them within 0.5 m against 92.4 % of all.
+    # filtered pixels, 98.3 % of them within 0.5 m against 92.4 % of all (bench/pseudo_labels.py).
     pseudo_max_step: float | None = 0.01
     pseudo_max_rel_sigma: float | None = 0.003
     ssim_alpha: float = 0.85
