@@ -26,6 +26,24 @@ def densify_options_of(meta: dict, **changes):
     return dataclasses.replace(opts, **changes)
 
 
+def option_changes(sets: list[str], cls) -> dict:
+    """``--set FIELD=VALUE`` items as changes to the dataclass ``cls``: none, true / false, or
+    a number (int for int fields, else float). Exits with one line on an unknown field."""
+    import dataclasses
+
+    fields = {f.name: str(f.type) for f in dataclasses.fields(cls)}
+    changes = {}
+    for item in sets:
+        key, _, value = item.partition("=")
+        if key not in fields:
+            raise SystemExit(f"--set {item}: {cls.__name__} has no field {key!r}")
+        v = value.lower()
+        integer = "int" in fields[key] and "float" not in fields[key]
+        changes[key] = None if v == "none" else v == "true" if v in ("true", "false") else \
+            int(value) if integer else float(value)
+    return changes
+
+
 def linked_copy(work: Path, out: Path) -> None:
     """``out``: a hard-linked copy of the finished run ``work``'s ``out/`` with ``flight/``
     linked. Densify and adapt replace files atomically, so ``work`` stays as it is."""

@@ -17,7 +17,6 @@ kept fractions.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import time
 from pathlib import Path
@@ -34,19 +33,12 @@ def main() -> None:
     args = ap.parse_args()
 
     import torch
-    from _reuse import densify_options_of, linked_copy
+    from _reuse import densify_options_of, linked_copy, option_changes
 
     from sdlmvs_colmap.adapt import AdaptOptions, adapt
     from sdlmvs_colmap.densify import densify
 
-    fields = {f.name for f in dataclasses.fields(AdaptOptions)}
-    changes = {}
-    for item in args.sets:
-        key, _, value = item.partition("=")
-        if key not in fields:
-            raise SystemExit(f"--set {item}: AdaptOptions has no field {key!r}")
-        changes[key] = None if value.lower() == "none" else \
-            float(value) if "." in value or "e" in value.lower() else int(value)
+    changes = option_changes(args.sets, AdaptOptions)
     meta = json.loads((args.work / "out" / "dense" / "stereo" / "densify.json").read_text())
     linked_copy(args.work, args.out)
     torch.set_num_threads(args.threads)

@@ -3,7 +3,7 @@
     nice -n 5 .venv/bin/python bench/pseudo_labels.py --work /tmp/e2e/A_rig_ref [--every 8]
 
 WORK is an ``end_to_end.py --work`` folder (truth in ``WORK/flight``). For every N-th photo the
-labels ``adapt`` would take from its filtered depth map (``adapt._Scene._labels``) are scored
+labels ``adapt`` would take from its filtered depth map (``adapt.pseudo_labels``) are scored
 under each gate setting: no gate, the depth-edge gate (``pseudo_max_step``), the sigma gate
 (``pseudo_max_rel_sigma``) and both (the defaults). Pooled over the photos: ``kept``, the share
 of the filtered pixels that become labels, and ``within_0.5m``, the share of those labels within
@@ -12,7 +12,6 @@ of the filtered pixels that become labels, and ``within_0.5m``, the share of tho
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -31,7 +30,7 @@ def main() -> None:
     import rasterio
     from slab_depth import dsm_raycast
 
-    from sdlmvs_colmap.adapt import AdaptOptions, _Scene
+    from sdlmvs_colmap.adapt import AdaptOptions, pseudo_labels
     from sdlmvs_colmap.workspace import open_workspace
 
     with rasterio.open(args.work / "flight" / "dsm_gt.tif") as ds:
@@ -41,8 +40,6 @@ def main() -> None:
     d = AdaptOptions()
     gates = {"none": (None, None), "edge": (d.pseudo_max_step, None), "sigma": (None, d.pseudo_max_rel_sigma),
              "edge+sigma (defaults)": (d.pseudo_max_step, d.pseudo_max_rel_sigma)}
-    scenes = {k: _Scene(ws.dense, dataclasses.replace(d, pseudo_max_step=a, pseudo_max_rel_sigma=b))
-              for k, (a, b) in gates.items()}
     counts = {k: [0, 0] for k in gates}
     filtered = 0
     views = ws.views[:: args.every]
@@ -53,8 +50,9 @@ def main() -> None:
                             0.5 * float(depth[depth > 0].min()), 2.0 * float(depth.max()))
         scored = truth > 0
         filtered += int((scored & (depth > 0)).sum())
-        for k, scene in scenes.items():
-            labels = scene._labels(view.name)
+        sigma = ws.read_sigma(view, depth.shape)
+        for k, (max_step, max_rel_sigma) in gates.items():
+            labels = pseudo_labels(depth, sigma, max_step, max_rel_sigma)
             m = scored & (labels > 0)
             counts[k][0] += int(m.sum())
             counts[k][1] += int((m & (np.abs(labels - truth) < 0.5)).sum())

@@ -27,18 +27,12 @@ def main() -> None:
                     help="a ViewOptions field and its value (number or true/false)")
     args = ap.parse_args()
 
-    from _reuse import densify_options_of, linked_copy
+    from _reuse import densify_options_of, linked_copy, option_changes
 
     from sdlmvs_colmap.densify import densify
     from sdlmvs_colmap.views import ViewOptions
 
-    fields = {f.name: f for f in dataclasses.fields(ViewOptions)}
-    changes = {}
-    for item in args.sets:
-        key, _, value = item.partition("=")
-        if key not in fields:
-            raise SystemExit(f"--set {item}: ViewOptions has no field {key!r}")
-        changes[key] = value.lower() == "true" if value.lower() in ("true", "false") else float(value)
+    changes = option_changes(args.sets, ViewOptions)
     meta = json.loads((args.work / "out" / "dense" / "stereo" / "densify.json").read_text())
     linked_copy(args.work, args.out)
     opts = densify_options_of(meta, force=True)

@@ -235,6 +235,19 @@ def smooth_interior(depth: np.ndarray, max_step: float) -> np.ndarray:
     return valid & (lo > 0) & np.isfinite(hi) & (hi - lo <= max_step * depth)
 
 
+def pseudo_labels(depth: np.ndarray, sigma: np.ndarray | None, max_step: float | None,
+                  max_rel_sigma: float | None) -> np.ndarray:
+    """(H, W) float32: a filtered depth map (0 = none) with 0 where it makes no pseudo label:
+    next to depth edges (:func:`smooth_interior` with ``max_step``) and where DHD's ``sigma``
+    (same shape, or None: no gate) exceeds ``max_rel_sigma`` of the depth. None: that gate off."""
+    keep = depth > 0
+    if max_step is not None:
+        keep &= smooth_interior(depth, max_step)
+    if max_rel_sigma is not None and sigma is not None:
+        keep &= sigma <= max_rel_sigma * depth
+    return np.where(keep, depth, 0).astype(np.float32)
+
+
 def orient(frames: list[_Frame]) -> list[_Frame]:
     """Sources whose image x axis opposes the reference's turned by 180 degrees (as
     ``densify.infer_depth`` does: the CNN features are not rotation-equivariant)."""
@@ -283,8 +296,8 @@ class _Scene:
             raise SdlmvsError("no image has a source view with enough parallax; nothing to adapt on")
         self.points = tie_points(rec, opts.max_point_error_px)
         maps = dense / "stereo" / "depth_maps"
-        self.pseudo = {n: maps / f"{n}.geometric.bin" for n in self.views} if opts.w_pseudo > 0 else {}
-        self.pseudo = {n: p for n, p in self.pseudo.items() if p.exists()}
+        self.pseudo = {n: maps / f"{n}.geometric.bin" for n in self.views
+                       if opts.w_pseudo > 0 and (maps / f"{n}.geometric.bin").exists()}
         self.pseudo_pixels = opts.pseudo_pixels
         self.pseudo_max_step, self.pseudo_max_rel_sigma = opts.pseudo_max_step, opts.pseudo_max_rel_sigma
         self.max_size = opts.max_size
@@ -308,15 +321,11 @@ class _Scene:
     def _labels(self, name: str) -> np.ndarray:
         """The image's filtered depth map, 0 where it makes no pseudo label (AdaptOptions)."""
         depth = read_array(self.pseudo[name])
-        keep = depth > 0
-        if self.pseudo_max_step is not None:
-            keep &= smooth_interior(depth, self.pseudo_max_step)
         sigma_path = self.dense / "stereo" / "sigma_maps" / f"{name}.bin"
-        if self.pseudo_max_rel_sigma is not None and sigma_path.exists():
-            sigma = read_array(sigma_path)
-            if sigma.shape == depth.shape:
-                keep &= sigma <= self.pseudo_max_rel_sigma * depth
-        return np.where(keep, depth, 0).astype(np.float32)
+        sigma = read_array(sigma_path) if self.pseudo_max_rel_sigma is not None and sigma_path.exists() else None
+        if sigma is not None and sigma.shape != depth.shape:
+            sigma = None
+        return pseudo_labels(depth, sigma, self.pseudo_max_step, self.pseudo_max_rel_sigma)
 
     def draw(self, rng: np.random.Generator, views: int) -> list[tuple[list[_Frame], np.ndarray, np.ndarray]]:
         """Two samples around one random world point: a random reference with its sources, and
