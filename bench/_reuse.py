@@ -27,8 +27,9 @@ def densify_options_of(meta: dict, **changes):
 
 
 def option_changes(sets: list[str], cls) -> dict:
-    """``--set FIELD=VALUE`` items as changes to the dataclass ``cls``: none, true / false, or
-    a number (int for int fields, else float). Exits with one line on an unknown field."""
+    """``--set FIELD=VALUE`` items as changes to the dataclass ``cls``: none, true / false, a
+    number (int for int fields, else float), or the text itself for str fields. Exits with one
+    line on an unknown field."""
     import dataclasses
 
     fields = {f.name: str(f.type) for f in dataclasses.fields(cls)}
@@ -40,7 +41,7 @@ def option_changes(sets: list[str], cls) -> dict:
         v = value.lower()
         integer = "int" in fields[key] and "float" not in fields[key]
         changes[key] = None if v == "none" else v == "true" if v in ("true", "false") else \
-            int(value) if integer else float(value)
+            value if fields[key] == "str" else int(value) if integer else float(value)
     return changes
 
 

@@ -9,7 +9,10 @@ by 180 degrees), with four losses:
   predicted depth (``model.warping``); per pixel ``alpha (1 - SSIM) / 2 + (1 - alpha) L1``
   of the views divided by their mean colour (exposure and white balance vary),
   and the *minimum* over sources, so a pixel occluded in one source is judged by another
-  (Monodepth2 / self-supervised MVS practice);
+  (Monodepth2 / self-supervised MVS practice). Options for shadowed, specular flights:
+  ``photometric="zncc"`` (7 x 7 grey-level ZNCC, blind to a local gain) and
+  ``photometric_max_ratio`` (a source is left out where its local brightness departs from
+  the usual ratio: a cloud shadow or a highlight in one photo only);
 * **multi-view consistency** (``w_consistency``): each step is a batch of two, the
   reference and its best source each as the reference of its own sample; the depth of one,
   carried into the other's camera, must match the other's prediction there (relative error,
@@ -91,7 +94,14 @@ class AdaptOptions:
     # filtered pixels, 98.3 % of them within 0.5 m against 92.4 % of all (bench/pseudo_labels.py).
     pseudo_max_step: float | None = 0.01
     pseudo_max_rel_sigma: float | None = 0.003
+    # "ssim_l1" or "zncc" (see photometric_loss), over photometric_window x photometric_window
+    # for zncc and the brightness ratio; photometric_max_ratio None: every source is used.
+    # Family-A rig, 5 min (bench/adapt_stored.py): filled DSM 91.44 % (these defaults),
+    # 90.97 % (zncc), 90.97 % (max ratio 1.5), 90.98 % (both), so the defaults stay
+    photometric: str = "ssim_l1"
     ssim_alpha: float = 0.85
+    photometric_window: int = 7
+    photometric_max_ratio: float | None = None
     consistency_cap: float = 0.05  # relative depth error above which a pixel counts as occluded
     max_point_error_px: float = 2.0  # tie points with a larger reprojection error are not used
     held_crops: int = 4
@@ -151,22 +161,73 @@ def warp_to_ref(src: torch.Tensor, depth: torch.Tensor, H: torch.Tensor):
     return sample(src, x, y), inside
 
 
-def photometric_loss(images: torch.Tensor, depth: torch.Tensor, Hs: list[torch.Tensor],
-                     alpha: float) -> torch.Tensor:
-    """Mean over reference pixels of the per-pixel minimum over sources of
-    ``alpha (1 - SSIM) / 2 + (1 - alpha) |I_ref - I_src->ref|``.
+def _local_mean(x: torch.Tensor, window: int) -> torch.Tensor:
+    r = window // 2
+    return F.avg_pool2d(F.pad(x, (r, r, r, r), mode="reflect"), window, 1)
+
+
+def zncc(x: torch.Tensor, y: torch.Tensor, window: int) -> torch.Tensor:
+    """Per-pixel zero-mean normalised cross-correlation (B, H, W) of the grey levels (mean over
+    channels) of two images (B, C, H, W) over ``window`` x ``window`` windows, and the
+    reference's local standard deviation (B, H, W). 1 where y is an affine change of
+    brightness of x; undefined (near 0) where a window is flat."""
+    x, y = x.mean(1, keepdim=True), y.mean(1, keepdim=True)
+    mx, my = _local_mean(x, window), _local_mean(y, window)
+    sxx = (_local_mean(x * x, window) - mx ** 2).clamp(min=0)
+    syy = (_local_mean(y * y, window) - my ** 2).clamp(min=0)
+    sxy = _local_mean(x * y, window) - mx * my
+    return (sxy / torch.sqrt(sxx * syy + 1e-8))[:, 0], sxx.sqrt()[:, 0]
+
+
+def brightness_outliers(x: torch.Tensor, y: torch.Tensor, inside: torch.Tensor, window: int,
+                        max_ratio: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Pixels (B, H, W) where the local mean brightness of y (B, C, H, W; mean over channels,
+    ``window`` x ``window``) departs from x's by more than ``max_ratio`` beyond their usual
+    ratio, and that ratio (B,): the median over ``inside`` (B, H, W). The outliers are a
+    shadow or a highlight one view has and the other has not; the usual ratio is the gain
+    between the photos, which a shadow covering much of one would throw a global mean off."""
+    mx = _local_mean(x.mean(1, keepdim=True), window)[:, 0].clamp(min=1e-3)
+    my = _local_mean(y.mean(1, keepdim=True), window)[:, 0].clamp(min=1e-3)
+    log_ratio = torch.log(my / mx)
+    usual = torch.stack([r[m].median() if m.any() else r.new_zeros(()) for r, m in zip(log_ratio, inside)])
+    return (log_ratio - usual.view(-1, 1, 1)).abs() > float(np.log(max_ratio)), usual.exp()
+
+
+ZNCC_MIN_STD = 0.02  # of the view's mean brightness: 5 grey levels of 255 in a mid-grey photo
+
+
+def photometric_loss(images: torch.Tensor, depth: torch.Tensor, Hs: list[torch.Tensor], kind: str = "ssim_l1",
+                     alpha: float = 0.85, window: int = 7, max_ratio: float | None = None) -> torch.Tensor:
+    """Mean over reference pixels of the per-pixel minimum over sources of a matching error.
 
     images: (B, N, 3, H, W), view 0 the reference; depth: (B, H, W); Hs: N - 1 (B, 4, 4).
-    Pixels no source sees are left out. Each view is first divided by its mean per channel:
-    photos of one flight differ in exposure and white balance.
+    ``kind`` "ssim_l1": ``alpha (1 - SSIM) / 2 + (1 - alpha) |I_ref - I_src->ref|`` (3 x 3
+    SSIM); "zncc": ``(1 - ZNCC) / 2`` of the grey levels over ``window`` x ``window``, blind
+    to a brightness change that is affine within the window (a cloud shadow's interior,
+    per-photo gain), and only where the reference window is textured (grey-level standard
+    deviation at least ``ZNCC_MIN_STD`` of the mean): a flat window's ZNCC is noise.
+    ``max_ratio``: a source is not used at pixels where its local mean brightness departs from
+    the reference's by more than this factor beyond the two views' median ratio (a shadow or
+    highlight in one view only), so the minimum is taken over the others, and the source is
+    divided by that median ratio first. Pixels no source sees are left out. Each view is first
+    divided by its mean per channel: photos of one flight differ in exposure and white balance.
     """
+    if kind not in ("ssim_l1", "zncc"):
+        raise SdlmvsError(f"photometric loss must be ssim_l1 or zncc, got {kind!r}")
     images = images / images.mean((-2, -1), keepdim=True).clamp(min=1e-3)
     ref = images[:, 0]
     errors = []
     for i, H in enumerate(Hs, start=1):
         warped, inside = warp_to_ref(images[:, i], depth, H)
-        e = alpha * (1 - ssim(ref, warped)).clamp(0, 2) / 2 + (1 - alpha) * (ref - warped).abs()
-        errors.append(torch.where(inside, e.mean(1), torch.full_like(depth, float("inf"))))
+        if max_ratio is not None:
+            outliers, gain = brightness_outliers(ref, warped.detach(), inside, window, max_ratio)
+            warped, inside = warped / gain.view(-1, 1, 1, 1), inside & ~outliers
+        if kind == "zncc":
+            c, std = zncc(ref, warped, window)
+            e, inside = (1 - c).clamp(0, 2) / 2, inside & (std >= ZNCC_MIN_STD)
+        else:
+            e = (alpha * (1 - ssim(ref, warped)).clamp(0, 2) / 2 + (1 - alpha) * (ref - warped).abs()).mean(1)
+        errors.append(torch.where(inside, e, torch.full_like(depth, float("inf"))))
     best = torch.stack(errors).min(0).values
     seen = torch.isfinite(best)
     return best[seen].mean() if seen.any() else depth.sum() * 0
@@ -396,7 +457,8 @@ def adapt_loss(model, batch: dict, opts: AdaptOptions, precision: str = "fp32") 
     K, T, depth = batch["intrinsics"], batch["cam_from_world"], out["depth"]
     N = K.shape[1]
     Hs = [ref_to_src(K[:, 0], T[:, 0], K[:, i], T[:, i]) for i in range(1, N)]
-    terms = {"photometric": photometric_loss(batch["images"], depth, Hs, opts.ssim_alpha),
+    terms = {"photometric": photometric_loss(batch["images"], depth, Hs, opts.photometric, opts.ssim_alpha,
+                                             opts.photometric_window, opts.photometric_max_ratio),
              "sparse": sparse_loss(out["stages"], batch["points"], model.config.loss_weights),
              "pseudo": sparse_loss(out["stages"], batch["pseudo"], model.config.loss_weights)}
     # sample 1's reference is sample 0's first source: carry each depth map into the other
@@ -441,6 +503,12 @@ def adapt(ws: Path, out: Path, opts: AdaptOptions | None = None) -> AdaptResult:
         raise SdlmvsError(f"--minutes must be positive, got {o.minutes}")
     if any(c % 16 for c in o.crop):
         raise SdlmvsError(f"crop {o.crop} must be multiples of 16")
+    if o.photometric not in ("ssim_l1", "zncc"):
+        raise SdlmvsError(f"photometric loss must be ssim_l1 or zncc, got {o.photometric!r}")
+    if o.photometric_window < 3 or o.photometric_window % 2 == 0:
+        raise SdlmvsError(f"photometric window must be odd and at least 3, got {o.photometric_window}")
+    if o.photometric_max_ratio is not None and o.photometric_max_ratio <= 1:
+        raise SdlmvsError(f"photometric max ratio must be above 1, got {o.photometric_max_ratio}")
     t0 = time.monotonic()
     if o.threads:
         torch.set_num_threads(o.threads)

@@ -57,21 +57,52 @@ def test_photometric_and_consistency_losses_vanish_at_the_true_depth(scene):
     K, T = (torch.tensor(np.stack(a), dtype=torch.float32)[None] for a in (Ks, Ts))
     H01 = ref_to_src(K[:, 0], T[:, 0], K[:, 1], T[:, 1])
     true = torch.from_numpy(depths[0])[None]
-    good = photometric_loss(images, true, [H01], 0.85)
-    bad = photometric_loss(images, true * 1.05, [H01], 0.85)
-    assert float(good) < 0.5 * float(bad)
+    for kind in ("ssim_l1", "zncc"):
+        good = photometric_loss(images, true, [H01], kind)
+        bad = photometric_loss(images, true * 1.05, [H01], kind)
+        assert float(good) < 0.5 * float(bad), kind
     d1 = torch.from_numpy(depths[1])[None]
     assert float(consistency_loss(true, d1, H01, 0.05)) < 1e-3
     assert float(consistency_loss(true * 1.05, d1, H01, 0.05)) > 0.02
 
 
-@pytest.mark.parametrize("precision", ["fp32", "bf16"])
-def test_adapt_lowers_its_loss_and_densify_uses_the_weights(scene, tmp_path, precision):
+def test_zncc_ignores_a_shadow_and_the_ratio_mask_drops_it(scene):
+    """A shadow in the source (a third of its pixels at 40 % brightness plus an offset) costs
+    SSIM + L1 at the true depth; ZNCC is blind to it inside the shadow, and the brightness
+    ratio mask leaves the shadowed pixels out of SSIM + L1 (all but the shadow's edge band)."""
+    root, cams = scene
+    import cv2
+
+    imgs, Ks, Ts = [], [], []
+    for c in cams[:2]:
+        imgs.append(cv2.imread(str(root / "dense" / "images" / c["name"]))[..., ::-1] / 255.0)
+        Ks.append(c["K"]), Ts.append(c["cam_from_world"])
+    true = torch.from_numpy(raycast(cams[0]["K"], cams[0]["cam_from_world"], W, H)[0])[None]
+    images = torch.tensor(np.stack(imgs), dtype=torch.float32).permute(0, 3, 1, 2)[None]
+    shadowed = images.clone()
+    shadowed[0, 1, :, :, : W // 3] = 0.4 * shadowed[0, 1, :, :, : W // 3] + 0.05
+    K, T = (torch.tensor(np.stack(a), dtype=torch.float32)[None] for a in (Ks, Ts))
+    H01 = ref_to_src(K[:, 0], T[:, 0], K[:, 1], T[:, 1])
+    lit, dark = (float(photometric_loss(im, true, [H01], "ssim_l1")) for im in (images, shadowed))
+    assert dark > 2 * lit
+    z_lit, z_dark = (float(photometric_loss(im, true, [H01], "zncc")) for im in (images, shadowed))
+    assert z_dark < 1.5 * z_lit + 0.01
+    masked = float(photometric_loss(shadowed, true, [H01], "ssim_l1", max_ratio=1.5))
+    assert masked < 0.25 * dark
+    assert float(photometric_loss(images, true, [H01], "ssim_l1", max_ratio=1.5)) < 1.2 * lit
+    with pytest.raises(SdlmvsError):
+        photometric_loss(images, true, [H01], "census")
+
+
+@pytest.mark.parametrize("precision,photometric,max_ratio",
+                         [("fp32", "ssim_l1", None), ("bf16", "ssim_l1", None), ("fp32", "zncc", 1.5)])
+def test_adapt_lowers_its_loss_and_densify_uses_the_weights(scene, tmp_path, precision, photometric, max_ratio):
     root, _ = scene
     out = tmp_path / "w" / "adapted.pt"
-    # the photometric and tie-point terms (the other param's densify left maps: not used here)
+    # the photometric and tie-point terms (the other params' densify left maps: not used here)
     opts = AdaptOptions(minutes=60.0, max_steps=8, crop=(128, 96), max_size=320, lr=1e-3, held_crops=2,
-                        device="cpu", precision=precision, w_pseudo=0.0)
+                        device="cpu", precision=precision, w_pseudo=0.0, photometric=photometric,
+                        photometric_max_ratio=max_ratio)
     res = adapt(root, out, opts)
     assert res.steps == 8
     assert res.loss_end < res.loss_start
@@ -191,6 +222,26 @@ def test_adapt_precision():
     assert adapt_precision("auto", cpu) in ("fp32", "bf16")
     with pytest.raises(SdlmvsError, match="precision"):
         adapt_precision("fp16", cpu)
+
+
+@pytest.mark.parametrize("change,match", [({"photometric": "census"}, "ssim_l1 or zncc"),
+                                          ({"photometric_window": 4}, "odd"),
+                                          ({"photometric_max_ratio": 0.9}, "above 1")])
+def test_bad_photometric_options_are_errors(tmp_path, change, match):
+    with pytest.raises(SdlmvsError, match=match):
+        adapt(tmp_path, tmp_path / "w.pt", AdaptOptions(**change))
+
+
+def test_cli_passes_the_loss_options(tmp_path, monkeypatch):
+    import sdlmvs_colmap.adapt as adapt_module
+
+    seen = {}
+    monkeypatch.setattr(adapt_module, "adapt", lambda ws, out, opts: seen.update(ws=ws, out=out, opts=opts))
+    assert main(["adapt", str(tmp_path), "-o", str(tmp_path / "w.pt"), "--photometric", "zncc",
+                 "--photometric-max-ratio", "1.5", "--photometric-weight", "0.5", "--pseudo-weight", "3"]) == 0
+    o = seen["opts"]
+    assert (o.photometric, o.photometric_max_ratio, o.w_photometric, o.w_pseudo) == ("zncc", 1.5, 0.5, 3.0)
+    assert seen["out"] == tmp_path / "w.pt"
 
 
 def test_no_dense_workspace_is_a_one_line_error(tmp_path, capsys):

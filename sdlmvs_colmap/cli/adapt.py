@@ -24,6 +24,13 @@ def register(subparsers) -> None:
     p.add_argument("--pseudo-weight", type=float, default=d.w_pseudo,
                    help="weight of the loss against the workspace's filtered depth maps, where a densify "
                         "made them (0: photometric, consistency and tie-point losses only)")
+    p.add_argument("--photometric-weight", type=float, default=d.w_photometric,
+                   help="weight of the loss of sources warped into the reference with the predicted depth")
+    p.add_argument("--photometric", choices=("ssim_l1", "zncc"), default=d.photometric,
+                   help="photometric matching error: SSIM + L1, or 7 x 7 ZNCC (blind to shadows' interiors)")
+    p.add_argument("--photometric-max-ratio", type=float, default=d.photometric_max_ratio,
+                   help="leave a source out where its local brightness departs from the reference's by more "
+                        "than this factor beyond their usual ratio (shadows, highlights; default: off)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--device", default=d.device, help="auto, cpu or cuda")
     p.add_argument("--precision", choices=("auto", "fp32", "bf16"), default=d.precision,
@@ -36,5 +43,7 @@ def run(args) -> int:
 
     adapt(args.ws, args.output, AdaptOptions(minutes=args.minutes, weights=args.weights, views=args.views,
                                              max_size=args.max_size, lr=args.lr, w_pseudo=args.pseudo_weight,
+                                             w_photometric=args.photometric_weight, photometric=args.photometric,
+                                             photometric_max_ratio=args.photometric_max_ratio,
                                              threads=args.threads, device=args.device, precision=args.precision))
     return 0
