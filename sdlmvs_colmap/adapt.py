@@ -285,6 +285,42 @@ def tie_points(rec, max_error_px: float) -> dict[str, np.ndarray]:
     return out
 
 
+def tie_point_agreement(dense: Path, kind: str = "photometric", tolerance: float = 0.003,
+                        max_error_px: float = 2.0) -> dict:
+    """How well the stored depth maps (``stereo/depth_maps/*.{kind}.bin``) of the dense
+    workspace ``dense`` agree with COLMAP's tie points (``dense/sparse``, reprojection error
+    <= ``max_error_px``): each observation's camera depth against the map's at the keypoint's
+    pixel. Returns ``observations``, ``covered`` (the map has a depth there) and, among the
+    covered, ``median_rel_error``, ``within`` (relative error <= ``tolerance``) and
+    ``within_1pct``. Needs no ground truth; adapt trains on these points (``w_sparse``), so
+    after adapt they lean its way."""
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(dense / "sparse"))
+    maps = dense / "stereo" / "depth_maps"
+    rel, observations = [], 0
+    for img_id in rec.reg_image_ids():
+        im = rec.image(img_id)
+        path = maps / f"{im.name}.{kind}.bin"
+        obs = [(p.xy, rec.point3D(p.point3D_id)) for p in im.points2D if p.has_point3D()]
+        obs = [(xy, pt.xyz) for xy, pt in obs if pt.error <= max_error_px]
+        if not path.exists() or not obs:
+            continue
+        depth = read_array(path)
+        xy = np.array([o[0] for o in obs]) * (depth.shape[1] / rec.camera(im.camera_id).width)
+        _, _, z = project(np.array([o[1] for o in obs]), np.eye(3), im.cam_from_world().matrix())
+        u, v = np.floor(xy[:, 0]).astype(int), np.floor(xy[:, 1]).astype(int)  # COLMAP: corner origin
+        inside = (u >= 0) & (v >= 0) & (u < depth.shape[1]) & (v < depth.shape[0]) & (z > 0)
+        observations += int(inside.sum())
+        d, z = depth[v[inside], u[inside]], z[inside]
+        rel.append(np.abs(d[d > 0] - z[d > 0]) / z[d > 0])
+    r = np.concatenate(rel) if rel else np.zeros(0)
+    stat = (lambda f: float(f(r))) if len(r) else (lambda f: None)
+    return {"observations": observations, "covered": len(r) / max(observations, 1),
+            "median_rel_error": stat(np.median), "within": stat(lambda x: np.mean(x <= tolerance)),
+            "within_1pct": stat(lambda x: np.mean(x <= 0.01)), "tolerance": tolerance}
+
+
 def smooth_interior(depth: np.ndarray, max_step: float) -> np.ndarray:
     """(H, W) bool: pixels of ``depth`` (0 = none) whose 3 x 3 neighbourhood all has a depth
     spanning at most ``max_step`` x their own (no depth edge, no map border next to them)."""

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__, logger
-from .adapt import AdaptOptions, adapt
+from .adapt import AdaptOptions, adapt, tie_point_agreement
 from .atomic import sweep_temporaries, write_json
 from .densify import DensifyOptions, densify, resolve_device
 from .dsm import DsmOptions, completeness_text, make_dsm
@@ -280,15 +280,27 @@ def _run_stages(images: Path, out: Path, opts: ReconstructOptions, device: str, 
     depth_size = opts.depth_size or (opts.max_size if device == "cuda" else min(opts.max_size, CPU_DEPTH_SIZE))
     logger.info("depth maps at %d px on the long side (%s)", depth_size, device)
     weights = opts.weights
+    unadapted = state / "unadapted_stereo"
     if opts.adapt_minutes:
         # adapt learns from filtered depth maps: densify with the given weights first; the
         # densify stage then recomputes every map with the adapted weights
-        stage(3, "densify_for_adapt", lambda: densify(out, densify_options(opts, depth_size, opts.weights, device)))
+        def densify_for_adapt():
+            res = _jsonable(densify(out, densify_options(opts, depth_size, opts.weights, device)))
+            _linked_tree(out / "dense" / "stereo", unadapted)  # kept for adapt_check
+            res["tie_points"] = tie_point_agreement(out / "dense")
+            return res
+
+        before = stage(3, "densify_for_adapt", densify_for_adapt)
         weights = str(out / "adapt" / "weights.pt")
         stage(3, "adapt", lambda: adapt(out, Path(weights), AdaptOptions(
             minutes=opts.adapt_minutes, weights=opts.weights, max_size=depth_size, device=device,
             precision=opts.precision)))
     dens = stage(3, "densify", lambda: densify(out, densify_options(opts, depth_size, weights, device)))
+    if opts.adapt_minutes:
+        check = stage(3, "adapt_check", lambda: _adapt_check(out, before.get("tie_points"), unadapted))
+        shutil.rmtree(unadapted, ignore_errors=True)
+        if not check["kept"]:
+            weights, dens = opts.weights, before
     fus = stage(4, "fuse", lambda: fuse(out, out / "fused.ply", opts.fusion), optional=True)
     mes = stage(5, "mesh", lambda: mesh(out, out / "mesh.ply", MeshOptions(method=opts.mesh_method,
                                                                          fusion=opts.fusion)), optional=True)
@@ -296,10 +308,64 @@ def _run_stages(images: Path, out: Path, opts: ReconstructOptions, device: str, 
         gsd=opts.dsm_gsd, points=out / "fused.ply" if fus else None, fusion=opts.fusion)), optional=True)
     progress.done = progress.total
     logger.info("[done] 100 % overall")
-    return _finish(images, out, opts, device, sfm_res, dens, fus, mes, dsm, stages, georef)
+    return _finish(images, out, opts, device, sfm_res, dens, fus, mes, dsm, stages, georef, weights,
+                   results.get("adapt_check"))
 
 
-def _finish(images, out, opts, device, sfm_res, dens, fus, mes, dsm, stages, georef) -> dict:
+def _linked_tree(src: Path, dst: Path) -> None:
+    """``dst``: a copy of the folder ``src``, hard-linked where the file system allows (densify
+    replaces files atomically, so the copy keeps the old maps at no extra space)."""
+    import os
+
+    def link(a, b):
+        try:
+            os.link(a, b)
+        except OSError:
+            shutil.copy2(a, b)
+
+    shutil.rmtree(dst, ignore_errors=True)
+    shutil.copytree(src, dst, copy_function=link)
+
+
+def _adapt_check(out: Path, before: dict, unadapted: Path) -> dict:
+    """Keep the adapted depth maps only if they agree with the tie points at least as well as
+    those of the weights adapt started from (``before``, ``tie_point_agreement`` of the maps
+    saved in ``unadapted``); otherwise put those back. The tie points are no truth, and adapt
+    trains on them, so the check leans towards keeping. On the two synthetic rigs it kept
+    where adapt helped the DSM and dropped where it hurt (bench/tie_point_depth.py)."""
+    stereo = out / "dense" / "stereo"
+    swap, old = stereo.with_name("stereo.unadapted"), stereo.with_name("stereo.adapted")
+    if not stereo.exists() and swap.is_dir():  # a restore cut short: finish it
+        swap.rename(stereo)
+        shutil.rmtree(old, ignore_errors=True)
+        return {"kept": False, "before": before, "after": None}
+    after = tie_point_agreement(out / "dense")
+    if before is None or not unadapted.is_dir():  # a run begun before the check existed
+        logger.warning("adapt kept unchecked: no maps from before adapt to compare with")
+        return {"kept": True, "before": None, "after": after}
+    kept = before["within"] is None or (after["within"] is not None and after["within"] >= before["within"])
+    text = f"{_percent(after)} of the tie points within {100 * before['tolerance']:.1f} % of the depth, " \
+           f"{_percent(before)} before"
+    if kept:
+        logger.info("adapt kept: %s", text)
+    else:
+        logger.warning("adapt dropped: its maps agree with the tie points worse than those it started from "
+                       "(%s); fusing those instead", text)
+        _linked_tree(unadapted, swap)
+        shutil.rmtree(old, ignore_errors=True)
+        stereo.rename(old)
+        swap.rename(stereo)
+        shutil.rmtree(old)
+    return {"kept": kept, "before": before, "after": after}
+
+
+def _percent(agreement: dict | None) -> str:
+    within = None if agreement is None else agreement["within"]
+    return "n/a" if within is None else f"{100 * within:.2f} %"
+
+
+def _finish(images, out, opts, device, sfm_res, dens, fus, mes, dsm, stages, georef, used_weights,
+            adapt_check) -> dict:
     from .report import write_report
     from .workspace import open_workspace
 
@@ -308,7 +374,9 @@ def _finish(images, out, opts, device, sfm_res, dens, fus, mes, dsm, stages, geo
     warnings += [f"no source view with parallax, no depth map: {n}" for n in dens.get("no_sources", [])]
     warnings += [f"depth range borrowed from neighbours: {n}" for n in dens.get("fallback_ranges", [])]
     warnings += [f"{name}: {s['failed']}" for name, s in stages.items() if s.get("failed")]
-    used_weights = str(out / "adapt" / "weights.pt") if opts.adapt_minutes else opts.weights
+    if adapt_check is not None and not adapt_check["kept"]:
+        warnings.append("adapted weights dropped: their depth agreed with the tie points worse "
+                        f"({_percent(adapt_check['after'])} against {_percent(adapt_check['before'])})")
     if not georef.get("crs"):
         warnings.append(f"not georeferenced ({georef.get('reason', 'no GPS or GCPs')}): products in the "
                         f"{georef.get('frame', 'colmap')} frame, no CRS")
@@ -320,6 +388,7 @@ def _finish(images, out, opts, device, sfm_res, dens, fus, mes, dsm, stages, geo
         "device": device,
         "weights": used_weights,
         "weights_sha256": weights_checksum(used_weights),
+        "adapt_check": adapt_check,
         "options": _jsonable(opts),
         "stages": stages,
         "images": {"total": sfm_res["n_images"], "registered": sfm_res["n_registered"],

@@ -282,8 +282,11 @@ def test_reconstruct_densifies_adapts_and_densifies_again(tmp_path, monkeypatch)
         calls.append(("densify", opts.weights))
         if opts.weights != "default":
             raise SdlmvsError("stop here")
+        (ws / "dense" / "stereo").mkdir(parents=True, exist_ok=True)
+        (ws / "dense" / "stereo" / "map.bin").write_text("default")
         return {}
 
+    monkeypatch.setattr(rc, "tie_point_agreement", lambda dense: {"within": 0.8, "tolerance": 0.003})
     monkeypatch.setattr(rc, "run_sfm", fake_sfm)
     monkeypatch.setattr(rc, "undistort", lambda out, opts: calls.append("undistort") or {})
     monkeypatch.setattr(rc, "adapt", fake_adapt)
@@ -296,9 +299,56 @@ def test_reconstruct_densifies_adapts_and_densifies_again(tmp_path, monkeypatch)
                      ("adapt", 2.0, "default", out / "adapt" / "weights.pt"), ("densify", weights)]
     assert (out / ".sdlmvs" / "adapt.json").exists()  # resumable like every stage
     assert (out / ".sdlmvs" / "densify_for_adapt.json").exists()
+    assert (out / ".sdlmvs" / "unadapted_stereo" / "map.bin").read_text() == "default"  # for adapt_check
     calls.clear()
     with pytest.raises(SdlmvsError, match="stop here"):  # a rerun resumes at the last densify
         rc.reconstruct(images, out, rc.ReconstructOptions(adapt_minutes=2.0, device="cpu"))
     assert calls == [("densify", weights)]
     args = build_parser().parse_args(["reconstruct", str(images), "-o", str(out), "--adapt", "2"])
     assert args.adapt == 2.0
+
+
+@pytest.mark.parametrize("after,kept", [(0.85, True), (0.8, True), (0.75, False)])
+def test_adapt_check_keeps_the_adapted_maps_only_if_the_tie_points_agree_as_well(tmp_path, monkeypatch, after, kept):
+    from sdlmvs_colmap import reconstruct as rc
+
+    stereo, unadapted = tmp_path / "dense" / "stereo", tmp_path / ".sdlmvs" / "unadapted_stereo"
+    for folder, text in ((stereo, "adapted"), (unadapted, "unadapted")):
+        (folder / "depth_maps").mkdir(parents=True)
+        (folder / "depth_maps" / "a.bin").write_text(text)
+    monkeypatch.setattr(rc, "tie_point_agreement", lambda dense: {"within": after, "tolerance": 0.003})
+    res = rc._adapt_check(tmp_path, {"within": 0.8, "tolerance": 0.003}, unadapted)
+    assert res["kept"] is kept and res["after"]["within"] == after
+    assert (stereo / "depth_maps" / "a.bin").read_text() == ("adapted" if kept else "unadapted")
+    assert sorted(p.name for p in stereo.parent.iterdir()) == ["stereo"]  # no swap folders left
+    # a run whose first densify came before the check: nothing to compare, adapted maps kept
+    assert rc._adapt_check(tmp_path, None, tmp_path / "missing")["kept"] is True
+
+
+def test_adapt_check_finishes_a_restore_cut_short(tmp_path):
+    from sdlmvs_colmap import reconstruct as rc
+
+    dense = tmp_path / "dense"
+    for name, text in (("stereo.unadapted", "unadapted"), ("stereo.adapted", "adapted")):
+        (dense / name).mkdir(parents=True)
+        (dense / name / "a.bin").write_text(text)
+    assert rc._adapt_check(tmp_path, {"within": 0.8, "tolerance": 0.003}, tmp_path / "unadapted")["kept"] is False
+    assert sorted(p.name for p in dense.iterdir()) == ["stereo"]
+    assert (dense / "stereo" / "a.bin").read_text() == "unadapted"
+
+
+def test_tie_point_agreement_reads_the_maps_at_the_keypoints(tmp_path):
+    """True depth maps agree with the scene's tie points; maps 2 % too deep do not."""
+    from sdlmvs_colmap.adapt import tie_point_agreement
+    from sdlmvs_colmap.io.colmap_bin import write_array
+
+    root, cams = write_scene(tmp_path)
+    maps = root / "dense" / "stereo" / "depth_maps"
+    maps.mkdir(parents=True)
+    for scale, expect in ((1.0, lambda w: w > 0.9), (1.02, lambda w: w < 0.05)):
+        for c in cams:
+            write_array(maps / f"{c['name']}.photometric.bin", scale * raycast(c["K"], c["cam_from_world"], W, H)[0])
+        res = tie_point_agreement(root / "dense")
+        assert res["observations"] > 100 and res["covered"] == 1.0
+        assert expect(res["within"]), (scale, res)
+    assert tie_point_agreement(root / "dense", "geometric")["within"] is None  # no such maps
