@@ -166,7 +166,7 @@ def _local_mean(x: torch.Tensor, window: int) -> torch.Tensor:
     return F.avg_pool2d(F.pad(x, (r, r, r, r), mode="reflect"), window, 1)
 
 
-def zncc(x: torch.Tensor, y: torch.Tensor, window: int) -> torch.Tensor:
+def zncc(x: torch.Tensor, y: torch.Tensor, window: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Per-pixel zero-mean normalised cross-correlation (B, H, W) of the grey levels (mean over
     channels) of two images (B, C, H, W) over ``window`` x ``window`` windows, and the
     reference's local standard deviation (B, H, W). 1 where y is an affine change of
