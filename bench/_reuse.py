@@ -1,6 +1,7 @@
 """Bench helper: start a reconstruct run from another run's SfM and undistortion."""
 from __future__ import annotations
 
+import json
 import shutil
 from pathlib import Path
 
@@ -45,16 +46,18 @@ def option_changes(sets: list[str], cls) -> dict:
     return changes
 
 
-def linked_copy(work: Path, out: Path) -> None:
+def linked_copy(work: Path, out: Path) -> dict:
     """``out``: a hard-linked copy of the finished run ``work``'s ``out/`` with ``flight/``
-    linked. Densify and adapt replace files atomically, so ``work`` stays as it is."""
-    import os
+    linked. Densify and adapt replace files atomically, so ``work`` stays as it is. Returns
+    the run's ``densify.json``."""
+    from sdlmvs_colmap.atomic import linked_tree
 
     if out.exists():
         shutil.rmtree(out)
     out.mkdir(parents=True)
     (out / "flight").symlink_to((work / "flight").resolve())
-    shutil.copytree(work / "out", out / "out", symlinks=True, copy_function=os.link)
+    linked_tree(work / "out", out / "out")
+    return json.loads((work / "out" / "dense" / "stereo" / "densify.json").read_text())
 
 
 def copy_sparse_run(src: Path, dst: Path) -> None:

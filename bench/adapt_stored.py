@@ -39,8 +39,7 @@ def main() -> None:
     from sdlmvs_colmap.densify import densify
 
     changes = option_changes(args.sets, AdaptOptions)
-    meta = json.loads((args.work / "out" / "dense" / "stereo" / "densify.json").read_text())
-    linked_copy(args.work, args.out)
+    meta = linked_copy(args.work, args.out)
     torch.set_num_threads(args.threads)
     weights = args.out / "out" / "adapt" / "weights.pt"
     t = time.perf_counter()

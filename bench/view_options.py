@@ -33,8 +33,7 @@ def main() -> None:
     from sdlmvs_colmap.views import ViewOptions
 
     changes = option_changes(args.sets, ViewOptions)
-    meta = json.loads((args.work / "out" / "dense" / "stereo" / "densify.json").read_text())
-    linked_copy(args.work, args.out)
+    meta = linked_copy(args.work, args.out)
     opts = densify_options_of(meta, force=True)
     res = densify(args.out / "out", dataclasses.replace(
         opts, view_options=dataclasses.replace(opts.view_options, **changes)))

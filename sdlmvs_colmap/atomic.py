@@ -76,3 +76,19 @@ def write_text(path: str | os.PathLike, text: str) -> None:
 
 def write_json(path: str | os.PathLike, obj) -> None:
     write_text(path, json.dumps(obj, indent=2, sort_keys=False) + "\n")
+
+
+def linked_tree(src: str | os.PathLike, dst: str | os.PathLike) -> None:
+    """``dst``: a copy of the folder ``src`` (replacing any), hard-linked where the file system
+    allows, symbolic links kept as links. Writers here replace files atomically (new inodes),
+    so the copy keeps the old contents at no extra space."""
+    import shutil
+
+    def link(a, b):
+        try:
+            os.link(a, b)
+        except OSError:
+            shutil.copy2(a, b)
+
+    shutil.rmtree(dst, ignore_errors=True)
+    shutil.copytree(src, dst, symlinks=True, copy_function=link)

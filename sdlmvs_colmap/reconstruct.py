@@ -25,7 +25,7 @@ import numpy as np
 
 from . import __version__, logger
 from .adapt import AdaptOptions, adapt, tie_point_agreement
-from .atomic import sweep_temporaries, write_json
+from .atomic import linked_tree, sweep_temporaries, write_json
 from .densify import DensifyOptions, densify, resolve_device
 from .dsm import DsmOptions, completeness_text, make_dsm
 from .errors import SdlmvsError
@@ -286,7 +286,7 @@ def _run_stages(images: Path, out: Path, opts: ReconstructOptions, device: str, 
         # densify stage then recomputes every map with the adapted weights
         def densify_for_adapt():
             res = _jsonable(densify(out, densify_options(opts, depth_size, opts.weights, device)))
-            _linked_tree(out / "dense" / "stereo", unadapted)  # kept for adapt_check
+            linked_tree(out / "dense" / "stereo", unadapted)  # kept for adapt_check
             res["tie_points"] = tie_point_agreement(out / "dense")
             return res
 
@@ -310,21 +310,6 @@ def _run_stages(images: Path, out: Path, opts: ReconstructOptions, device: str, 
     logger.info("[done] 100 % overall")
     return _finish(images, out, opts, device, sfm_res, dens, fus, mes, dsm, stages, georef, weights,
                    results.get("adapt_check"))
-
-
-def _linked_tree(src: Path, dst: Path) -> None:
-    """``dst``: a copy of the folder ``src``, hard-linked where the file system allows (densify
-    replaces files atomically, so the copy keeps the old maps at no extra space)."""
-    import os
-
-    def link(a, b):
-        try:
-            os.link(a, b)
-        except OSError:
-            shutil.copy2(a, b)
-
-    shutil.rmtree(dst, ignore_errors=True)
-    shutil.copytree(src, dst, copy_function=link)
 
 
 def _adapt_check(out: Path, before: dict, unadapted: Path) -> dict:
@@ -351,7 +336,7 @@ def _adapt_check(out: Path, before: dict, unadapted: Path) -> dict:
     else:
         logger.warning("adapt dropped: its maps agree with the tie points worse than those it started from "
                        "(%s); fusing those instead", text)
-        _linked_tree(unadapted, swap)
+        linked_tree(unadapted, swap)
         shutil.rmtree(old, ignore_errors=True)
         stereo.rename(old)
         swap.rename(stereo)

@@ -4,7 +4,7 @@ from pathlib import Path
 
 import pytest
 
-from sdlmvs_colmap.atomic import atomic_path, write_json
+from sdlmvs_colmap.atomic import atomic_path, linked_tree, write_json, write_text
 
 
 def test_atomic_write_leaves_no_temp_and_normal_permissions(tmp_path):
@@ -47,3 +47,17 @@ def test_sweep_removes_only_atomic_temporaries(tmp_path):
     assert sweep_temporaries(tmp_path) == 3
     assert all(f.exists() for f in keep) and not any(f.exists() for f in left)
     assert sweep_temporaries(tmp_path / "missing") == 0
+
+
+def test_linked_tree_shares_files_until_one_is_replaced(tmp_path):
+    src = tmp_path / "src"
+    (src / "sub").mkdir(parents=True)
+    (src / "sub" / "a.bin").write_text("old")
+    (src / "link").symlink_to("sub")
+    (tmp_path / "dst" / "stale").mkdir(parents=True)
+    linked_tree(src, tmp_path / "dst")
+    dst = tmp_path / "dst"
+    assert not (dst / "stale").exists() and (dst / "link").is_symlink()
+    assert os.path.samefile(src / "sub" / "a.bin", dst / "sub" / "a.bin")
+    write_text(src / "sub" / "a.bin", "new")  # an atomic replace: the copy keeps the old file
+    assert (dst / "sub" / "a.bin").read_text() == "old"
