@@ -7,8 +7,9 @@ Each WORK is a finished run (``end_to_end.py --work`` folder, or any folder hold
 (the network's depth) and ``geometric`` (what the multi-view check kept); every tie point an
 undistorted image observes (reprojection error <= 2 px) against the map's depth at the
 keypoint's pixel. This is the check ``reconstruct --adapt`` uses to keep or drop the adapted
-maps. The tie points are not independent of adapt, which trains on them; on runs without
-adapt they are. Prints JSON.
+maps, on ``--held-out N``: only the points whose COLMAP id is a multiple of N (5, what
+``AdaptOptions.held_out_points`` keeps out of adapt's training; 0: every point, which adapt
+runs before session 19 trained on). Prints JSON.
 """
 from __future__ import annotations
 
@@ -21,6 +22,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--works", type=Path, nargs="+", required=True)
     ap.add_argument("--tolerance", type=float, default=0.003, help="relative depth error counted as agreeing")
+    ap.add_argument("--held-out", type=int, default=5, help="score only the points whose id is a multiple (0: all)")
     args = ap.parse_args()
 
     from sdlmvs_colmap.adapt import tie_point_agreement
@@ -28,8 +30,9 @@ def main() -> None:
     runs = {}
     for w in args.works:
         dense = w / "out" / "dense" if (w / "out" / "dense").is_dir() else w / "dense"
-        runs[str(w)] = {kind: tie_point_agreement(dense, kind, args.tolerance) for kind in ("photometric", "geometric")}
-    print(json.dumps({"tolerance": args.tolerance, "runs": runs}, indent=1))
+        runs[str(w)] = {kind: tie_point_agreement(dense, kind, args.tolerance, held_out=args.held_out or None)
+                        for kind in ("photometric", "geometric")}
+    print(json.dumps({"tolerance": args.tolerance, "held_out": args.held_out, "runs": runs}, indent=1))
 
 
 if __name__ == "__main__":

@@ -104,6 +104,10 @@ class AdaptOptions:
     photometric_max_ratio: float | None = None
     consistency_cap: float = 0.05  # relative depth error above which a pixel counts as occluded
     max_point_error_px: float = 2.0  # tie points with a larger reprojection error are not used
+    # every n-th tie point (by COLMAP point id) stays out of the sparse loss, so that
+    # reconstruct's adapt check (tie_point_agreement) scores on points adapt never saw;
+    # None: adapt uses them all
+    held_out_points: int | None = 5
     held_crops: int = 4
     seed: int = 0
     threads: int | None = None  # torch CPU threads (None: torch's default)
@@ -274,26 +278,31 @@ def sparse_loss(stages: list[dict], points: list[torch.Tensor], weights: tuple[f
     return total / (count * sum(weights))
 
 
-def tie_points(rec, max_error_px: float) -> dict[str, np.ndarray]:
-    """World points (m, 3) each registered image observes, reprojection error <= max_error_px."""
+def tie_points(rec, max_error_px: float, held_out: int | None = None) -> dict[str, np.ndarray]:
+    """World points (m, 3) each registered image observes, reprojection error <= max_error_px;
+    with ``held_out``, without the points whose id is a multiple of it (see
+    :func:`tie_point_agreement`)."""
     out = {}
     for img_id in rec.reg_image_ids():
         im = rec.image(img_id)
         ids = {p.point3D_id for p in im.points2D if p.has_point3D()}
+        if held_out:
+            ids = {i for i in ids if i % held_out}
         pts = [rec.point3D(i) for i in ids]
         out[im.name] = np.array([p.xyz for p in pts if p.error <= max_error_px]).reshape(-1, 3)
     return out
 
 
 def tie_point_agreement(dense: Path, kind: str = "photometric", tolerance: float = 0.003,
-                        max_error_px: float = 2.0) -> dict:
+                        max_error_px: float = 2.0, held_out: int | None = None) -> dict:
     """How well the stored depth maps (``stereo/depth_maps/*.{kind}.bin``) of the dense
     workspace ``dense`` agree with COLMAP's tie points (``dense/sparse``, reprojection error
     <= ``max_error_px``): each observation's camera depth against the map's at the keypoint's
     pixel. Returns ``observations``, ``covered`` (the map has a depth there) and, among the
     covered, ``median_rel_error``, ``within`` (relative error <= ``tolerance``) and
-    ``within_1pct``. Needs no ground truth; adapt trains on these points (``w_sparse``), so
-    after adapt they lean its way."""
+    ``within_1pct``. Needs no ground truth. Adapt trains on tie points (``w_sparse``); with
+    ``held_out`` only the points whose id is a multiple of it count, those adapt leaves out
+    (:attr:`AdaptOptions.held_out_points`), so the score stays independent of it."""
     import pycolmap
 
     rec = pycolmap.Reconstruction(str(dense / "sparse"))
@@ -302,7 +311,8 @@ def tie_point_agreement(dense: Path, kind: str = "photometric", tolerance: float
     for img_id in rec.reg_image_ids():
         im = rec.image(img_id)
         path = maps / f"{im.name}.{kind}.bin"
-        obs = [(p.xy, rec.point3D(p.point3D_id)) for p in im.points2D if p.has_point3D()]
+        obs = [(p.xy, rec.point3D(p.point3D_id)) for p in im.points2D
+               if p.has_point3D() and (not held_out or p.point3D_id % held_out == 0)]
         obs = [(xy, pt.xyz) for xy, pt in obs if pt.error <= max_error_px]
         if not path.exists() or not obs:
             continue
@@ -318,7 +328,7 @@ def tie_point_agreement(dense: Path, kind: str = "photometric", tolerance: float
     stat = (lambda f: float(f(r))) if len(r) else (lambda f: None)
     return {"observations": observations, "covered": len(r) / max(observations, 1),
             "median_rel_error": stat(np.median), "within": stat(lambda x: np.mean(x <= tolerance)),
-            "within_1pct": stat(lambda x: np.mean(x <= 0.01)), "tolerance": tolerance}
+            "within_1pct": stat(lambda x: np.mean(x <= 0.01)), "tolerance": tolerance, "held_out": held_out}
 
 
 def smooth_interior(depth: np.ndarray, max_step: float) -> np.ndarray:
@@ -391,7 +401,7 @@ class _Scene:
         self.names = sorted(n for n, s in self.selections.items() if s.sources)
         if not self.names:
             raise SdlmvsError("no image has a source view with enough parallax; nothing to adapt on")
-        self.points = tie_points(rec, opts.max_point_error_px)
+        self.points = tie_points(rec, opts.max_point_error_px, opts.held_out_points)
         maps = dense / "stereo" / "depth_maps"
         self.pseudo = {n: maps / f"{n}.geometric.bin" for n in self.views
                        if opts.w_pseudo > 0 and (maps / f"{n}.geometric.bin").exists()}

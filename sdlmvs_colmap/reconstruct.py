@@ -282,22 +282,24 @@ def _run_stages(images: Path, out: Path, opts: ReconstructOptions, device: str, 
     weights = opts.weights
     unadapted = state / "unadapted_stereo"
     if opts.adapt_minutes:
+        adapt_opts = AdaptOptions(minutes=opts.adapt_minutes, weights=opts.weights, max_size=depth_size,
+                                  device=device, precision=opts.precision)
+        held_out = adapt_opts.held_out_points  # the tie points the check scores, adapt never sees
+
         # adapt learns from filtered depth maps: densify with the given weights first; the
         # densify stage then recomputes every map with the adapted weights
         def densify_for_adapt():
             res = _jsonable(densify(out, densify_options(opts, depth_size, opts.weights, device)))
             linked_tree(out / "dense" / "stereo", unadapted)  # kept for adapt_check
-            res["tie_points"] = tie_point_agreement(out / "dense")
+            res["tie_points"] = tie_point_agreement(out / "dense", held_out=held_out)
             return res
 
         before = stage(3, "densify_for_adapt", densify_for_adapt)
         weights = str(out / "adapt" / "weights.pt")
-        stage(3, "adapt", lambda: adapt(out, Path(weights), AdaptOptions(
-            minutes=opts.adapt_minutes, weights=opts.weights, max_size=depth_size, device=device,
-            precision=opts.precision)))
+        stage(3, "adapt", lambda: adapt(out, Path(weights), adapt_opts))
     dens = stage(3, "densify", lambda: densify(out, densify_options(opts, depth_size, weights, device)))
     if opts.adapt_minutes:
-        check = stage(3, "adapt_check", lambda: _adapt_check(out, before.get("tie_points"), unadapted))
+        check = stage(3, "adapt_check", lambda: _adapt_check(out, before.get("tie_points"), unadapted, held_out))
         shutil.rmtree(unadapted, ignore_errors=True)
         if not check["kept"]:
             weights, dens = opts.weights, before
@@ -312,21 +314,23 @@ def _run_stages(images: Path, out: Path, opts: ReconstructOptions, device: str, 
                    results.get("adapt_check"))
 
 
-def _adapt_check(out: Path, before: dict, unadapted: Path) -> dict:
+def _adapt_check(out: Path, before: dict, unadapted: Path, held_out: int | None = None) -> dict:
     """Keep the adapted depth maps only if they agree with the tie points at least as well as
     those of the weights adapt started from (``before``, ``tie_point_agreement`` of the maps
-    saved in ``unadapted``); otherwise put those back. The tie points are no truth, and adapt
-    trains on them, so the check leans towards keeping. On the two synthetic rigs it kept
-    where adapt helped the DSM and dropped where it hurt (bench/tie_point_depth.py)."""
+    saved in ``unadapted``); otherwise put those back. The tie points are no truth; the check
+    scores only the ``held_out`` share adapt did not train on (``AdaptOptions.held_out_points``),
+    so it does not lean towards keeping. On the two synthetic rigs it kept where adapt helped
+    the DSM and dropped where it hurt (bench/tie_point_depth.py)."""
     stereo = out / "dense" / "stereo"
     swap, old = stereo.with_name("stereo.unadapted"), stereo.with_name("stereo.adapted")
     if not stereo.exists() and swap.is_dir():  # a restore cut short: finish it
         swap.rename(stereo)
         shutil.rmtree(old, ignore_errors=True)
         return {"kept": False, "before": before, "after": None}
-    after = tie_point_agreement(out / "dense")
-    if before is None or not unadapted.is_dir():  # a run begun before the check existed
-        logger.warning("adapt kept unchecked: no maps from before adapt to compare with")
+    after = tie_point_agreement(out / "dense", held_out=held_out)
+    if before is None or not unadapted.is_dir() or before.get("held_out") != held_out:
+        # a run begun before the check (or its held-out points) existed
+        logger.warning("adapt kept unchecked: no maps from before adapt scored on the same tie points")
         return {"kept": True, "before": None, "after": after}
     kept = before["within"] is None or (after["within"] is not None and after["within"] >= before["within"])
     text = f"{_percent(after)} of the tie points within {100 * before['tolerance']:.1f} % of the depth, " \

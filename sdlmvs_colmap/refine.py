@@ -55,10 +55,70 @@ def source_rays(K_ref: np.ndarray, T_ref: np.ndarray, K_src: np.ndarray, T_src: 
     h, w = shape
     rel = T_src @ np.linalg.inv(T_ref)  # source_from_reference
     M = K_src @ rel[:3, :3] @ np.linalg.inv(K_ref)
-    ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
-    pix = np.stack([xs, ys, np.ones_like(xs)]).reshape(3, -1)
-    a = (M @ pix).reshape(3, h, w).astype(np.float32)
+    xs, ys = np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64)[:, None]
+    a = np.stack([(M[i, 0] * xs + M[i, 1] * ys + M[i, 2]).astype(np.float32) for i in range(3)])
     return a, (K_src @ rel[:3, 3]).astype(np.float32)
+
+
+class _Matcher:
+    """Window ZNCC of a reference against its sources at per-pixel depth hypotheses.
+
+    ref, sources: grey images (:func:`to_grey`); K_ref, K_srcs pixel-centre at the
+    reference's map size; ``score(d)`` is the mean ZNCC of the best ``top_k`` sources at
+    depth map ``d`` (h, w), -1 where fewer than ``top_k`` sources hold the whole window.
+    """
+
+    def __init__(self, ref: np.ndarray, sources: list[np.ndarray], K_ref: np.ndarray, T_ref: np.ndarray,
+                 K_srcs: list[np.ndarray], T_srcs: list[np.ndarray], window: int, top_k: int, eps: float):
+        self.win, self.eps = (window, window), eps
+        self.ref, self.sources = ref, sources
+        self.mu_r = self.box(ref)
+        self.var_r = np.maximum(self.box(ref * ref) - self.mu_r * self.mu_r, 0)
+        self.rays = [source_rays(K_ref, T_ref, K, T, ref.shape) for K, T in zip(K_srcs, T_srcs)]
+        self.k = min(top_k, len(sources))
+        self.kernel = np.ones((window, window), np.uint8)
+
+    def box(self, x: np.ndarray) -> np.ndarray:  # window means
+        return cv2.blur(x, self.win, borderType=cv2.BORDER_REFLECT)
+
+    def score(self, d: np.ndarray) -> np.ndarray:
+        h, w = d.shape
+        has_depth = d > 0
+        # the best top_k sources' scores, kept sorted (best first) as the sources stream by
+        top = np.full((self.k, h, w), -np.inf, np.float32)
+        for src, (a, b) in zip(self.sources, self.rays):
+            z = a[2] * d + b[2]
+            front = z > 1e-6
+            zs = np.where(front, z, 1)
+            mx = (a[0] * d + b[0]) / zs
+            my = (a[1] * d + b[1]) / zs
+            sh, sw = src.shape
+            inside = front & has_depth & (mx >= -0.5) & (mx <= sw - 0.5) & (my >= -0.5) & (my <= sh - 0.5)
+            warped = cv2.remap(src, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            mu_s = self.box(warped)
+            var_s = np.maximum(self.box(warped * warped) - mu_s * mu_s, 0)
+            cov = self.box(self.ref * warped) - self.mu_r * mu_s
+            zncc = cov / np.sqrt(self.var_r * var_s + self.eps * self.eps)
+            # the whole window lands in the source
+            whole = cv2.erode(inside.view(np.uint8), self.kernel, borderType=cv2.BORDER_REFLECT).view(bool)
+            x = np.where(whole, zncc, np.float32(-1))
+            for i in range(self.k):  # insert x: each slot keeps the larger, passes the smaller on
+                top[i], x = np.maximum(top[i], x), np.minimum(top[i], x)
+        return top.mean(0) if self.k > 1 else top[0]
+
+
+def _parabola_peak(scores: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per pixel of scores (n, h, w): the best index, its score and the sub-step offset in
+    [-0.5, 0.5] of a parabola through it and its neighbours (0 at the ends or where flat)."""
+    n = scores.shape[0]
+    best = scores.argmax(0)
+    s_best = np.take_along_axis(scores, best[None], 0)[0]
+    s_lo = np.take_along_axis(scores, np.maximum(best - 1, 0)[None], 0)[0]
+    s_hi = np.take_along_axis(scores, np.minimum(best + 1, n - 1)[None], 0)[0]
+    curv = s_lo - 2 * s_best + s_hi
+    inner = (best > 0) & (best < n - 1) & (curv < -1e-6)
+    sub = np.where(inner, 0.5 * (s_lo - s_hi) / np.where(inner, curv, -1), 0)
+    return best, s_best, sub
 
 
 def zncc_refine(depth: np.ndarray, sigma: np.ndarray, ref: np.ndarray, sources: list[np.ndarray],
@@ -75,43 +135,13 @@ def zncc_refine(depth: np.ndarray, sigma: np.ndarray, ref: np.ndarray, sources: 
     h, w = depth.shape
     if not sources:
         return depth.astype(np.float32), np.zeros((h, w), bool)
-    win = (o.window, o.window)
-    box = lambda x: cv2.blur(x, win, borderType=cv2.BORDER_REFLECT)  # noqa: E731 (window means)
-    mu_r = box(ref)
-    var_r = np.maximum(box(ref * ref) - mu_r * mu_r, 0)
+    m = _Matcher(ref, sources, K_ref, T_ref, K_srcs, T_srcs, o.window, o.top_k, o.eps)
     d = depth.astype(np.float32)
-    has_depth = d > 0
     half = np.clip(o.sigmas * np.nan_to_num(sigma.astype(np.float32)), o.min_half_range * d, o.max_half_range * d)
+    has_depth = d > 0
     steps = np.linspace(-1, 1, o.hypotheses, dtype=np.float32)
-    rays = [source_rays(K_ref, T_ref, K, T, (h, w)) for K, T in zip(K_srcs, T_srcs)]
-    k = min(o.top_k, len(sources))
-    scores = np.empty((o.hypotheses, h, w), np.float32)
-    for i, t in enumerate(steps):
-        dk = d + t * half
-        per = np.empty((len(sources), h, w), np.float32)
-        for j, (src, (a, b)) in enumerate(zip(sources, rays)):
-            z = a[2] * dk + b[2]
-            front = z > 1e-6
-            zs = np.where(front, z, 1)
-            mx = (a[0] * dk + b[0]) / zs
-            my = (a[1] * dk + b[1]) / zs
-            sh, sw = src.shape
-            inside = front & has_depth & (mx >= -0.5) & (mx <= sw - 0.5) & (my >= -0.5) & (my <= sh - 0.5)
-            warped = cv2.remap(src, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-            mu_s = box(warped)
-            var_s = np.maximum(box(warped * warped) - mu_s * mu_s, 0)
-            cov = box(ref * warped) - mu_r * mu_s
-            zncc = cov / np.sqrt(var_r * var_s + o.eps * o.eps)
-            whole = box(inside.astype(np.float32)) > 0.999  # the whole window lands in the source
-            per[j] = np.where(whole, zncc, -1)
-        scores[i] = np.partition(per, len(sources) - k, axis=0)[-k:].mean(0)
-    best = scores.argmax(0)
-    s_best = np.take_along_axis(scores, best[None], 0)[0]
-    s_lo = np.take_along_axis(scores, np.maximum(best - 1, 0)[None], 0)[0]
-    s_hi = np.take_along_axis(scores, np.minimum(best + 1, o.hypotheses - 1)[None], 0)[0]
-    curv = s_lo - 2 * s_best + s_hi
-    inner = (best > 0) & (best < o.hypotheses - 1) & (curv < -1e-6)
-    sub = np.where(inner, 0.5 * (s_lo - s_hi) / np.where(inner, curv, -1), 0)
+    scores = np.stack([m.score(np.where(has_depth, d + t * half, 0)) for t in steps])
+    best, s_best, sub = _parabola_peak(scores)
     t_best = steps[best] + sub * (steps[1] - steps[0])
     moved = has_depth & (s_best >= o.min_zncc) & (s_best > scores[o.hypotheses // 2])
     out = np.where(moved, d + t_best * half, d).astype(np.float32)

@@ -286,7 +286,10 @@ def test_reconstruct_densifies_adapts_and_densifies_again(tmp_path, monkeypatch)
         (ws / "dense" / "stereo" / "map.bin").write_text("default")
         return {}
 
-    monkeypatch.setattr(rc, "tie_point_agreement", lambda dense: {"within": 0.8, "tolerance": 0.003})
+    scored = []
+    monkeypatch.setattr(rc, "tie_point_agreement",
+                        lambda dense, held_out=None: scored.append(held_out) or {"within": 0.8, "tolerance": 0.003,
+                                                                                  "held_out": held_out})
     monkeypatch.setattr(rc, "run_sfm", fake_sfm)
     monkeypatch.setattr(rc, "undistort", lambda out, opts: calls.append("undistort") or {})
     monkeypatch.setattr(rc, "adapt", fake_adapt)
@@ -300,6 +303,7 @@ def test_reconstruct_densifies_adapts_and_densifies_again(tmp_path, monkeypatch)
     assert (out / ".sdlmvs" / "adapt.json").exists()  # resumable like every stage
     assert (out / ".sdlmvs" / "densify_for_adapt.json").exists()
     assert (out / ".sdlmvs" / "unadapted_stereo" / "map.bin").read_text() == "default"  # for adapt_check
+    assert scored == [rc.AdaptOptions().held_out_points] == [5]  # the check scores what adapt leaves out
     calls.clear()
     with pytest.raises(SdlmvsError, match="stop here"):  # a rerun resumes at the last densify
         rc.reconstruct(images, out, rc.ReconstructOptions(adapt_minutes=2.0, device="cpu"))
@@ -316,13 +320,18 @@ def test_adapt_check_keeps_the_adapted_maps_only_if_the_tie_points_agree_as_well
     for folder, text in ((stereo, "adapted"), (unadapted, "unadapted")):
         (folder / "depth_maps").mkdir(parents=True)
         (folder / "depth_maps" / "a.bin").write_text(text)
-    monkeypatch.setattr(rc, "tie_point_agreement", lambda dense: {"within": after, "tolerance": 0.003})
-    res = rc._adapt_check(tmp_path, {"within": 0.8, "tolerance": 0.003}, unadapted)
+    monkeypatch.setattr(rc, "tie_point_agreement",
+                        lambda dense, held_out=None: {"within": after, "tolerance": 0.003, "held_out": held_out})
+    res = rc._adapt_check(tmp_path, {"within": 0.8, "tolerance": 0.003, "held_out": 5}, unadapted, 5)
     assert res["kept"] is kept and res["after"]["within"] == after
     assert (stereo / "depth_maps" / "a.bin").read_text() == ("adapted" if kept else "unadapted")
     assert sorted(p.name for p in stereo.parent.iterdir()) == ["stereo"]  # no swap folders left
     # a run whose first densify came before the check: nothing to compare, adapted maps kept
     assert rc._adapt_check(tmp_path, None, tmp_path / "missing")["kept"] is True
+    if not kept:  # nor when the first maps were scored on other tie points (all, before they were held out)
+        (stereo / "depth_maps" / "a.bin").write_text("adapted")
+        assert rc._adapt_check(tmp_path, {"within": 0.8, "tolerance": 0.003, "held_out": None}, unadapted, 5)["kept"]
+        assert (stereo / "depth_maps" / "a.bin").read_text() == "adapted"
 
 
 def test_adapt_check_finishes_a_restore_cut_short(tmp_path):
@@ -332,7 +341,8 @@ def test_adapt_check_finishes_a_restore_cut_short(tmp_path):
     for name, text in (("stereo.unadapted", "unadapted"), ("stereo.adapted", "adapted")):
         (dense / name).mkdir(parents=True)
         (dense / name / "a.bin").write_text(text)
-    assert rc._adapt_check(tmp_path, {"within": 0.8, "tolerance": 0.003}, tmp_path / "unadapted")["kept"] is False
+    assert rc._adapt_check(tmp_path, {"within": 0.8, "tolerance": 0.003, "held_out": 5}, tmp_path / "unadapted",
+                           5)["kept"] is False
     assert sorted(p.name for p in dense.iterdir()) == ["stereo"]
     assert (dense / "stereo" / "a.bin").read_text() == "unadapted"
 
@@ -352,3 +362,22 @@ def test_tie_point_agreement_reads_the_maps_at_the_keypoints(tmp_path):
         assert res["observations"] > 100 and res["covered"] == 1.0
         assert expect(res["within"]), (scale, res)
     assert tie_point_agreement(root / "dense", "geometric")["within"] is None  # no such maps
+    # the held-out share: only points whose id is a multiple of 5, which adapt's loss leaves out
+    every = tie_point_agreement(root / "dense")["observations"]
+    held = tie_point_agreement(root / "dense", held_out=5)["observations"]
+    assert 0.1 * every < held < 0.3 * every
+
+
+def test_adapt_trains_on_the_tie_points_the_check_does_not_score(tmp_path):
+    import pycolmap
+
+    from sdlmvs_colmap.adapt import tie_points
+
+    root, _ = write_scene(tmp_path)
+    rec = pycolmap.Reconstruction(str(root / "dense" / "sparse"))
+    every, trained = tie_points(rec, 2.0), tie_points(rec, 2.0, held_out=5)
+    ids = {i for i in rec.point3D_ids() if rec.point3D(i).error <= 2.0}
+    assert sum(len(v) for v in trained.values()) < sum(len(v) for v in every.values())
+    kept = {tuple(np.round(rec.point3D(i).xyz, 9)) for i in ids if i % 5}
+    for name, pts in trained.items():
+        assert {tuple(np.round(p, 9)) for p in pts} <= kept, name

@@ -91,3 +91,19 @@ def test_densify_refines_a_biased_network_against_the_photos(tmp_path):
     assert np.median(raw) > 1.5 and np.mean(raw < 0.5) == 0
     # pixels near the image edges, where one of the two sources misses the window, keep it
     assert np.median(refined) < 0.5 and np.mean(refined < 0.5) > 0.5
+
+
+def test_window_score_takes_the_mean_of_the_best_sources():
+    """The streamed top-k of ``_Matcher.score`` equals sorting every source's own score."""
+    from sdlmvs_colmap.refine import _Matcher
+
+    rgb = _noise(h=48, w=160, seed=3)
+    K, T, srcs, Ts = _wall(rgb)
+    grey = [to_grey(s) for s in srcs] + [to_grey(_noise(h=48, w=160, seed=4))]  # a third that does not match
+    Ts = Ts + [Ts[0]]
+    depth = np.random.default_rng(0).uniform(9, 11, (48, 160)).astype(np.float32)
+    own = np.stack([_Matcher(to_grey(rgb), [g], K, T, [K], [t], 7, 1, 1e-4).score(depth) for g, t in zip(grey, Ts)])
+    for k in (1, 2, 3):
+        streamed = _Matcher(to_grey(rgb), grey, K, T, [K] * 3, Ts, 7, k, 1e-4).score(depth)
+        np.testing.assert_allclose(streamed, np.sort(own, 0)[-k:].mean(0), atol=1e-6)  # summation order
+    assert (own == -1).any() and (own > 0.5).any()  # both windows outside a source and good matches occur
