@@ -319,8 +319,8 @@ def _adapt_check(out: Path, before: dict, unadapted: Path, held_out: int | None 
     those of the weights adapt started from (``before``, ``tie_point_agreement`` of the maps
     saved in ``unadapted``); otherwise put those back. The tie points are no truth; the check
     scores only the ``held_out`` share adapt did not train on (``AdaptOptions.held_out_points``),
-    so it does not lean towards keeping. On the two synthetic rigs it kept where adapt helped
-    the DSM and dropped where it hurt (bench/tie_point_depth.py)."""
+    so it does not lean towards keeping. On the two synthetic rigs it kept A's run (grid90 up,
+    filled DSM down) and dropped B's (both down; bench/tie_point_depth.py, README)."""
     stereo = out / "dense" / "stereo"
     swap, old = stereo.with_name("stereo.unadapted"), stereo.with_name("stereo.adapted")
     if not stereo.exists() and swap.is_dir():  # a restore cut short: finish it
