@@ -213,35 +213,6 @@ def normals_from_depth(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
     return n.astype(np.float32)
 
 
-def source_agreement(pts: np.ndarray, depth: np.ndarray, K: np.ndarray, T: np.ndarray, ds: np.ndarray,
-                     Ks: np.ndarray, Ts: np.ndarray, max_reproj_px: float,
-                     max_rel_depth: float) -> tuple[np.ndarray, np.ndarray]:
-    """Whether each reference pixel agrees with one source map, and whether the source can
-    see it (see :func:`geometric_filter`); both (H, W) bool.
-
-    pts: the reference pixels' world points (H, W, 3) (``backproject(depth, K, T)``).
-    """
-    h, w = depth.shape
-    hs, ws = ds.shape
-    u0, v0 = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-    us, vs, zs = project(pts, Ks, Ts)
-    ui, vi = np.rint(us), np.rint(vs)
-    inside = (depth > 0) & (zs > 0) & (ui >= 0) & (vi >= 0) & (ui < ws) & (vi < hs)
-    ui = np.where(inside, ui, 0).astype(np.int64)
-    vi = np.where(inside, vi, 0).astype(np.int64)
-    dsrc = np.where(inside, ds[vi, ui], 0.0)
-    ok = inside & (dsrc > 0)
-    # back-project the sampled source pixel with its own depth, then into the reference
-    rays = np.stack([ui, vi, np.ones_like(ui)], -1).astype(np.float64) @ np.linalg.inv(Ks).T
-    src_world = (rays * dsrc[..., None]) @ invert_rigid(Ts)[:3, :3].T + invert_rigid(Ts)[:3, 3]
-    ur, vr, zr = project(src_world, K, T)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        err = np.hypot(ur - u0, vr - v0)
-        rel = np.abs(zr - depth) / depth
-    agree = ok & (err < max_reproj_px) & (rel < max_rel_depth)
-    return agree, inside & ((dsrc == 0) | (dsrc >= zs * (1 - max_rel_depth)))
-
-
 def geometric_filter(depth: np.ndarray, K: np.ndarray, T: np.ndarray,
                      sources: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
                      min_consistent: int, max_reproj_px: float, max_rel_depth: float,
@@ -257,15 +228,32 @@ def geometric_filter(depth: np.ndarray, K: np.ndarray, T: np.ndarray,
     lands inside the source with no nearer depth there; at least one), as fusion counts them.
     """
     h, w = depth.shape
+    valid = depth > 0
     pts = backproject(depth, K, T)
+    u0, v0 = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
     count = np.zeros((h, w), np.int32)
     can_see = np.zeros((h, w), np.int32)
     for ds, Ks, Ts in sources:
-        agree, sees = source_agreement(pts, depth, K, T, ds, Ks, Ts, max_reproj_px, max_rel_depth)
-        count += agree
-        can_see += sees
+        hs, ws = ds.shape
+        us, vs, zs = project(pts, Ks, Ts)
+        ui, vi = np.rint(us), np.rint(vs)
+        inside = valid & (zs > 0) & (ui >= 0) & (vi >= 0) & (ui < ws) & (vi < hs)
+        ui = np.where(inside, ui, 0).astype(np.int64)
+        vi = np.where(inside, vi, 0).astype(np.int64)
+        dsrc = np.where(inside, ds[vi, ui], 0.0)
+        ok = inside & (dsrc > 0)
+        # back-project the sampled source pixel with its own depth, then into the reference
+        rays = np.stack([ui, vi, np.ones_like(ui)], -1).astype(np.float64) @ np.linalg.inv(Ks).T
+        src_world = (rays * dsrc[..., None]) @ invert_rigid(Ts)[:3, :3].T + invert_rigid(Ts)[:3, 3]
+        ur, vr, zr = project(src_world, K, T)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            err = np.hypot(ur - u0, vr - v0)
+            rel = np.abs(zr - depth) / depth
+        count += (ok & (err < max_reproj_px) & (rel < max_rel_depth)).astype(np.int32)
+        if seeing:
+            can_see += inside & ((dsrc == 0) | (dsrc >= zs * (1 - max_rel_depth)))
     need = max(1, min(min_consistent, len(sources)))
-    return (depth > 0) & (count >= (np.clip(can_see, 1, need) if seeing else need))
+    return valid & (count >= (np.clip(can_see, 1, need) if seeing else need))
 
 
 def _paths(stereo: Path, name: str) -> dict[str, Path]:
