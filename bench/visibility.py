@@ -1,0 +1,124 @@
+"""Where a flight can be measured at all: truth cells by how many photos see them, and the DSM there.
+
+    nice -n 5 .venv/bin/python bench/visibility.py --work /tmp/e2e/B_rig [--dsm OTHER/dsm.tif] [--rel-depth 0.01]
+
+WORK is an ``end_to_end.py --work`` folder (``flight/`` with the truth, ``out/`` with the
+densified workspace and ``dsm.tif``). Each registered photo's view of the true surface is
+ray-cast (``slab_depth.dsm_raycast``, a height field: facades are walls) at its depth map's
+size. A truth cell's centre is seen by a photo when it projects inside the frame within
+``--rel-depth`` x its depth of that surface, so occlusions count; the inner footprint that
+``end_to_end.py`` scores counts frusta only (``dsm_accuracy.inner_footprint_mask``).
+Over that footprint the cells are classed by the photos that see them (0-1, 2, 3 or more),
+and for each class the JSON gives:
+* the share of cells, and the share within 1 m of the DSM;
+* the DSM's measured (either cloud) and filled shares, and the share within 1 m of each;
+* the mean number of photos that see a cell, and of those whose raw (photometric) and kept
+  (geometric) depth at the cell agrees with it to the same tolerance.
+No network runs, and no 2 m edge buffer (``end_to_end.py`` trims one), so ``within_1m`` is
+not its completeness. A fused point needs two photos, so the "0-1" class is filling's alone.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+CLASSES = (("0-1", 0, 1), ("2", 2, 2), ("3+", 3, 10 ** 6))
+
+
+def _looks(view, depth: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.ndarray, rel: float):
+    """Per point (local frame): inside the photo and ``depth`` (the map, 0 = none) at its
+    nearest pixel within ``rel`` x its depth of the point's own depth: (inside, agrees)."""
+    from sdlmvs_colmap.fusion import _Cam
+
+    cam = _Cam(view, *depth.shape)
+    u, v, w = cam.project(x, y, z)
+    d, _, inside = cam.lookup(depth, u, v, w)
+    with np.errstate(invalid="ignore"):
+        return inside, inside & (np.abs(d - w) <= rel * w)
+
+
+def visibility(work: Path, dsm: Path, rel: float = 0.01, min_cover: int = 3) -> dict:
+    """The JSON of this bench for ``dsm`` on the run ``work``."""
+    import rasterio
+    from rasterio.enums import Resampling
+
+    from dsm_accuracy import inner_footprint_mask
+    from dsm_breakdown import _onto
+    from slab_depth import dsm_raycast
+
+    from sdlmvs_colmap.workspace import open_workspace
+
+    flight = work / "flight"
+    truth_json = json.loads((flight / "truth.json").read_text())
+    inner_tif = inner_footprint_mask(truth_json, flight / "dsm_gt.tif", work / "inner_mask.tif", min_cover)
+    with rasterio.open(flight / "dsm_gt.tif") as gt:
+        g = gt.read(1).astype(np.float64)
+        if gt.nodata is not None:
+            g[g == gt.nodata] = np.nan
+        transform = gt.transform
+        pred = _onto(dsm, gt, Resampling.nearest)
+        state = _onto(dsm.with_name(dsm.stem + "_mask.tif"), gt, Resampling.nearest)
+        inner = (_onto(inner_tif, gt, Resampling.nearest) > 0) & np.isfinite(g)
+    raw = open_workspace(work / "out", "photometric")
+    geometric = open_workspace(work / "out", "geometric")
+    kept = {v.name: v for v in geometric.views}
+    offset = np.asarray(raw.georef.offset, float)
+    rows, cols = np.nonzero(inner)
+    xs, ys = rasterio.transform.xy(transform, rows, cols)  # cell centres
+    x = (np.asarray(xs) - offset[0]).astype(np.float32)
+    y = (np.asarray(ys) - offset[1]).astype(np.float32)
+    z = (g[rows, cols] - offset[2]).astype(np.float32)
+    seen, right_raw, right_kept = (np.zeros(len(rows), np.int32) for _ in range(3))
+    surface = np.where(np.isfinite(g), g, np.nanmin(g))  # rays through nodata cells fall through
+    for view in raw.views:
+        d = raw.read_depth(view)
+        h, w = d.shape
+        true_depth = dsm_raycast(view.K_at(w, h), view.cam_from_world, (w, h), surface, transform, offset,
+                                 0.5 * float(d[d > 0].min()), 2.0 * float(d.max())).astype(np.float32)
+        inside, visible = _looks(view, true_depth, x, y, z, rel)
+        seen += visible
+        right_raw += visible & _looks(view, d, x, y, z, rel)[1]
+        if view.name in kept:
+            right_kept += visible & _looks(view, geometric.read_depth(kept[view.name]), x, y, z, rel)[1]
+    ok = (np.abs(pred - g) < 1.0)[rows, cols]
+    st = state[rows, cols]
+    measured, filled = (st == 1) | (st == 3), st == 2
+    out = {"work": str(work), "dsm": str(dsm), "rel_depth": rel, "photos": len(raw.views),
+           "cells": int(len(rows)), "within_1m": float(ok.mean()), "classes": {}}
+    for name, lo, hi in CLASSES:
+        cls = (seen >= lo) & (seen <= hi)
+
+        def part(sel):
+            return {"share": float(sel.sum() / max(cls.sum(), 1)),
+                    "within_1m": float(ok[sel].mean()) if sel.any() else None}
+
+        out["classes"][name] = {
+            "share": float(cls.mean()),
+            "within_1m": float(ok[cls].mean()) if cls.any() else None,
+            "measured": part(cls & measured), "filled": part(cls & filled),
+            "photos_seeing": float(seen[cls].mean()) if cls.any() else None,
+            "photos_right_raw": float(right_raw[cls].mean()) if cls.any() else None,
+            "photos_right_kept": float(right_kept[cls].mean()) if cls.any() else None,
+        }
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--work", type=Path, required=True)
+    ap.add_argument("--dsm", type=Path, default=None, help="default: WORK/out/dsm.tif")
+    ap.add_argument("--rel-depth", type=float, default=0.01,
+                    help="a photo sees a cell when the cell lies within this x its depth of the ray-cast surface")
+    ap.add_argument("--min-cover", type=int, default=3, help="as end_to_end.py --min-cover")
+    a = ap.parse_args()
+    print(json.dumps(visibility(a.work, a.dsm or a.work / "out" / "dsm.tif", a.rel_depth, a.min_cover), indent=1))
+
+
+if __name__ == "__main__":
+    main()
