@@ -12,6 +12,8 @@ Over that footprint the cells are classed by the photos that see them (0-1, 2, 3
 and for each class the JSON gives:
 * the share of cells, and the share within 1 m of the DSM;
 * the DSM's measured (either cloud) and filled shares, and the share within 1 m of each;
+* the same for its ground and raised cells (``dsm_breakdown.py``'s classes) and their
+  filled ones (every share is of the class's cells);
 * the mean number of photos that see a cell, and of those whose raw (photometric) and kept
   (geometric) depth at the cell agrees with it to the same tolerance.
 No network runs, and no 2 m edge buffer (``end_to_end.py`` trims one), so ``within_1m`` is
@@ -32,8 +34,8 @@ CLASSES = (("0-1", 0, 1), ("2", 2, 2), ("3+", 3, 10 ** 6))
 
 
 def _looks(view, depth: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.ndarray, rel: float):
-    """Per point (local frame): inside the photo and ``depth`` (the map, 0 = none) at its
-    nearest pixel within ``rel`` x its depth of the point's own depth: (inside, agrees)."""
+    """For points (N,) in the local frame: whether each projects inside the photo, and whether
+    ``depth`` (h, w; 0 = none) at its nearest pixel is within ``rel`` x the point's depth of it."""
     from sdlmvs_colmap.fusion import _Cam
 
     cam = _Cam(view, *depth.shape)
@@ -47,6 +49,7 @@ def visibility(work: Path, dsm: Path, rel: float = 0.01, min_cover: int = 3) -> 
     """The JSON of this bench for ``dsm`` on the run ``work``."""
     import rasterio
     from rasterio.enums import Resampling
+    from scipy import ndimage
 
     from dsm_accuracy import inner_footprint_mask
     from dsm_breakdown import _onto
@@ -81,11 +84,14 @@ def visibility(work: Path, dsm: Path, rel: float = 0.01, min_cover: int = 3) -> 
         h, w = d.shape
         true_depth = dsm_raycast(view.K_at(w, h), view.cam_from_world, (w, h), surface, transform, offset,
                                  0.5 * float(d[d > 0].min()), 2.0 * float(d.max())).astype(np.float32)
-        inside, visible = _looks(view, true_depth, x, y, z, rel)
+        visible = _looks(view, true_depth, x, y, z, rel)[1]
         seen += visible
         right_raw += visible & _looks(view, d, x, y, z, rel)[1]
         if view.name in kept:
             right_kept += visible & _looks(view, geometric.read_depth(kept[view.name]), x, y, z, rel)[1]
+    # raised as in dsm_breakdown.py: more than 2.5 m above the truth's 40 m grey opening
+    opening = ndimage.grey_opening(surface, size=max(3, int(40.0 / transform.a)))
+    raised = (g - opening > 2.5)[rows, cols]
     ok = (np.abs(pred - g) < 1.0)[rows, cols]
     st = state[rows, cols]
     measured, filled = (st == 1) | (st == 3), st == 2
@@ -102,6 +108,8 @@ def visibility(work: Path, dsm: Path, rel: float = 0.01, min_cover: int = 3) -> 
             "share": float(cls.mean()),
             "within_1m": float(ok[cls].mean()) if cls.any() else None,
             "measured": part(cls & measured), "filled": part(cls & filled),
+            "ground": {**part(cls & ~raised), "filled": part(cls & ~raised & filled)},
+            "raised": {**part(cls & raised), "filled": part(cls & raised & filled)},
             "photos_seeing": float(seen[cls].mean()) if cls.any() else None,
             "photos_right_raw": float(right_raw[cls].mean()) if cls.any() else None,
             "photos_right_kept": float(right_kept[cls].mean()) if cls.any() else None,
