@@ -33,16 +33,20 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 CLASSES = (("0-1", 0, 1), ("2", 2, 2), ("3+", 3, 10 ** 6))
 
 
-def _looks(view, depth: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.ndarray, rel: float):
-    """For points (N,) in the local frame: whether each projects inside the photo, and whether
-    ``depth`` (h, w; 0 = none) at its nearest pixel is within ``rel`` x the point's depth of it."""
+def _looks(view, maps: list[np.ndarray], x: np.ndarray, y: np.ndarray, z: np.ndarray, rel: float):
+    """For points (N,) in the local frame: whether each projects inside the photo, and per map
+    of ``maps`` (each (h, w), 0 = none) whether its depth at the point's nearest pixel is
+    within ``rel`` x the point's depth of it. The points are projected once for all maps."""
     from sdlmvs_colmap.fusion import _Cam
 
-    cam = _Cam(view, *depth.shape)
+    cam = _Cam(view, *maps[0].shape)
     u, v, w = cam.project(x, y, z)
-    d, _, inside = cam.lookup(depth, u, v, w)
-    with np.errstate(invalid="ignore"):
-        return inside, inside & (np.abs(d - w) <= rel * w)
+    agrees = []
+    for depth in maps:
+        d, _, inside = cam.lookup(depth, u, v, w)
+        with np.errstate(invalid="ignore"):
+            agrees.append(inside & (np.abs(d - w) <= rel * w))
+    return inside, agrees
 
 
 def visibility(work: Path, dsm: Path, rel: float = 0.01, min_cover: int = 3) -> dict:
@@ -84,11 +88,12 @@ def visibility(work: Path, dsm: Path, rel: float = 0.01, min_cover: int = 3) -> 
         h, w = d.shape
         true_depth = dsm_raycast(view.K_at(w, h), view.cam_from_world, (w, h), surface, transform, offset,
                                  0.5 * float(d[d > 0].min()), 2.0 * float(d.max())).astype(np.float32)
-        visible = _looks(view, true_depth, x, y, z, rel)[1]
+        # a photo densify wrote no geometric map for keeps nothing
+        geo = geometric.read_depth(kept[view.name]) if view.name in kept else np.zeros_like(d)
+        _, (visible, raw_ok, kept_ok) = _looks(view, [true_depth, d, geo], x, y, z, rel)
         seen += visible
-        right_raw += visible & _looks(view, d, x, y, z, rel)[1]
-        if view.name in kept:
-            right_kept += visible & _looks(view, geometric.read_depth(kept[view.name]), x, y, z, rel)[1]
+        right_raw += visible & raw_ok
+        right_kept += visible & kept_ok
     # raised as in dsm_breakdown.py: more than 2.5 m above the truth's 40 m grey opening
     opening = ndimage.grey_opening(surface, size=max(3, int(40.0 / transform.a)))
     raised = (g - opening > 2.5)[rows, cols]

@@ -278,6 +278,12 @@ def sparse_loss(stages: list[dict], points: list[torch.Tensor], weights: tuple[f
     return total / (count * sum(weights))
 
 
+def held_out_point(point_id: int, every: int | None) -> bool:
+    """Whether tie point ``point_id`` is one of every ``every``-th that adapt leaves out
+    (:attr:`AdaptOptions.held_out_points`; None or 0: none is)."""
+    return bool(every) and point_id % every == 0
+
+
 def tie_points(rec, max_error_px: float, held_out: int | None = None) -> dict[str, np.ndarray]:
     """World points (m, 3) each registered image observes, reprojection error <= max_error_px;
     with ``held_out``, without the points whose id is a multiple of it (see
@@ -286,8 +292,7 @@ def tie_points(rec, max_error_px: float, held_out: int | None = None) -> dict[st
     for img_id in rec.reg_image_ids():
         im = rec.image(img_id)
         ids = {p.point3D_id for p in im.points2D if p.has_point3D()}
-        if held_out:
-            ids = {i for i in ids if i % held_out}
+        ids = {i for i in ids if not held_out_point(i, held_out)}
         pts = [rec.point3D(i) for i in ids]
         out[im.name] = np.array([p.xyz for p in pts if p.error <= max_error_px]).reshape(-1, 3)
     return out
@@ -312,7 +317,7 @@ def tie_point_agreement(dense: Path, kind: str = "photometric", tolerance: float
         im = rec.image(img_id)
         path = maps / f"{im.name}.{kind}.bin"
         obs = [(p.xy, rec.point3D(p.point3D_id)) for p in im.points2D
-               if p.has_point3D() and (not held_out or p.point3D_id % held_out == 0)]
+               if p.has_point3D() and (not held_out or held_out_point(p.point3D_id, held_out))]
         obs = [(xy, pt.xyz) for xy, pt in obs if pt.error <= max_error_px]
         if not path.exists() or not obs:
             continue

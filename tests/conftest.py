@@ -3,10 +3,29 @@
 * ``tiny_whu``: a WHU-MVS root (2 scenes x 2 samples, 5 views, 256 x 128, GSD 0.1 m).
 * ``tiny_flight``: a 12-image 640 x 480 drone flight (images/*.JPG with EXIF GPS,
   dsm_gt.tif, truth.json), seed 0.
+* ``bench``: loads a ``bench/`` script as a module (``bench("visibility")``).
 """
 from __future__ import annotations
 
+import importlib.util
+import sys
+from pathlib import Path
+
 import pytest
+
+BENCH = Path(__file__).resolve().parents[1] / "bench"
+
+
+@pytest.fixture(scope="session")
+def bench():
+    def load(name: str):
+        sys.path.insert(0, str(BENCH))  # the scripts import their siblings
+        spec = importlib.util.spec_from_file_location(name, BENCH / f"{name}.py")
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules[name] = mod  # dataclasses look their module up there
+        spec.loader.exec_module(mod)
+        return mod
+    return load
 
 
 @pytest.fixture(scope="session")

@@ -1,27 +1,12 @@
 """bench/classical_floor.py (ZNCC plane sweep) and bench/ablation.py's --family switch."""
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
-from pathlib import Path
 
 import numpy as np
 import torch
 
 from sdlmvs_colmap.evaluate import depth_metrics
-
-BENCH = Path(__file__).resolve().parents[1] / "bench"
-
-
-def _bench(name):
-    sys.path.insert(0, str(BENCH))
-    spec = importlib.util.spec_from_file_location(name, BENCH / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[name] = mod  # dataclasses look their module up there
-    spec.loader.exec_module(mod)
-    return mod
-
 
 def _plane_views(z: float = 50.0, f: float = 200.0, base: float = 8.0, w: int = 96, h: int = 64):
     """A textured plane at depth ``z``, seen fronto-parallel by a reference and two sources
@@ -47,8 +32,8 @@ def _plane_views(z: float = 50.0, f: float = 200.0, base: float = 8.0, w: int = 
             torch.from_numpy(np.stack(Ts)).float())
 
 
-def test_zncc_floor_recovers_a_fronto_parallel_plane():
-    floor = _bench("classical_floor")
+def test_zncc_floor_recovers_a_fronto_parallel_plane(bench):
+    floor = bench("classical_floor")
     images, Ks, Ts = _plane_views()
     planes = floor.depth_planes(40.0, 60.0, 0.1, 384)
     assert len(planes) == 201
@@ -62,8 +47,8 @@ def test_zncc_floor_recovers_a_fronto_parallel_plane():
     assert np.median(score[depth > 0]) > 0.9
 
 
-def test_ablation_family_switch(tmp_path, capsys):
-    ablation = _bench("ablation")
+def test_ablation_family_switch(tmp_path, capsys, bench):
+    ablation = bench("ablation")
     args = ["--test-root", str(tmp_path / "a"), "--test-root-b", str(tmp_path / "b"), "--scenes", "1",
             "--samples-per-scene", "1", "--limit", "1", "--views", "3", "--size", "128x64", "--threads", "2"]
     ablation.main(args + ["--family", "both"])

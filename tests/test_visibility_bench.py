@@ -1,26 +1,10 @@
 """bench/visibility.py: a photo sees a truth cell only when nothing stands in front of it."""
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import numpy as np
 from rasterio.transform import from_origin
 
 from sdlmvs_colmap.workspace import DenseView
-
-BENCH = Path(__file__).resolve().parents[1] / "bench"
-
-
-def _bench(name):
-    sys.path.insert(0, str(BENCH))
-    spec = importlib.util.spec_from_file_location(name, BENCH / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[name] = mod
-    spec.loader.exec_module(mod)
-    return mod
-
 
 def _oblique_view(w: int = 120, h: int = 90) -> DenseView:
     """A camera 60 m up at x = -60, looking 45 deg down along +x (world z up, OpenCV axes)."""
@@ -36,9 +20,9 @@ def _oblique_view(w: int = 120, h: int = 90) -> DenseView:
     return DenseView("cam.jpg", K, T, w, h)
 
 
-def test_a_wall_hides_the_ground_behind_it_and_depth_must_agree():
-    vis = _bench("visibility")
-    slab = _bench("slab_depth")
+def test_a_wall_hides_the_ground_behind_it_and_depth_must_agree(bench):
+    vis = bench("visibility")
+    slab = bench("slab_depth")
     # 0.5 m cells over x, y in [-20, 20): flat ground at 0 with a 10 m block at x in [0, 4)
     cell = 0.5
     xs = np.arange(-20, 20, cell) + cell / 2
@@ -54,10 +38,11 @@ def test_a_wall_hides_the_ground_behind_it_and_depth_must_agree():
     px = np.array([-5.0, 2.0, 6.0, 18.0], np.float32)
     pz = np.array([0.0, 10.0, 0.0, 0.0], np.float32)
     py = np.zeros_like(px)
-    inside, visible = vis._looks(view, truth, px, py, pz, 0.01)
+    inside, (visible, too_far, empty) = vis._looks(view, [truth, truth * 1.03, np.zeros_like(truth)],
+                                                   px, py, pz, 0.01)
     assert inside.all()
     # the camera at 45 deg over a 10 m block hides the 10 m of ground behind it
     assert visible.tolist() == [True, True, False, True]
     # a depth map 3 % too far agrees with nothing; an empty one neither
-    assert not vis._looks(view, truth * 1.03, px, py, pz, 0.01)[1].any()
-    assert not vis._looks(view, np.zeros_like(truth), px, py, pz, 0.01)[1].any()
+    assert not too_far.any()
+    assert not empty.any()
