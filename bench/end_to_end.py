@@ -52,6 +52,10 @@ def main() -> None:
     ap.add_argument("--rig", action="store_true",
                     help="a 5-camera oblique rig: nadir + 4 photos tilted 30 deg at each station (implies --oblique)")
     ap.add_argument("--gps", choices=("consumer", "rtk"), default="consumer")
+    ap.add_argument("--slope-deg", type=float, default=0.0,
+                    help="family A: a planar terrain slope (a steep tuning twin of family B's terrain)")
+    ap.add_argument("--terrain-relief", type=float, default=None,
+                    help="family A: the terrain's undulation, peak to peak (m); default: the town's")
     ap.add_argument("--poses", choices=("sfm", "truth"), default="sfm",
                     help="truth: the dense step on the flight's true cameras (SfM for its matches only)")
     ap.add_argument("--no-slab", action="store_true", help="reconstruct --no-slab (one depth range per image)")
@@ -66,6 +70,8 @@ def main() -> None:
                     help="an earlier --work of the same flight: reuse its flight, SfM and undistortion")
     ap.add_argument("--reuse", action="store_true", help="score an existing run in --work instead of rerunning")
     args = ap.parse_args()
+    if args.family == "B" and (args.slope_deg or args.terrain_relief is not None):
+        ap.error("--slope-deg and --terrain-relief shape family A towns only")
     width, height = (int(v) for v in args.size.lower().split("x"))
     work = args.work or Path(tempfile.mkdtemp(prefix="sdlmvs_e2e_"))
     flight, out = work / "flight", work / "out"
@@ -83,7 +89,8 @@ def main() -> None:
 
         write_flight(flight, FlightOptions(n_images=args.images, width=width, height=height, seed=args.seed,
                                            family=args.family, oblique=args.oblique or args.rig,
-                                           rig=args.rig, gps=args.gps))
+                                           rig=args.rig, gps=args.gps, terrain_slope_deg=args.slope_deg,
+                                           terrain_relief=args.terrain_relief))
     marker = out / ".sdlmvs" / "sfm.json"
     if args.poses == "truth" and not (marker.exists() and json.loads(marker.read_text()).get("poses") == "truth"):
         from _reuse import truth_sparse_run  # bench/ sibling
@@ -129,7 +136,8 @@ def main() -> None:
     grid_eval = cloud_grid_vs_dsm(cloud, flight / "dsm_gt.tif", mask=mask)
     print(json.dumps({
         "flight": {"family": args.family, "oblique": args.oblique or args.rig, "rig": args.rig,
-                   "gps": args.gps, "seed": args.seed},
+                   "gps": args.gps, "seed": args.seed, "slope_deg": args.slope_deg,
+                   "terrain_relief": args.terrain_relief},
         "poses": args.poses,
         "slab": not args.no_slab, "refine": not args.no_refine, "adapt_minutes": args.adapt, "ray": args.ray, "workers": args.workers, "precision": args.precision, "images": args.images, "size": [width, height], "max_size": args.max_size, "views": args.views,
         "weights": args.weights, "weights_sha256": report["weights_sha256"],

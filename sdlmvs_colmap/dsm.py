@@ -72,6 +72,10 @@ class DsmOptions:
     min_island_m2: float = 4.0  # measured patches smaller than this (m^2), cut off from the rest, are dropped
     fill_low_tolerance_m: float | None = 1.0  # "low" hole filling (see fill_gaps); None = plain linear
     fill_ground_tile_m: float = 100.0  # one ground plane per hole and block of this size (fill_gaps)
+    # Holes that border the terrain take the lower of their plane and terrain_model (window in m;
+    # None: planes only). bench/fusion_tolerance.py --fill-terrain, completeness@1 m: family-A
+    # rig 91.81 -> 92.00 %, its steep twin (8 deg slope, 10 m relief) 87.23 -> 89.00 %
+    fill_terrain_window_m: float | None = 80.0
     # Before filling, empty cells take the cloud fused with this many agreeing views (fewer
     # than fusion.min_views; None: off), where its cell's uncertainty is at most
     # support_max_uncertainty_m (None: every cell). bench/dsm_support.py, completeness@1 m:
@@ -341,7 +345,7 @@ def drop_islands(r: Raster, min_cells: int) -> Raster:
 
 def fill_gaps(r: Raster, low_tolerance_m: float | None = None, close_cells: int = 3,
               survey: np.ndarray | None = None, survey_reach_m: float | None = None,
-              ground_tile_m: float = 100.0) -> Raster:
+              ground_tile_m: float = 100.0, terrain_window_m: float | None = None) -> Raster:
     """Linearly interpolate the holes: empty regions enclosed by measured cells.
 
     Empty regions that reach the raster's edge lie outside the data footprint and stay empty;
@@ -358,6 +362,10 @@ def fill_gaps(r: Raster, low_tolerance_m: float | None = None, close_cells: int 
     ``ground_tile_m`` block (terrain is not one plane across a survey), not the
     border's lowest level: on the held-out family-B rig flight (steep terrain) a level at the
     10th percentile of each hole's border left filled ground cells 7 m low on average.
+    A plane fitted to a border that is mostly roof or canopy lies at roof level, and the fill
+    ramps down from it. With ``terrain_window_m``, each hole and block whose border lies in part
+    (a tenth or more) within ``low_tolerance_m`` of :func:`terrain_model` takes the lower of its
+    plane and that terrain; a hole inside a roof (no border near the terrain) keeps its plane.
     """
     from scipy import ndimage
 
@@ -376,7 +384,7 @@ def fill_gaps(r: Raster, low_tolerance_m: float | None = None, close_cells: int 
     if not holes.any() or measured.sum() < 3:
         return r
     height, unc, mask = r.height.copy(), r.uncertainty.copy(), r.mask.copy()
-    filled = _fill_linear(r, holes, low_tolerance_m, ground_tile_m)
+    filled = _fill_linear(r, holes, low_tolerance_m, ground_tile_m, terrain_window_m)
     if filled is not None:
         er, ec, hf, u = filled
         height[er, ec], unc[er, ec], mask[er, ec] = hf, u, FILLED
@@ -426,7 +434,57 @@ def hole_ground(x: np.ndarray, y: np.ndarray, z: np.ndarray, group: np.ndarray, 
     return plane + low[group]
 
 
-def _fill_linear(r: Raster, holes: np.ndarray, low_tolerance_m: float | None, ground_tile_m: float):
+def terrain_model(r: Raster, window_m: float = 80.0, tolerance_m: float = 2.0, block_m: float = 2.0,
+                  q: float = 25.0) -> np.ndarray:
+    """Bare-earth heights (rows, cols) under ``r``, after the morphological ground filters
+    (e.g. PDAL's SMRF): the ``q``-th percentile of the measured heights in blocks of about
+    ``block_m``, opened (a minimum, then a maximum) over a square of ``window_m``; the blocks
+    within ``tolerance_m`` of that opening are ground, and the ground blocks' own heights are
+    interpolated linearly (nearest outside their hull) and bilinearly back to the cells.
+    Empty blocks take part in neither pass of the opening: filled with a neighbour's value, a
+    roof beside a hidden street would count as its own ground. The opening keeps planar slopes;
+    interpolating the ground blocks, not the opening, keeps the crests it shaves off. All NaN
+    where nothing is measured."""
+    import warnings
+
+    import cv2
+    from scipy import ndimage
+    from scipy.interpolate import LinearNDInterpolator
+    from scipy.spatial import QhullError
+
+    k = max(1, int(round(block_m / r.gsd)))
+    h, w = r.height.shape
+    rows, cols = -(-h // k), -(-w // k)
+    z = np.full((rows * k, cols * k), np.nan)
+    z[:h, :w] = np.where(has_measurement(r.mask), r.height, np.nan)
+    blocks = z.reshape(rows, k, cols, k).transpose(0, 2, 1, 3).reshape(rows, cols, k * k)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-empty blocks
+        low = np.nanpercentile(blocks, q, axis=2)
+    empty = np.isnan(low)
+    if empty.all():
+        return np.full((h, w), np.nan)
+    size = max(1, int(round(window_m / (k * r.gsd)))) | 1
+    eroded = ndimage.minimum_filter(np.where(empty, np.inf, low), size, mode="nearest")
+    opened = ndimage.maximum_filter(np.where(np.isfinite(eroded), eroded, -np.inf), size, mode="nearest")
+    gr, gc = np.nonzero(~empty & (low - opened <= tolerance_m))
+    grid_r, grid_c = np.mgrid[0:rows, 0:cols]
+    try:
+        dtm = LinearNDInterpolator(np.column_stack([gc, gr]).astype(np.float64), low[gr, gc])(
+            np.column_stack([grid_c.ravel(), grid_r.ravel()]).astype(np.float64)).reshape(rows, cols)
+    except (QhullError, ValueError):  # too few or collinear ground blocks: nearest only
+        dtm = np.full((rows, cols), np.nan)
+        dtm[gr, gc] = low[gr, gc]
+    outside = np.isnan(dtm)
+    if outside.any():
+        dtm = dtm[tuple(ndimage.distance_transform_edt(outside, return_distances=False, return_indices=True))]
+    # block centres -> cells: resize maps block edges onto cell edges
+    up = cv2.resize(dtm.astype(np.float32), (cols * k, rows * k), interpolation=cv2.INTER_LINEAR)
+    return up[:h, :w].astype(np.float64)
+
+
+def _fill_linear(r: Raster, holes: np.ndarray, low_tolerance_m: float | None, ground_tile_m: float,
+                 terrain_window_m: float | None = None):
     """Barycentric interpolation of the holes' border cells: (rows, cols, heights,
     uncertainties) of the hole cells inside a border triangle, or None (degenerate border)."""
     from scipy import ndimage
@@ -455,7 +513,12 @@ def _fill_linear(r: Raster, holes: np.ndarray, low_tolerance_m: float | None, gr
         rows_t, cols_t = r.height.shape[0] // t + 1, r.height.shape[1] // t + 1
         block = (hole_of.astype(np.int64) * rows_t + br // t) * cols_t + bc // t
         _, group = np.unique(block, return_inverse=True)
-        ground = hole_ground(bc.astype(np.float64), br.astype(np.float64), h_b, group, int(group.max()) + 1)
+        n_groups = int(group.max()) + 1
+        ground = hole_ground(bc.astype(np.float64), br.astype(np.float64), h_b, group, n_groups)
+        if terrain_window_m is not None:
+            terrain = terrain_model(r, terrain_window_m)[br, bc]
+            near = np.bincount(group, h_b <= terrain + low_tolerance_m, n_groups) / np.bincount(group, None, n_groups)
+            ground = np.where(near[group] >= 0.1, np.minimum(ground, terrain), ground)
         h_fill = np.where(h_b > ground + low_tolerance_m, ground, h_b)
     ref = float(np.median(h_b))  # keeps the squares well conditioned
     values = np.column_stack([h_b - ref, (h_b - ref) ** 2, r.uncertainty[br, bc], h_fill - ref])
@@ -621,7 +684,7 @@ def make_dsm(ws: str | Path, out_tif: str | Path, opts: DsmOptions | None = None
             ground = float(np.percentile(points.xyz[:, 2], 5) + georef.offset[2])
             survey = survey_footprint(workspace, raster, ground, opts.survey_min_views)
         raster = fill_gaps(raster, opts.fill_low_tolerance_m, survey=survey, survey_reach_m=opts.survey_reach_m,
-                           ground_tile_m=opts.fill_ground_tile_m)
+                           ground_tile_m=opts.fill_ground_tile_m, terrain_window_m=opts.fill_terrain_window_m)
     paths = write_dsm_products(raster, out_tif, georef.crs, opts.blocksize, opts.images)
     n_meas = int(has_measurement(raster.mask).sum())
     n_sup = int((raster.mask == SUPPORTED).sum())

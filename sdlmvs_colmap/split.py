@@ -892,7 +892,7 @@ def _make_tiles(out: Path, blocks: list[Block], sims: list[Sim3], georef, core_c
             # The block's cameras are in its own frame: its offset, near the merged one.
             survey = survey_footprint(block_ws, raster, ground, dopts.survey_min_views)
         raster = fill_gaps(raster, dopts.fill_low_tolerance_m, survey=survey, survey_reach_m=dopts.survey_reach_m,
-                           ground_tile_m=dopts.fill_ground_tile_m)
+                           ground_tile_m=dopts.fill_ground_tile_m, terrain_window_m=dopts.fill_terrain_window_m)
         owner = _owners(_cell_centres(raster), blocks, core_centres).reshape(raster.height.shape) == k
         tile = _crop(raster, owner & np.isfinite(raster.height))
         del pts, world, raster

@@ -314,6 +314,12 @@ def test_cli(ws, tmp_path):
     bad = subprocess.run([sys.executable, "-m", "sdlmvs_colmap", "dsm", str(ws), "-o", str(out), "--gsd", "x"],
                          capture_output=True, text=True)
     assert bad.returncode == 2
+    planes = subprocess.run([sys.executable, "-m", "sdlmvs_colmap", "dsm", str(ws), "-o", str(tmp_path / "p.tif"),
+                             "--gsd", "1", "--terrain-window", "off", "--no-images"], capture_output=True, text=True)
+    assert planes.returncode == 0, planes.stderr
+    bad = subprocess.run([sys.executable, "-m", "sdlmvs_colmap", "dsm", str(ws), "-o", str(out),
+                          "--terrain-window", "-5"], capture_output=True, text=True)
+    assert bad.returncode == 2 and "positive" in bad.stderr
 
 
 
@@ -371,6 +377,57 @@ def test_low_fill_follows_curved_ground_block_by_block():
         err[tile] = np.abs(r.height[5:295, 8:12] - ground[5:295, 8:12])
     assert err[1000.0].max() > 3.0  # one plane: the valley's sides pulled down metres
     assert err[100.0].max() < 0.05  # per block: the border is never "raised", so plain linear
+
+
+def _courtyard(n=160, c0=60, c1=90, passage=(66, 82)):
+    """Sloping, rolling ground; a 30 x 30-cell courtyard (an empty hole: hidden ground) ringed
+    by buildings 8 cells deep of four heights, a passage of measured ground into it on one side,
+    and a 4 x 4 hole in the middle of the tallest roof. (height, mask, ground, ring)."""
+    yy, xx = np.mgrid[0:n, 0:n].astype(np.float64)
+    ground = 0.1 * xx + 1.5 * np.sin(yy / 20.0)
+    height = ground.copy()
+    ring = np.zeros((n, n), bool)
+    ring[c0 - 8:c1 + 8, c0 - 8:c1 + 8] = True
+    ring[c0:c1, c0:c1] = False
+    for (r0, r1, q0, q1), rise in (((c0 - 8, c0, c0 - 8, c1 + 8), 12.0), ((c1, c1 + 8, c0 - 8, c1 + 8), 6.0),
+                                   ((c0, c1, c0 - 8, c0), 20.0), ((c0, c1, c1, c1 + 8), 9.0)):
+        height[r0:r1, q0:q1] += rise
+    height[c1:c1 + 8, passage[0]:passage[1]] = ground[c1:c1 + 8, passage[0]:passage[1]]
+    ring[c1:c1 + 8, passage[0]:passage[1]] = False
+    mask = np.full((n, n), MEASURED, np.uint8)
+    mask[c0:c1, c0:c1] = 0
+    mask[73:77, c0 - 6:c0 - 2] = 0  # inside the 20 m roof
+    return np.where(mask == MEASURED, height, np.nan).astype(np.float32), mask, ground, ring
+
+
+def test_terrain_model_keeps_the_slope_under_buildings():
+    from sdlmvs_colmap.dsm import terrain_model
+
+    height, mask, ground, ring = _courtyard()
+    unc = np.where(mask == MEASURED, 0.1, np.nan).astype(np.float32)
+    t = terrain_model(Raster(height, unc, mask, 0.0, 160.0, 1.0), window_m=80.0)
+    assert np.abs(t - ground)[ring].max() < 0.3  # the roofs come off, the slope and the rolls stay
+    assert np.abs(t - ground)[60:90, 60:90].max() < 0.5  # and the hidden courtyard is bridged
+    empty = Raster(np.full((20, 20), np.nan, np.float32), np.full((20, 20), np.nan, np.float32),
+                   np.zeros((20, 20), np.uint8), 0.0, 20.0, 1.0)
+    assert np.isnan(terrain_model(empty)).all()
+
+
+def test_low_fill_takes_the_terrain_where_the_border_is_mostly_roof():
+    height, mask, ground, _ = _courtyard()
+    unc = np.where(mask == MEASURED, 0.1, np.nan).astype(np.float32)
+    err, roof = {}, {}
+    for window in (None, 80.0):
+        r = fill_gaps(Raster(height, unc, mask, 0.0, 160.0, 1.0), low_tolerance_m=1.0, terrain_window_m=window)
+        err[window] = np.abs(r.height[60:90, 60:90] - ground[60:90, 60:90])
+        roof[window] = r.height[73:77, 54:58] - ground[73:77, 54:58]
+    # The courtyard's border is 87 % roof: its plane lies among the roofs, the fill ramps down
+    # from them; the terrain puts it on the ground.
+    assert np.mean(err[None] < 1.0) < 0.2
+    assert err[80.0].max() < 0.5
+    # The hole inside the roof borders no terrain: it stays a roof either way.
+    np.testing.assert_allclose(roof[80.0], 20.0, atol=0.2)
+    np.testing.assert_allclose(roof[80.0], roof[None])
 
 
 def test_hole_ground_fits_a_plane_under_each_group():
