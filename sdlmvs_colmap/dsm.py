@@ -74,7 +74,8 @@ class DsmOptions:
     fill_ground_tile_m: float = 100.0  # one ground plane per hole and block of this size (fill_gaps)
     # Holes that border the terrain take the lower of their plane and terrain_model (window in m;
     # None: planes only). bench/fusion_tolerance.py --fill-terrain, completeness@1 m: family-A
-    # rig 91.81 -> 92.00 %, its steep twin (8 deg slope, 10 m relief) 87.23 -> 89.00 %
+    # rig 91.81 -> 92.00 %, its steep twin (8 deg slope, 10 m relief) 87.23 -> 89.00 % (both
+    # tuning); held-out family-B rig 84.21 -> 84.76 %
     fill_terrain_window_m: float | None = 80.0
     # Before filling, empty cells take the cloud fused with this many agreeing views (fewer
     # than fusion.min_views; None: off), where its cell's uncertainty is at most
