@@ -473,7 +473,7 @@ def terrain_model(r: Raster, window_m: float = 80.0, tolerance_m: float = 2.0, b
     try:
         dtm = LinearNDInterpolator(np.column_stack([gc, gr]).astype(np.float64), low[gr, gc])(
             np.column_stack([grid_c.ravel(), grid_r.ravel()]).astype(np.float64)).reshape(rows, cols)
-    except (QhullError, ValueError):  # too few or collinear ground blocks: nearest only
+    except QhullError:  # too few or collinear ground blocks: nearest only
         dtm = np.full((rows, cols), np.nan)
         dtm[gr, gc] = low[gr, gc]
     outside = np.isnan(dtm)

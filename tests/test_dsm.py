@@ -411,6 +411,11 @@ def test_terrain_model_keeps_the_slope_under_buildings():
     empty = Raster(np.full((20, 20), np.nan, np.float32), np.full((20, 20), np.nan, np.float32),
                    np.zeros((20, 20), np.uint8), 0.0, 20.0, 1.0)
     assert np.isnan(terrain_model(empty)).all()
+    # One row of blocks (collinear: no triangulation) falls back to the nearest ground block.
+    strip = np.repeat(0.1 * np.arange(40, dtype=np.float32)[None], 2, 0)
+    line = terrain_model(Raster(strip, np.full_like(strip, 0.1), np.full(strip.shape, MEASURED, np.uint8),
+                                0.0, 2.0, 1.0), window_m=8.0)
+    assert np.isfinite(line).all() and np.abs(line - strip).max() < 0.3
 
 
 def test_low_fill_takes_the_terrain_where_the_border_is_mostly_roof():
