@@ -15,7 +15,9 @@ and for each class the JSON gives:
 * the same for its ground and raised cells (``dsm_breakdown.py``'s classes) and their
   filled ones (every share is of the class's cells);
 * the mean number of photos that see a cell, and of those whose raw (photometric) and kept
-  (geometric) depth at the cell agrees with it to the same tolerance.
+  (geometric) depth at the cell agrees with it to the same tolerance, and whose raw depth
+  lies beyond it (farther along the ray: the cell put on what stands behind it), also for
+  the class's raised cells that the DSM fills and those it measures.
 No network runs, and no 2 m edge buffer (``end_to_end.py`` trims one), so ``within_1m`` is
 not its completeness. A fused point needs two photos, so the "0-1" class is filling's alone.
 """
@@ -36,17 +38,19 @@ CLASSES = (("0-1", 0, 1), ("2", 2, 2), ("3+", 3, 10 ** 6))
 def _looks(view, maps: list[np.ndarray], x: np.ndarray, y: np.ndarray, z: np.ndarray, rel: float):
     """For points (N,) in the local frame: whether each projects inside the photo, and per map
     of ``maps`` (each (h, w), 0 = none) whether its depth at the point's nearest pixel is
-    within ``rel`` x the point's depth of it. The points are projected once for all maps."""
+    within ``rel`` x the point's depth of it, and whether it is beyond that. The points are
+    projected once for all maps."""
     from sdlmvs_colmap.fusion import _Cam
 
     cam = _Cam(view, *maps[0].shape)
     u, v, w = cam.project(x, y, z)
-    agrees = []
+    agrees, beyond = [], []
     for depth in maps:
         d, _, inside = cam.lookup(depth, u, v, w)
         with np.errstate(invalid="ignore"):
             agrees.append(inside & (np.abs(d - w) <= rel * w))
-    return inside, agrees
+            beyond.append(inside & (d > (1 + rel) * w))
+    return inside, agrees, beyond
 
 
 def visibility(work: Path, dsm: Path, rel: float = 0.01, min_cover: int = 3) -> dict:
@@ -81,7 +85,7 @@ def visibility(work: Path, dsm: Path, rel: float = 0.01, min_cover: int = 3) -> 
     x = (np.asarray(xs) - offset[0]).astype(np.float32)
     y = (np.asarray(ys) - offset[1]).astype(np.float32)
     z = (g[rows, cols] - offset[2]).astype(np.float32)
-    seen, right_raw, right_kept = (np.zeros(len(rows), np.int32) for _ in range(3))
+    seen, right_raw, right_kept, beyond_raw = (np.zeros(len(rows), np.int32) for _ in range(4))
     surface = np.where(np.isfinite(g), g, np.nanmin(g))  # rays through nodata cells fall through
     for view in raw.views:
         d = raw.read_depth(view)
@@ -90,10 +94,11 @@ def visibility(work: Path, dsm: Path, rel: float = 0.01, min_cover: int = 3) -> 
                                  0.5 * float(d[d > 0].min()), 2.0 * float(d.max())).astype(np.float32)
         # a photo densify wrote no geometric map for keeps nothing
         geo = geometric.read_depth(kept[view.name]) if view.name in kept else np.zeros_like(d)
-        _, (visible, raw_ok, kept_ok) = _looks(view, [true_depth, d, geo], x, y, z, rel)
+        _, (visible, raw_ok, kept_ok), (_, raw_far, _) = _looks(view, [true_depth, d, geo], x, y, z, rel)
         seen += visible
         right_raw += visible & raw_ok
         right_kept += visible & kept_ok
+        beyond_raw += visible & raw_far
     # raised as in dsm_breakdown.py: more than 2.5 m above the truth's 40 m grey opening
     opening = ndimage.grey_opening(surface, size=max(3, int(40.0 / transform.a)))
     raised = (g - opening > 2.5)[rows, cols]
@@ -109,6 +114,10 @@ def visibility(work: Path, dsm: Path, rel: float = 0.01, min_cover: int = 3) -> 
             return {"share": float(sel.sum() / max(cls.sum(), 1)),
                     "within_1m": float(ok[sel].mean()) if sel.any() else None}
 
+        def photos(sel):
+            return {k: float(a[sel].mean()) if sel.any() else None for k, a in (
+                ("seeing", seen), ("right_raw", right_raw), ("beyond_raw", beyond_raw), ("right_kept", right_kept))}
+
         out["classes"][name] = {
             "share": float(cls.mean()),
             "within_1m": float(ok[cls].mean()) if cls.any() else None,
@@ -118,6 +127,9 @@ def visibility(work: Path, dsm: Path, rel: float = 0.01, min_cover: int = 3) -> 
             "photos_seeing": float(seen[cls].mean()) if cls.any() else None,
             "photos_right_raw": float(right_raw[cls].mean()) if cls.any() else None,
             "photos_right_kept": float(right_kept[cls].mean()) if cls.any() else None,
+            "photos_beyond_raw": float(beyond_raw[cls].mean()) if cls.any() else None,
+            "photos_raised_filled": photos(cls & raised & filled),
+            "photos_raised_measured": photos(cls & raised & measured),
         }
     return out
 

@@ -186,6 +186,25 @@ def test_oblique_sources_look_at_the_reference(tmp_path):
     assert ref.depth_min > 0
 
 
+def test_rig_views_share_one_tilt(tmp_path):
+    from sdlmvs_colmap.synth.whu_writer import sample_cameras
+
+    o = WhuOptions(width=128, height=64, samples_per_scene=1, rig_tilt_deg=30.0, town=TownOptions(size=300.0))
+    rng = np.random.default_rng(3)
+    directions = set()
+    for _ in range(12):
+        Ts = [T for _, T in sample_cameras(rng, o, 5, 150.0)]
+        axes = np.array([T[2, :3] for T in Ts])  # optical axes in the world
+        np.testing.assert_allclose(np.degrees(np.arccos(-axes[:, 2])), 30.0, atol=4.0)
+        assert np.abs(axes - axes[0]).max() < 0.1  # all five look the same way
+        down = Ts[0][:3, :3] @ [0.0, 0.0, -1.0]  # the vertical in the reference's frame
+        directions.add(int(np.round(np.degrees(np.arctan2(down[1], down[0])) / 90)) % 4)
+    assert directions == {0, 1, 2, 3}  # forward, right, back and left rig cameras
+    write_whu_dataset(tmp_path, scenes=1, views=5, seed=2, options=o)
+    (s,) = [s for s in whu.list_samples(tmp_path, 5) if s.views[0] == 0]
+    assert np.median(reprojection_disagreement(s)) < 1e-3  # the sources see the reference's ground
+
+
 def test_whu_workers_give_the_same_bytes(tmp_path):
     opts = WhuOptions(width=64, height=32, samples_per_scene=1, town=TownOptions(size=120.0))
     write_whu_dataset(tmp_path / "serial", scenes=2, views=3, seed=9, options=opts)
@@ -193,12 +212,12 @@ def test_whu_workers_give_the_same_bytes(tmp_path):
     assert _tree_bytes(tmp_path / "serial") == _tree_bytes(tmp_path / "parallel")
 
 
-@pytest.mark.parametrize("oblique", [0.0, 30.0])
-def test_default_town_holds_every_footprint(oblique):
+@pytest.mark.parametrize("oblique,rig", [(0.0, 0.0), (30.0, 0.0), (0.0, 30.0)])
+def test_default_town_holds_every_footprint(oblique, rig):
     from sdlmvs_colmap.synth.cameras import ground_footprint
     from sdlmvs_colmap.synth.whu_writer import sample_cameras, town_options
 
-    o = WhuOptions(oblique_deg=oblique)
+    o = WhuOptions(oblique_deg=oblique, rig_tilt_deg=rig)
     half = town_options(o, 5).size / 2
     rng = np.random.default_rng(0)
     for _ in range(50):

@@ -38,11 +38,16 @@ def test_a_wall_hides_the_ground_behind_it_and_depth_must_agree(bench):
     px = np.array([-5.0, 2.0, 6.0, 18.0], np.float32)
     pz = np.array([0.0, 10.0, 0.0, 0.0], np.float32)
     py = np.zeros_like(px)
-    inside, (visible, too_far, empty) = vis._looks(view, [truth, truth * 1.03, np.zeros_like(truth)],
-                                                   px, py, pz, 0.01)
+    inside, (visible, too_far, empty), beyond = vis._looks(view, [truth, truth * 1.03, np.zeros_like(truth)],
+                                                           px, py, pz, 0.01)
     assert inside.all()
     # the camera at 45 deg over a 10 m block hides the 10 m of ground behind it
     assert visible.tolist() == [True, True, False, True]
     # a depth map 3 % too far agrees with nothing; an empty one neither
     assert not too_far.any()
     assert not empty.any()
+    # the 3 % map lies beyond every point the photo sees; an empty map lies beyond nothing;
+    # the truth is nearer than the ground the block hides, so beyond none
+    assert beyond[1][visible].all()
+    assert not beyond[2].any()
+    assert not beyond[0].any()

@@ -12,6 +12,9 @@
 * E ``whu_oblique`` (seed 3200): stage 5, nadir reference and 35° oblique sources looking
   back at it (Maltese cross, as an oblique rig shoots), 100 m, GSD 0.08 m, tall buildings
   and trees: facades, strong perspective change between views, occlusions.
+* F ``whu_rig`` (seed 3300): every view, the reference too, one 30° oblique camera of a rig
+  at five stations (as densify pairs a rig photo with the same camera's neighbours), 80 m,
+  GSD 0.08 m: the far field, roofs against the ground behind them, facades.
 
 Textures are the package's procedural ones only (no photo textures: those are held out).
 Complete scenes on disk are skipped, so a rerun resumes. ``--scenes-scale`` multiplies the
@@ -39,6 +42,10 @@ SETS = {
     "E": ("whu_oblique", 16, 3200, WhuOptions(
         altitude=100.0, gsd=0.08, samples_per_scene=8, oblique_deg=35.0,
         town=TownOptions(size=240.0, terrain_relief=15.0, building_height=(6.0, 45.0),
+                         building_fill=0.3, tree_density=0.02))),
+    "F": ("whu_rig", 16, 3300, WhuOptions(
+        altitude=80.0, gsd=0.08, samples_per_scene=8, rig_tilt_deg=30.0,
+        town=TownOptions(size=300.0, terrain_relief=15.0, building_height=(4.0, 40.0),
                          building_fill=0.3, tree_density=0.02))),
 }
 

@@ -9,6 +9,9 @@ around a random point of the town, like crops of overlapping photos of a block f
 
 each with small attitude and position jitter. With ``oblique_deg`` > 0 the sources are
 oblique cameras that look back at the reference footprint from that tilt (Maltese cross).
+With ``rig_tilt_deg`` > 0 every view, the reference too, is the same oblique camera of a rig
+at the five stations: tilted by that angle forward, right, back or left of the heading (one
+of the four per sample), as a 5-camera oblique rig's photo and its densify sources are.
 View folder v of a scene holds view v of every sample; pair.txt (the same for all scenes)
 lists for each view the others, nearest first in baselines, so a 3-view reader keeps the
 reference's strip neighbours 1 and 2. Depth ranges per camera come from its own
@@ -49,6 +52,7 @@ class WhuOptions:
     forward_overlap: float = 0.65       # between views 0 and 1/2, along image x
     side_overlap: float = 0.7           # between views 0 and 3/4, along image y
     oblique_deg: float = 0.0            # > 0: sources are oblique, looking at the reference
+    rig_tilt_deg: float = 0.0           # > 0: all views tilted alike (an oblique rig camera)
     attitude_jitter_deg: float = 1.0
     position_jitter: float = 1.0
     depth_interval: float = 0.1
@@ -78,14 +82,20 @@ def _scene_seed(seed: int, i: int) -> int:
     return int(np.random.SeedSequence([seed, i, 0x3A7E]).generate_state(1)[0])
 
 
-def _shots(o: WhuOptions, views: int):
-    """Nominal shots of one sample: ((right, forward) offset in metres, tilt, tilt direction)."""
+_RIG_DIRECTIONS = (0.0, 90.0, 180.0, -90.0)
+
+
+def _shots(o: WhuOptions, views: int, rig_dir: float = 0.0):
+    """Nominal shots of one sample: ((right, forward) offset in metres, tilt, tilt direction).
+    ``rig_dir``: the tilt direction of every view when ``o.rig_tilt_deg`` > 0."""
     base_x = (1 - o.forward_overlap) * o.width * o.gsd
     base_y = (1 - o.side_overlap) * o.height * o.gsd
     reach = o.altitude * np.tan(np.radians(o.oblique_deg))
     shots = []
     for v, ((sr, sf), tilt_dir) in enumerate(_PATTERN[:views]):
-        if o.oblique_deg and v:
+        if o.rig_tilt_deg:
+            shots.append(((sr * base_x, sf * base_y), o.rig_tilt_deg, rig_dir))
+        elif o.oblique_deg and v:
             shots.append(((sr * reach, sf * reach), o.oblique_deg, tilt_dir))
         else:
             shots.append(((sr * base_x, sf * base_y), 0.0, tilt_dir))
@@ -96,9 +106,10 @@ def pattern_radius(o: WhuOptions, views: int) -> float:
     """Distance from a sample's centre to the farthest ground point any of its views sees."""
     K = pinhole_K(o.altitude / o.gsd, o.width, o.height)
     far = 0.0
-    for (dr, df), tilt, tilt_dir in _shots(o, views):
-        T = aerial_camera([dr, df, o.altitude], 0.0, tilt, tilt_dir)
-        far = max(far, float(np.linalg.norm(ground_footprint(K, T, o.width, o.height), axis=1).max()))
+    for rig_dir in _RIG_DIRECTIONS if o.rig_tilt_deg else (0.0,):
+        for (dr, df), tilt, tilt_dir in _shots(o, views, rig_dir):
+            T = aerial_camera([dr, df, o.altitude], 0.0, tilt, tilt_dir)
+            far = max(far, float(np.linalg.norm(ground_footprint(K, T, o.width, o.height), axis=1).max()))
     # Attitude and position jitter move footprints by about altitude x angle (3 sigma).
     return far + 3 * (o.altitude * np.radians(o.attitude_jitter_deg) + o.position_jitter)
 
@@ -123,8 +134,9 @@ def sample_cameras(rng: np.random.Generator, options: WhuOptions, views: int, ha
     right = np.array([np.cos(h), -np.sin(h), 0])
     forward = np.array([np.sin(h), np.cos(h), 0])
     centre = np.array([*rng.uniform(-lim, lim, 2), o.altitude])
+    rig_dir = _RIG_DIRECTIONS[rng.integers(4)] if o.rig_tilt_deg else 0.0
     cams = []
-    for (dr, df), tilt, tilt_dir in _shots(o, views):
+    for (dr, df), tilt, tilt_dir in _shots(o, views, rig_dir):
         pos = centre + dr * right + df * forward + rng.normal(0, o.position_jitter, 3)
         jitter = rng.normal(0, np.radians(o.attitude_jitter_deg), 3)
         cams.append((K, aerial_camera(pos, heading, tilt, tilt_dir, jitter)))

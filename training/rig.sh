@@ -1,0 +1,21 @@
+#!/usr/bin/env bash
+# The shipped `default` (stage 3, step 3000) fine-tuned on oblique rig views. Every training set
+# before had nadir references, while a 5-camera rig flight's photos are 80 % oblique, and on
+# the rig flights the network puts most far-field roofs at the ground behind them
+# (docs/MODEL_CARD.md, "Session 22"). Set F (training/make_data.py --sets F: the reference and
+# its sources one 30° rig camera at five stations) with A (WHU-like, validation) and D (tall,
+# hilly), stage 4's augmentations plus per-pixel slab ranges with probability 0.5, the ranges
+# densify hands an oblique photo; lr 1e-4, fresh Adam, one core, bf16 where the CPU has it,
+# into training/rig. Resumable: rerunning continues from training/rig/last.pt.
+#   python training/make_data.py data --sets A D F && nice -n 5 bash training/rig.sh [END_STEP]
+# Stop cleanly with `kill -TERM <pid of the train process>`: it saves last.pt.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+END=${1:-3000}
+PY=${PY:-.venv/bin/python}
+exec "$PY" -m sdlmvs_colmap train \
+  --data data/whu_train data/whu_tall data/whu_rig --format whu \
+  --views 5 --min-views 3 --scale-range 0.5,1 --colmap-range-prob 0.5 --slab-range-prob 0.5 \
+  --randomize 0.25 --pss both --pss-stages 1,2 --pss-points 2 --dhd-range on --interval clid \
+  --crop 256x128 --threads 1 --precision auto --seed 0 --checkpoint-every 600 \
+  --steps "$END" --lr 1e-4 --init sdlmvs_colmap/weights/default.pt --out training/rig
