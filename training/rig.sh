@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # The shipped `default` (stage 3, step 3000) fine-tuned on oblique rig views. Every training set
-# before had nadir references, while a 5-camera rig flight's photos are 80 % oblique, and on
-# the rig flights the network puts most far-field roofs at the ground behind them
-# (docs/MODEL_CARD.md, "Session 22"). Set F (training/make_data.py --sets F: the reference and
+# before had nadir references, while a 5-camera rig flight's photos are 80 % oblique, and where
+# the rig flights' DSM misses a roof, nearly half the photos that see it put its depth on what
+# stands behind it (docs/MODEL_CARD.md, "Session 22"). Set F (training/make_data.py --sets F: the reference and
 # its sources one 30° rig camera at five stations) with A (WHU-like, validation) and D (tall,
 # hilly), stage 4's augmentations plus per-pixel slab ranges with probability 0.5, the ranges
 # densify hands an oblique photo; lr 1e-4, fresh Adam, one core, bf16 where the CPU has it,
