@@ -124,10 +124,7 @@ def visibility(work: Path, dsm: Path, rel: float = 0.01, min_cover: int = 3) -> 
             "measured": part(cls & measured), "filled": part(cls & filled),
             "ground": {**part(cls & ~raised), "filled": part(cls & ~raised & filled)},
             "raised": {**part(cls & raised), "filled": part(cls & raised & filled)},
-            "photos_seeing": float(seen[cls].mean()) if cls.any() else None,
-            "photos_right_raw": float(right_raw[cls].mean()) if cls.any() else None,
-            "photos_right_kept": float(right_kept[cls].mean()) if cls.any() else None,
-            "photos_beyond_raw": float(beyond_raw[cls].mean()) if cls.any() else None,
+            **{f"photos_{k}": v for k, v in photos(cls).items()},
             "photos_raised_filled": photos(cls & raised & filled),
             "photos_raised_measured": photos(cls & raised & measured),
         }
