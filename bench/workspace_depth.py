@@ -26,16 +26,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-
-def auc(positive: np.ndarray, score: np.ndarray) -> float | None:
-    """ROC AUC of ``score`` for the boolean labels ``positive`` (Mann-Whitney, ties averaged)."""
-    from scipy.stats import rankdata
-
-    n1, n0 = int(positive.sum()), int((~positive).sum())
-    if n1 == 0 or n0 == 0:
-        return None
-    r = rankdata(score)
-    return float((r[positive].sum() - n1 * (n1 + 1) / 2) / (n1 * n0))
+from sdlmvs_colmap.evaluate import ranking_auc  # noqa: E402
 
 
 def score(depth: np.ndarray, gt: np.ndarray, sigma: np.ndarray | None = None,
@@ -48,9 +39,9 @@ def score(depth: np.ndarray, gt: np.ndarray, sigma: np.ndarray | None = None,
            "within_0.5m": float(good.sum() / max(kept.sum(), 1)), "good": float(good.sum() / m.sum()),
            "within_0.1m": float(fine.sum() / max(kept.sum(), 1))}
     if sigma is not None:
-        out["sigma_auc"] = auc(good[kept], -sigma[kept])
+        out["sigma_auc"] = ranking_auc(good[kept], -sigma[kept])
     if confidence is not None:
-        out["confidence_auc"] = auc(good[kept], confidence[kept])
+        out["confidence_auc"] = ranking_auc(good[kept], confidence[kept])
     return out
 
 

@@ -10,7 +10,9 @@ evaluation code computes them:
 each per image, then averaged over images. :func:`evaluate` also reports them under
 ``"seen"`` with no estimate where no source sees the pixel at its estimated depth (the
 network's ``"sources"`` output is 0): the rule a plane sweep's winner-take-all obeys by
-construction (``bench/classical_floor.py``), so the two compare like for like.
+construction (``bench/classical_floor.py``), so the two compare like for like. It adds
+``"sigma_auc"``: how well a low DHD sigma picks the valid pixels within 0.6 m (ROC AUC per
+image, averaged; 0.5 = no better than chance), since fusion and the DSM weigh points by it.
 """
 from __future__ import annotations
 
@@ -53,10 +55,31 @@ def depth_metrics(pred: np.ndarray, gt: np.ndarray, depth_min: float, depth_max:
     }
 
 
-def average(rows: list[dict]) -> dict:
+def ranking_auc(positive: np.ndarray, score: np.ndarray) -> float | None:
+    """ROC AUC of ``score`` for the boolean labels ``positive`` (Mann-Whitney, ties averaged);
+    None when either class is empty."""
+    from scipy.stats import rankdata
+
+    positive = np.asarray(positive, bool)
+    n1, n0 = int(positive.sum()), int((~positive).sum())
+    if n1 == 0 or n0 == 0:
+        return None
+    r = rankdata(score)
+    return float((r[positive].sum() - n1 * (n1 + 1) / 2) / (n1 * n0))
+
+
+def sigma_auc(pred: np.ndarray, sigma: np.ndarray, gt: np.ndarray, depth_min: float, depth_max: float) -> float:
+    """ROC AUC of -sigma for the valid pixels (as :func:`depth_metrics`) within 0.6 m; NaN
+    when all or none are."""
+    valid = (gt > 0) & (gt >= depth_min) & (gt <= depth_max) & np.isfinite(pred) & (pred > 0)
+    auc = ranking_auc(np.abs(pred - gt)[valid] < 0.6, -np.asarray(sigma, np.float64)[valid])
+    return float("nan") if auc is None else auc
+
+
+def average(rows: list[dict], keys: tuple[str, ...] = METRICS) -> dict:
     """Per-image metrics averaged over images (NaN entries ignored)."""
     out = {}
-    for k in METRICS:
+    for k in keys:
         vals = [r[k] for r in rows if np.isfinite(r[k])]
         out[k] = float(np.mean(vals)) if vals else float("nan")
     return out
@@ -89,7 +112,7 @@ def evaluate(data: str | os.PathLike, options: EvalOptions | None = None, model=
              data_format: str = "whu") -> dict:
     """Evaluate a network on every sample of a WHU/LuoJia root at full resolution.
 
-    Returns {"mae", "acc_0.6m", "acc_3interval", "completeness", "n_images",
+    Returns {"mae", "acc_0.6m", "acc_3interval", "completeness", "sigma_auc", "n_images",
     "seconds_per_image", "seen"}, ``"seen"`` the four metrics without the depths no source
     sees (module docstring); ``model`` overrides ``options.weights``.
     """
@@ -120,18 +143,19 @@ def evaluate(data: str | os.PathLike, options: EvalOptions | None = None, model=
         with torch.inference_mode(), torch.autocast(device.type, enabled=device.type == "cuda"):
             out = model(b["images"], b["intrinsics"], b["cam_from_world"], b["depth_min"], b["depth_max"])
         depth = out["depth"][0].float().cpu().numpy()
+        sigma = out["sigma"][0].float().cpu().numpy()
         if o.refine is not None:
             rgbs = (item["images"].permute(0, 2, 3, 1) * 255).round().clamp(0, 255).to(torch.uint8).numpy()
-            depth, _ = refine_with_images(depth, out["sigma"][0].float().cpu().numpy(), list(rgbs),
+            depth, _ = refine_with_images(depth, sigma, list(rgbs),
                                           list(item["intrinsics"].double().numpy()),
                                           list(item["cam_from_world"].double().numpy()), o.refine)
         seconds += time.perf_counter() - t0
         truth = (item["depth"].numpy(), float(item["depth_min"]), float(item["depth_max"]),
                  float(item["depth_interval"]))
-        rows.append(depth_metrics(depth, *truth))
+        rows.append({**depth_metrics(depth, *truth), "sigma_auc": sigma_auc(depth, sigma, *truth[:3])})
         seen_rows.append(depth_metrics(np.where(out["sources"][0].cpu().numpy() > 0, depth, 0), *truth))
-    result = {**average(rows), "n_images": len(rows), "seconds_per_image": seconds / max(len(rows), 1),
-              "seen": average(seen_rows)}
+    result = {**average(rows, METRICS + ("sigma_auc",)), "n_images": len(rows),
+              "seconds_per_image": seconds / max(len(rows), 1), "seen": average(seen_rows)}
     logger.info("evaluated %d images: MAE %.3f m", len(rows), result["mae"])
     return result
 

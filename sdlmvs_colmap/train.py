@@ -1,7 +1,8 @@
 """Training of SDL-MVS on WHU-MVS / LuoJia-MVS format data (paper Section IV-B).
 
 Recipe (paper defaults): batch 1, Adam(0.9, 0.999), lr 1e-3, loss = sum_k lambda_k * mean L1
-over valid pixels with lambda = 0.5 / 1 / 2. Training is resumable: ``RUN_DIR/last.pt``
+over valid pixels with lambda = 0.5 / 1 / 2 (``sigma_weight`` > 0 adds our DHD sigma term,
+:func:`sigma_calibration_loss`, to each stage). Training is resumable: ``RUN_DIR/last.pt``
 holds the model, optimiser, step and the network config, written atomically every
 ``checkpoint_every_s`` seconds and at the end; ``RUN_DIR/history.json`` holds the
 validation metrics and ``RUN_DIR/snapshots/step_XXXXXX.pt`` the model every
@@ -56,6 +57,7 @@ class TrainOptions:
     colmap_range_prob: float = 0.0
     slab_range_prob: float = 0.0     # per-pixel scene-slab ranges (model/data.py)
     randomize: float = 0.0           # per-view effect probability of model/augment.py (0 = off)
+    sigma_weight: float = 0.0        # weight of the DHD sigma calibration term (sigma_calibration_loss)
     # autocast: "auto" = bf16 where the hardware has it (CPU AMX/AVX-512-BF16, CUDA), else fp32;
     # "fp16" = CUDA AMP with a gradient scaler
     precision: str = "auto"
@@ -64,9 +66,24 @@ class TrainOptions:
     time_limit_s: float | None = None  # stop and save after this many seconds (a GPU lease)
 
 
+def sigma_calibration_loss(sigma: torch.Tensor, error: torch.Tensor) -> torch.Tensor:
+    """mean |sigma - |error||: DHD sigma regressed onto the stage's own absolute depth error.
+
+    sigma, error: (N,) metres over valid pixels. The error is detached, so the term shapes only
+    the probability volume's spread (sigma = its standard deviation), which fusion and the DSM
+    weigh points by; L1 keeps the gradient bounded where an outlier's error exceeds what the
+    stage's hypothesis span can express. Its minimiser is the median |error| given the pixel.
+    Our addition: the paper trains depth alone, and fine-tuning on oblique views lowered how
+    well sigma ranks right and wrong pixels (docs/MODEL_CARD.md, "Session 22").
+    """
+    return (sigma - error.detach().abs()).abs().mean()
+
+
 def cascade_loss(outputs: dict, depth_gt: torch.Tensor, depth_min: torch.Tensor, depth_max: torch.Tensor,
-                 weights: tuple[float, float, float]) -> tuple[torch.Tensor, list[float]]:
-    """sum_k lambda_k * mean |D_k - D_gt| over valid pixels of each stage.
+                 weights: tuple[float, float, float], sigma_weight: float = 0.0
+                 ) -> tuple[torch.Tensor, list[float]]:
+    """sum_k lambda_k * (mean |D_k - D_gt| + sigma_weight * sigma term) over valid pixels of
+    each stage (sigma term: :func:`sigma_calibration_loss`).
 
     depth_gt: (B, H, W) metres, valid where inside [depth_min, depth_max], (B,) or per pixel
     (B, H, W). The ground truth of a stage is its nearest-neighbour downsampling. Returns the
@@ -82,10 +99,14 @@ def cascade_loss(outputs: dict, depth_gt: torch.Tensor, depth_min: torch.Tensor,
         gt = F.interpolate(depth_gt[:, None], size=pred.shape[-2:], mode="nearest")[:, 0]
         valid = gt > 0
         if valid.any():
-            l1 = (pred - gt).abs()[valid].mean()
+            error = (pred - gt)[valid]
+            l1 = error.abs().mean()
+            term = l1
+            if sigma_weight:
+                term = term + sigma_weight * sigma_calibration_loss(stage["sigma"][valid].float(), error)
         else:
-            l1 = pred.sum() * 0
-        total = total + w * l1
+            l1 = term = pred.sum() * 0
+        total = total + w * term
         per_stage.append(float(l1.detach()))
     return total, per_stage
 
@@ -119,7 +140,8 @@ def finite_gradients(model: torch.nn.Module, loss: torch.Tensor) -> bool:
         bool(torch.isfinite(p.grad).all()) for p in model.parameters() if p.grad is not None)
 
 
-def train_step(model: SDLMVS, optimizer, scaler, batch: dict, device: torch.device, precision: str):
+def train_step(model: SDLMVS, optimizer, scaler, batch: dict, device: torch.device, precision: str,
+               sigma_weight: float = 0.0):
     """One optimiser step on a batch; returns (loss, per-stage L1, stepped). The network runs
     under :func:`autocast`, the loss in float32 (the depths leave the network in float32).
     A non-finite loss or gradient skips the update (``stepped`` False), as fp16's GradScaler
@@ -130,7 +152,7 @@ def train_step(model: SDLMVS, optimizer, scaler, batch: dict, device: torch.devi
         out = model(batch["images"], batch["intrinsics"], batch["cam_from_world"], batch["depth_min"],
                     batch["depth_max"])
     loss, per_stage = cascade_loss(out, batch["depth"], batch["depth_min"], batch["depth_max"],
-                                   model.config.loss_weights)
+                                   model.config.loss_weights, sigma_weight)
     optimizer.zero_grad(set_to_none=True)
     scaler.scale(loss).backward()
     if precision != "fp16" and not finite_gradients(model, loss):
@@ -315,7 +337,7 @@ def train(data: str | os.PathLike | list, out_dir: str | os.PathLike, options: T
     try:
         while step < o.steps:
             b = _to(_batch(next(items)), device)
-            loss, per_stage, stepped = train_step(model, optimizer, scaler, b, device, precision)
+            loss, per_stage, stepped = train_step(model, optimizer, scaler, b, device, precision, o.sigma_weight)
             step += 1
             skipped = 0 if stepped else skipped + 1
             if skipped:

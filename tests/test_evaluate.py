@@ -8,7 +8,7 @@ import torch
 
 from sdlmvs_colmap.cli import main
 from sdlmvs_colmap.errors import SdlmvsError
-from sdlmvs_colmap.evaluate import EvalOptions, average, depth_metrics, evaluate
+from sdlmvs_colmap.evaluate import EvalOptions, average, depth_metrics, evaluate, ranking_auc, sigma_auc
 from sdlmvs_colmap.model import SDLMVSConfig, load_model
 
 
@@ -39,11 +39,23 @@ def test_metrics_average_over_images_and_empty_images():
         depth_metrics(np.ones((2, 2)), np.ones((3, 2)), 0, 1, 0.1)
 
 
+def test_sigma_auc_ranks_the_right_pixels():
+    assert ranking_auc(np.array([True, True, False, False]), np.array([4.0, 3.0, 2.0, 1.0])) == 1.0
+    assert ranking_auc(np.array([True, False]), np.array([1.0, 1.0])) == 0.5      # a tie
+    assert ranking_auc(np.array([True, True]), np.array([1.0, 2.0])) is None
+    gt = np.array([[100.0, 100.0, 100.0, 100.0, 0.0]])
+    pred = np.array([[100.1, 100.2, 103.0, 99.0, 50.0]])      # right, right, wrong, wrong, invalid
+    assert sigma_auc(pred, np.array([[0.1, 0.3, 0.2, 0.5, 9.0]]), gt, 50, 150) == 0.75
+    assert sigma_auc(pred, np.array([[0.1, 0.2, 0.3, 0.5, 0.0]]), gt, 50, 150) == 1.0
+    assert math.isnan(sigma_auc(pred[:, :2], np.ones((1, 2)), gt[:, :2], 50, 150))
+
+
 def test_evaluate_on_tiny_set(tiny_whu, tmp_path):
     model = load_model(None, config=SDLMVSConfig(planes=(8, 8, 4)))
     result = evaluate(tiny_whu, EvalOptions(views=3, limit=2), model=model)
-    assert set(result) == {"mae", "acc_0.6m", "acc_3interval", "completeness", "n_images",
+    assert set(result) == {"mae", "acc_0.6m", "acc_3interval", "completeness", "sigma_auc", "n_images",
                            "seconds_per_image", "seen"}
+    assert 0 <= result["sigma_auc"] <= 1 or math.isnan(result["sigma_auc"])
     assert result["n_images"] == 2 and result["completeness"] == pytest.approx(1.0)
     assert 0 < result["mae"] < 20 and result["seconds_per_image"] > 0
     seen = result["seen"]

@@ -88,6 +88,33 @@ def test_export_and_load_with_checksum(tmp_path):
         weights_mod.resolve_weights("default", wdir)
 
 
+def test_interpolated_weights_lie_between_their_sources(tmp_path):
+    cfg = SDLMVSConfig(**SMALL, pss="off")
+    paths = []
+    for seed in (1, 2):
+        torch.manual_seed(seed)
+        paths.append(tmp_path / f"w{seed}.pt")
+        torch.save({"config": cfg.to_dict(), "model": SDLMVS(cfg).state_dict()}, paths[-1])
+    a, b = (torch.load(p, weights_only=True)["model"] for p in paths)
+    half = weights_mod.interpolate_weights(*paths, 0.5)
+    for k, v in half["model"].items():
+        if v.is_floating_point():
+            assert torch.allclose(v, (a[k] + b[k]) / 2, atol=1e-6), k
+        else:
+            assert torch.equal(v, a[k])                       # batch counters from the base
+    ends = weights_mod.interpolate_weights(*paths, 1.0)["model"]
+    assert all(torch.equal(v, b[k]) for k, v in ends.items() if v.is_floating_point())
+    out = tmp_path / "half.pt"
+    torch.save(half, out)
+    assert load_model(out).config == cfg                      # a weights file --weights reads
+    with pytest.raises(SdlmvsError, match="alpha"):
+        weights_mod.interpolate_weights(*paths, 1.5)
+    other = tmp_path / "other.pt"
+    torch.save({"config": SDLMVSConfig(**SMALL).to_dict(), "model": SDLMVS(SDLMVSConfig(**SMALL)).state_dict()}, other)
+    with pytest.raises(SdlmvsError, match="different network configs"):
+        weights_mod.interpolate_weights(paths[0], other, 0.5)
+
+
 def test_missing_or_corrupt_file(tmp_path):
     with pytest.raises(SdlmvsError, match="not found"):
         load_model(tmp_path / "nope.pt")

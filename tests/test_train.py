@@ -6,7 +6,7 @@ from sdlmvs_colmap.errors import SdlmvsError
 from sdlmvs_colmap.model import SDLMVS, SDLMVSConfig
 from sdlmvs_colmap.model.data import DataOptions, WhuDataset
 from sdlmvs_colmap.model.weights import read_checkpoint
-from sdlmvs_colmap.train import TrainOptions, cascade_loss, train, train_step
+from sdlmvs_colmap.train import TrainOptions, cascade_loss, sigma_calibration_loss, train, train_step
 
 
 def test_cascade_loss_weights_valid_pixels_only():
@@ -19,6 +19,32 @@ def test_cascade_loss_weights_valid_pixels_only():
     lo, hi = torch.tensor([[[5.0, 21.0], [5.0, 5.0]]]), torch.tensor([[[25.0, 25.0], [25.0, 35.0]]])
     _, per = cascade_loss({"stages": stages}, gt, lo, hi, (2.0,))
     assert per == [10.0]
+
+
+def test_sigma_term_regresses_sigma_onto_the_error_and_leaves_depth_alone():
+    error = torch.tensor([0.1, 0.4, 2.0, -3.0])
+    sigma = torch.full((4,), 1.0, requires_grad=True)
+    opt = torch.optim.SGD([sigma], lr=0.04)
+    for _ in range(400):
+        opt.zero_grad()
+        sigma_calibration_loss(sigma, error).backward()
+        opt.step()
+    assert torch.allclose(sigma.detach(), error.abs(), atol=0.02)   # minimiser: sigma = |error|
+    # in the cascade loss the term adds sigma's misfit and sends no gradient into the depth
+    gt = torch.tensor([[[10.0, 20.0]]])
+    depth = torch.tensor([[[11.0, 20.5]]], requires_grad=True)
+    sig = torch.tensor([[[0.25, 0.5]]], requires_grad=True)
+    out = {"stages": [{"depth": depth, "sigma": sig}]}
+    lo, hi = torch.tensor([5.0]), torch.tensor([25.0])
+    plain, per = cascade_loss(out, gt, lo, hi, (2.0,))
+    loss, per_s = cascade_loss(out, gt, lo, hi, (2.0,), sigma_weight=0.5)
+    assert per == per_s == [0.75]
+    # 2 * 0.5 * mean(|0.25 - 1|, |0.5 - 0.5|) = 0.375
+    assert loss.item() - plain.item() == pytest.approx(0.375)
+    g_plain = torch.autograd.grad(plain, depth)[0]
+    g_depth, g_sigma = torch.autograd.grad(loss, (depth, sig))
+    assert torch.equal(g_depth, g_plain)
+    assert g_sigma[0, 0, 0] < 0 and g_sigma[0, 0, 1] == 0   # too small a sigma is pushed up
 
 
 def test_overfits_one_tiny_sample(tiny_whu):

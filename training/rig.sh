@@ -8,14 +8,18 @@
 # densify hands an oblique photo; lr 1e-4, fresh Adam, one core, bf16 where the CPU has it,
 # into training/rig. Resumable: rerunning continues from training/rig/last.pt.
 #   python training/make_data.py data --sets A D F && nice -n 5 bash training/rig.sh [END_STEP]
+# SIGMA_LOSS=W adds the DHD sigma calibration term (train.py sigma_calibration_loss) with weight
+# W; OUT=DIR picks the run folder (training/rig_sigma: SIGMA_LOSS=0.5, the same data and seed).
 # Stop cleanly with `kill -TERM <pid of the train process>`: it saves last.pt.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 END=${1:-3000}
+OUT=${OUT:-training/rig}
+SIGMA_LOSS=${SIGMA_LOSS:-0}
 PY=${PY:-.venv/bin/python}
 exec "$PY" -m sdlmvs_colmap train \
   --data data/whu_train data/whu_tall data/whu_rig --format whu \
   --views 5 --min-views 3 --scale-range 0.5,1 --colmap-range-prob 0.5 --slab-range-prob 0.5 \
   --randomize 0.25 --pss both --pss-stages 1,2 --pss-points 2 --dhd-range on --interval clid \
   --crop 256x128 --threads 1 --precision auto --seed 0 --checkpoint-every 600 \
-  --steps "$END" --lr 1e-4 --init sdlmvs_colmap/weights/default.pt --out training/rig
+  --steps "$END" --lr 1e-4 --sigma-loss "$SIGMA_LOSS" --init sdlmvs_colmap/weights/default.pt --out "$OUT"

@@ -115,6 +115,25 @@ def export_weights(checkpoint: str | os.PathLike, name: str, weights_dir: Path =
     return out
 
 
+def interpolate_weights(base: str | os.PathLike, tuned: str | os.PathLike, alpha: float) -> dict:
+    """Weights ``(1 - alpha) * base + alpha * tuned`` of two networks of one config (WiSE-FT,
+    Wortsman et al. 2022: a fine-tune interpolated with the weights it started from keeps
+    more of the start's robustness under distribution shift). Floating tensors, BatchNorm
+    statistics too, are interpolated; integer buffers (batch counters) come from ``base``.
+    Returns a weights dict for ``torch.save`` (config, model, and the two sources)."""
+    if not 0.0 <= alpha <= 1.0:
+        raise SdlmvsError(f"alpha must lie in [0, 1], got {alpha}")
+    a, b = read_checkpoint(base), read_checkpoint(tuned)
+    if SDLMVSConfig.from_dict(a["config"]) != SDLMVSConfig.from_dict(b["config"]):
+        raise SdlmvsError(f"{base} and {tuned} have different network configs")
+    if a["model"].keys() != b["model"].keys():
+        raise SdlmvsError(f"{base} and {tuned} have different parameters")
+    model = {k: torch.lerp(v.float(), b["model"][k].float(), alpha).to(v.dtype) if v.is_floating_point() else v
+             for k, v in a["model"].items()}
+    return {"config": a["config"], "model": model, "step": b.get("step"),
+            "interpolated": {"base": str(base), "tuned": str(tuned), "alpha": float(alpha)}}
+
+
 def reduce_pss(state: dict, config: SDLMVSConfig, points: int, stages: tuple[int, ...]):
     """Weights of ``config``'s network with a cheaper PSS: the first ``points`` 2D points of
     each head (offsets and weight logits; the softmax renormalises over them) and PSS only at
