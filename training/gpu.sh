@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Stage 6 of the recipe (docs/MODEL_CARD.md: sets A-F, scene-slab ranges, the visibility-aware
+# Stage 6 of the recipe (docs/MODEL_CARD.md: sets A-E, scene-slab ranges, the visibility-aware
 # cost) for both networks on one GPU machine in about 10 minutes: data on the machine's
 # cores, then both nets side by side on the one GPU.
 #
@@ -8,8 +8,7 @@
 # Dry run here: GPU_DRY=1 OUT=/tmp/gpu_out bash training/gpu.sh   (CPU, tiny settings)
 #
 # 1. Open3D from .whl/ (training/gpu_wheels.sh) when python lacks it.
-# 2. training/make_data.py: sets A-F with all cores (B-F scaled by DATA_SCALE; E: oblique,
-#    F: oblique rig cameras, the reference too).
+# 2. training/make_data.py: sets A-E with all cores (B-E scaled by DATA_SCALE; E: oblique).
 # 3. both nets at once, each from training/NAME_s6/last.pt (the committed stage-6 checkpoint;
 #    without one, training/NAME/last.pt restaged with --visibility on) into runs/gpu/NAME:
 #    STEPS1 steps at LR1, then STEPS2 at LR2, DataLoader workers, bf16 autocast;
@@ -61,9 +60,6 @@ for name, seed in (("whu_train", 1000), ("whu_flight", 2000), ("whu_fine", 3000)
 oblique = WhuOptions(width=256, height=128, samples_per_scene=2, oblique_deg=35.0, altitude=100.0, gsd=0.08,
                      town=TownOptions(size=140.0))
 write_whu_dataset(f"{sys.argv[1]}/whu_oblique", scenes=3, views=5, seed=3200, options=oblique)
-rig = WhuOptions(width=256, height=128, samples_per_scene=2, rig_tilt_deg=30.0, altitude=80.0, gsd=0.08,
-                 town=TownOptions(size=220.0))  # the 30-degree views reach farther
-write_whu_dataset(f"{sys.argv[1]}/whu_rig", scenes=3, views=5, seed=3300, options=rig)
 EOF
 else
   "$PY" training/make_data.py "$DATA" --workers 14 --scenes-scale "$DATA_SCALE"
@@ -79,7 +75,7 @@ step_of() { "$PY" -c "import torch,sys; print(torch.load(sys.argv[1], map_locati
 train() {  # NAME TOTAL_STEPS LR TIME_LIMIT
   # shellcheck disable=SC2086
   "$PY" -m sdlmvs_colmap train --data $DATA/whu_train $DATA/whu_flight $DATA/whu_fine $DATA/whu_tall \
-    $DATA/whu_oblique $DATA/whu_rig --format whu --views 5 --min-views 3 --scale-range 0.5,1 --colmap-range-prob 0.5 \
+    $DATA/whu_oblique --format whu --views 5 --min-views 3 --scale-range 0.5,1 --colmap-range-prob 0.5 \
     --randomize 0.4 --slab-range-prob 0.5 --visibility on \
     ${FLAGS[$1]} --crop 256x128 --threads 2 --device "$DEVICE" --precision auto --workers "$WORKERS" \
     --steps "$2" --lr "$3" --time-limit "$4" --checkpoint-every 60 --val-crop "$VAL_CROP" \

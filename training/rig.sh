@@ -9,16 +9,20 @@
 # into training/rig. Resumable: rerunning continues from training/rig/last.pt.
 #   python training/make_data.py data --sets A D F && nice -n 5 bash training/rig.sh [END_STEP]
 # SIGMA_LOSS=W adds the DHD sigma calibration term (train.py sigma_calibration_loss) with weight
-# W; OUT=DIR picks the run folder (training/rig_sigma: SIGMA_LOSS=0.5, the same data and seed).
+# W; OUT=DIR picks the run folder (training/rig_sigma: SIGMA_LOSS=0.5, the same data and seed);
+# DATA="ROOTS" the training sets (training/nadir_sigma: SIGMA_LOSS=0.5 DATA="data/whu_train
+# data/whu_tall", A + D without the rig views, which lost on the held-out B rig flight).
 # Stop cleanly with `kill -TERM <pid of the train process>`: it saves last.pt.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 END=${1:-3000}
 OUT=${OUT:-training/rig}
 SIGMA_LOSS=${SIGMA_LOSS:-0}
+DATA=${DATA:-data/whu_train data/whu_tall data/whu_rig}
 PY=${PY:-.venv/bin/python}
+# shellcheck disable=SC2086  # DATA is a list of roots
 exec "$PY" -m sdlmvs_colmap train \
-  --data data/whu_train data/whu_tall data/whu_rig --format whu \
+  --data $DATA --format whu \
   --views 5 --min-views 3 --scale-range 0.5,1 --colmap-range-prob 0.5 --slab-range-prob 0.5 \
   --randomize 0.25 --pss both --pss-stages 1,2 --pss-points 2 --dhd-range on --interval clid \
   --crop 256x128 --threads 1 --precision auto --seed 0 --checkpoint-every 600 \
