@@ -30,6 +30,11 @@ from .refine import RefineOptions, refine_with_images
 METRICS = ("mae", "acc_0.6m", "acc_3interval", "completeness")
 
 
+def _valid(gt: np.ndarray, depth_min: float, depth_max: float) -> np.ndarray:
+    """The pixels the metrics count: ground truth > 0 and inside [depth_min, depth_max]."""
+    return (gt > 0) & (gt >= depth_min) & (gt <= depth_max)
+
+
 def depth_metrics(pred: np.ndarray, gt: np.ndarray, depth_min: float, depth_max: float,
                   interval: float) -> dict:
     """The four metrics of one depth map. pred, gt: (H, W) metres; pred <= 0 / NaN = no estimate.
@@ -40,7 +45,7 @@ def depth_metrics(pred: np.ndarray, gt: np.ndarray, depth_min: float, depth_max:
     gt = np.asarray(gt, np.float64)
     if pred.shape != gt.shape:
         raise SdlmvsError(f"prediction {pred.shape} and ground truth {gt.shape} differ in size")
-    valid = (gt > 0) & (gt >= depth_min) & (gt <= depth_max)
+    valid = _valid(gt, depth_min, depth_max)
     n = int(valid.sum())
     if n == 0:
         return {k: float("nan") for k in METRICS}
@@ -71,7 +76,7 @@ def ranking_auc(positive: np.ndarray, score: np.ndarray) -> float | None:
 def sigma_auc(pred: np.ndarray, sigma: np.ndarray, gt: np.ndarray, depth_min: float, depth_max: float) -> float:
     """ROC AUC of -sigma for the valid pixels (as :func:`depth_metrics`) within 0.6 m; NaN
     when all or none are."""
-    valid = (gt > 0) & (gt >= depth_min) & (gt <= depth_max) & np.isfinite(pred) & (pred > 0)
+    valid = _valid(gt, depth_min, depth_max) & np.isfinite(pred) & (pred > 0)
     auc = ranking_auc(np.abs(pred - gt)[valid] < 0.6, -np.asarray(sigma, np.float64)[valid])
     return float("nan") if auc is None else auc
 
