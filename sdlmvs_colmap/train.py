@@ -57,6 +57,7 @@ class TrainOptions:
     colmap_range_prob: float = 0.0
     slab_range_prob: float = 0.0     # per-pixel scene-slab ranges (model/data.py)
     randomize: float = 0.0           # per-view effect probability of model/augment.py (0 = off)
+    retexture: float = 0.0           # per-sample probability of a world-space retexture (model/augment.py)
     sigma_weight: float = 0.0        # weight of the DHD sigma calibration term (sigma_calibration_loss)
     # autocast: "auto" = bf16 where the hardware has it (CPU AMX/AVX-512-BF16, CUDA), else fp32;
     # "fp16" = CUDA AMP with a gradient scaler
@@ -312,13 +313,15 @@ def train(data: str | os.PathLike | list, out_dir: str | os.PathLike, options: T
         o.views, tuple(o.crop), True, True, o.seed, min_views=o.min_views,
         scale_range=tuple(o.scale_range) if o.scale_range else None,
         colmap_range_prob=o.colmap_range_prob, randomize=o.randomize, slab_range_prob=o.slab_range_prob,
-        cache_mb=o.cache_mb), train_samples)
+        retexture=o.retexture, cache_mb=o.cache_mb), train_samples)
     # validation stays at the WHU setting (fewest views, camera-file ranges) so runs compare
     val_set = WhuDataset(roots[0], DataOptions(o.min_views or o.views, tuple(o.val_crop), False, False, o.seed),
                          val_samples) if val_samples else None
-    logger.info("training on %d samples (%d held out), %s views, crop %s, device %s, %s, randomize %g",
+    logger.info("training on %d samples (%d held out), %s views, crop %s, device %s, %s, randomize %g, "
+                "retexture %g",
                 len(train_set), len(val_samples),
-                f"{o.min_views}-{o.views}" if o.min_views else o.views, o.crop, device, precision, o.randomize)
+                f"{o.min_views}-{o.views}" if o.min_views else o.views, o.crop, device, precision, o.randomize,
+                o.retexture)
 
     def save():
         payload = {"config": config.to_dict(), "model": model.state_dict(),

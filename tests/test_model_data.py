@@ -115,6 +115,38 @@ def test_randomize_effects_stay_in_range():
         assert np.isfinite(out).all() and out.min() >= 0 and out.max() <= 1
 
 
+def test_world_texture_is_a_function_of_the_world_point():
+    from sdlmvs_colmap.model.augment import world_texture
+
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-50, 50, (40, 30, 3)) + [4e5, 5.6e6, 30.0]  # projected coordinates
+    pts[:3] = np.nan
+    other = pts[::-1, ::-1]  # a second "view" of the same points, in another pixel order
+    factor = world_texture(np.stack([pts, other]), np.random.default_rng(7))
+    assert factor.shape == (2, 40, 30, 3) and factor.dtype == np.float32
+    assert np.allclose(factor[1], factor[0][::-1, ::-1], atol=1e-5)  # one albedo per point
+    assert (factor[0][:3] == 1).all()  # no surface, no change
+    inside = factor[0][3:]
+    assert inside.min() >= 1 - 0.6 * 1.4 - 1e-6 and inside.max() <= 1 + 0.6 * 1.4 + 1e-6
+    assert inside.std() > 0.02  # a texture, not a constant
+    again = world_texture(np.stack([pts, other]), np.random.default_rng(7))
+    assert (again == factor).all()
+
+
+def test_retexture_changes_only_the_images_and_is_deterministic(tiny_whu):
+    base = DataOptions(views=3, crop=(128, 64), random_crop=True, jitter=True, seed=1, scale_range=(0.5, 1.0))
+    tex = DataOptions(**{**base.__dict__, "retexture": 1.0})
+    plain, a, b = WhuDataset(tiny_whu, base)[0], WhuDataset(tiny_whu, tex)[0], WhuDataset(tiny_whu, tex)[0]
+    assert (a["images"] == b["images"]).all()
+    for key in ("intrinsics", "cam_from_world", "depth", "depth_min", "depth_max"):
+        assert (a[key] == plain[key]).all()
+    img = a["images"].numpy()
+    assert img.min() >= 0 and img.max() <= 1
+    assert (np.abs(img - plain["images"].numpy()).mean(axis=(1, 2, 3)) > 0.005).all()
+    off = DataOptions(**{**base.__dict__, "retexture": 0.0})
+    assert (WhuDataset(tiny_whu, off)[0]["images"] == plain["images"]).all()
+
+
 def test_decoded_cache_returns_the_same_items(tiny_whu):
     opts = DataOptions(views=3, crop=(128, 64), random_crop=True, jitter=True, seed=2)
     cached = WhuDataset(tiny_whu, DataOptions(**{**opts.__dict__, "cache_mb": 100.0}))

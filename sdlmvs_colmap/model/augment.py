@@ -7,6 +7,10 @@ lens vignetting. :func:`randomize_views` draws each effect independently per vie
 probability ``p``, so the views of one sample disagree the way real photos do and the
 network must match structure, not brightness. Geometry (depth, cameras) is untouched.
 
+:func:`retexture_views` changes the scene instead: it replaces part of every view's fine
+texture with one new pattern fixed in world space, so the views still agree where the scene
+does and the network meets textures the generator never made.
+
 Deterministic: every draw comes from the caller's ``numpy.random.Generator``.
 """
 from __future__ import annotations
@@ -86,3 +90,55 @@ def _blur(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     for t in np.linspace(-length / 2, length / 2, 2 * length + 1):
         kernel[int(round(length + t * np.sin(angle))), int(round(length + t * np.cos(angle)))] = 1
     return cv2.filter2D(img, -1, kernel / kernel.sum(), borderType=cv2.BORDER_REFLECT)
+
+
+def world_texture(points: np.ndarray, rng: np.random.Generator, terms: tuple[int, int] = (3, 16),
+                  wavelength_m: tuple[float, float] = (0.6, 10.0)) -> np.ndarray:
+    """A random solid texture at world ``points`` (..., 3) metres, NaN = no surface: (..., 3)
+    float32 RGB factors around 1, and exactly 1 where a point is NaN.
+
+    A sum of plane waves (their count drawn from ``terms``: few give regular rows and plaids,
+    many an irregular noise) with random 3-D directions (so facades are textured as well
+    as roofs and ground), log-uniform wavelengths, amplitudes growing as
+    sqrt(wavelength) as in natural images' falling spectra (the shortest 3 px at the training sets' coarsest GSD after
+    a 0.5 resize, so views sample it alike) and RGB tints, normalised to unit spread and
+    pushed through ``tanh`` with a random gain: smooth mottling at low gain, hard-edged
+    patches (tiles, paving, markings) at high gain. A solid texture needs no surface
+    parametrisation, and one drawn pattern gives every view the same albedo at a point.
+    """
+    terms = int(rng.integers(terms[0], terms[1] + 1))
+    d = rng.standard_normal((terms, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    lam = np.exp(rng.uniform(np.log(wavelength_m[0]), np.log(wavelength_m[1]), terms))
+    amp = rng.uniform(0.3, 1.0, terms) * np.sqrt(lam / wavelength_m[1])
+    phase = rng.uniform(0, 2 * np.pi, terms)
+    tint = rng.uniform(0.6, 1.4, (terms, 3))
+    gain = rng.uniform(0.5, 4.0)
+    valid = np.isfinite(points).all(-1)
+    x = np.where(valid[..., None], points, 0.0)
+    if valid.any():  # one origin for the whole call, so all its views share the pattern
+        x = x - points[valid].mean(axis=0)
+    x = x.astype(np.float32)  # centred: a few hundred metres, well inside float32's phase precision
+    waves = np.sin(x @ (2 * np.pi * d / lam[:, None]).T.astype(np.float32) + phase.astype(np.float32))
+    waves *= amp.astype(np.float32)  # (..., terms)
+    spread = np.sqrt((amp ** 2).sum() / 2)
+    t = np.tanh(gain * waves.sum(-1) / spread) / np.tanh(gain)  # (...,) in [-1, 1]
+    weight = np.abs(waves)
+    colour = weight @ tint / (weight.sum(-1, keepdims=True) + 1e-6)  # the strongest terms' tint
+    factor = 1 + t[..., None] * colour * np.float32(rng.uniform(0.2, 0.6))
+    return np.where(valid[..., None], factor, 1.0).astype(np.float32)
+
+
+def retexture_views(stack: np.ndarray, points: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """``stack`` (N, H, W, 3) float32 RGB in [0, 1] with each view's world points (N, H, W, 3)
+    (from its own depth map, NaN = none): a copy whose fine texture is replaced, by a random
+    fraction in [0.3, 0.9], with one :func:`world_texture` pattern over the views' local mean
+    (a Gaussian blur of 2-6 px), which keeps shading, shadows and the scene's large shapes."""
+    factor = world_texture(points, rng)
+    beta = np.float32(rng.uniform(0.3, 0.9))
+    radius = float(rng.uniform(2.0, 6.0))
+    out = np.empty_like(stack)
+    for i, img in enumerate(stack):
+        mean = cv2.GaussianBlur(img, (0, 0), radius)
+        out[i] = np.clip((1 - beta) * img + beta * mean * factor[i], 0, 1)
+    return out

@@ -22,6 +22,9 @@ Three augmentations close the gap between WHU-style training sets and drone flig
 
 A fifth, ``randomize``, draws per-view radiometric and optical effects (shadows, glints,
 blur, noise, JPEG, vignetting, white balance; :mod:`sdlmvs_colmap.model.augment`).
+A sixth, ``retexture``, replaces part of the scene's texture with a random solid texture,
+placed on every view through its own depth map (:func:`~.augment.retexture_views`): the
+towns' textures are the generator's, and held-out scenes are textured otherwise.
 """
 from __future__ import annotations
 
@@ -37,7 +40,7 @@ from ..errors import SdlmvsError
 from ..geometry import backproject, camera_centre, scale_centre_K, slab_depth_range
 from ..io import whu
 from ..views import slab_heights
-from .augment import randomize_views
+from .augment import randomize_views, retexture_views
 
 
 @dataclass
@@ -49,7 +52,9 @@ class DataOptions:
     colmap_range_prob / colmap_widen: see the module docstring; the widening factors are
     drawn from [colmap_widen[0], 1] for the near end and [1, colmap_widen[1]] for the far end.
     randomize: probability of each per-view effect of :func:`~.augment.randomize_views`
-    (0 = off), applied after the jitter. cache_mb: decoded files kept in memory (PNG
+    (0 = off), applied after the jitter. retexture: probability that a sample's views are
+    retextured (:func:`~.augment.retexture_views`, before the jitter; it reads every view's
+    depth and carries it through the resize and crop). cache_mb: decoded files kept in memory (PNG
     decoding is most of an item's cost); first come, first kept. With ``slab_range_prob`` > 0
     every item's ``depth_min`` / ``depth_max`` are (H, W) maps (constant without a slab), so
     items still batch."""
@@ -67,6 +72,7 @@ class DataOptions:
     slab_range_prob: float = 0.0
     slab_margin: tuple[float, float] = (0.1, 0.4)  # margins drawn from [0, lo] and [0, hi]
     slab_tilt_deg: float = 2.0
+    retexture: float = 0.0
     cache_mb: float = 0.0    # keep decoded images and depths in memory up to this size
 
 
@@ -109,6 +115,12 @@ class WhuDataset(torch.utils.data.Dataset):
         images = [self._read(whu.read_image, p) for p in s.images[:n]]
         depth = self._read(whu.read_depth, s.depth)
         ref = cams[0]
+        trng = None  # retexture: its own stream, as randomize's below
+        if o.retexture > 0:
+            trng = np.random.default_rng([o.seed, self.epoch, index, 0x7E47])
+            trng = trng if trng.random() < o.retexture else None
+        # every view's depth, resized and cropped with its view, for the retexture
+        view_depths = [self._read(whu.read_depth, p) for p in s.depths[1:n]] if trng is not None else None
         Ks = [c.K.copy() for c in cams]
         depth_min, depth_max = ref.depth_min, ref.depth_max
         if o.colmap_range_prob > 0 and rng.random() < o.colmap_range_prob:
@@ -124,6 +136,8 @@ class WhuDataset(torch.utils.data.Dataset):
                 h, w = images[0].shape[:2]
                 scale = max(scale, o.crop[0] / w, o.crop[1] / h)
             images, depth, Ks = _resize(images, depth, Ks, scale)
+            if view_depths is not None:
+                view_depths = [_resize_depth(d, img.shape[1], img.shape[0]) for d, img in zip(view_depths, images[1:])]
         if o.crop is not None:
             cw, ch = o.crop
             for img in images:
@@ -148,6 +162,8 @@ class WhuDataset(torch.utils.data.Dataset):
                 windows.append((sx, sy))
             images = [img[y:y + ch, x:x + cw] for img, (x, y) in zip(images, windows)]
             depth = depth[y0:y0 + ch, x0:x0 + cw]
+            if view_depths is not None:
+                view_depths = [d[y:y + ch, x:x + cw] for d, (x, y) in zip(view_depths, windows[1:])]
             for K, (x, y) in zip(Ks, windows):
                 K[0, 2] -= x
                 K[1, 2] -= y
@@ -157,6 +173,10 @@ class WhuDataset(torch.utils.data.Dataset):
             near, far = slab_depth_range(Ks[0], ref.cam_from_world, slab, (w, h), (depth_min, depth_max))
             range_min, range_max = torch.from_numpy(near), torch.from_numpy(far)
         stack = np.stack(images).astype(np.float32) / 255.0  # (N, H, W, 3)
+        if view_depths is not None and len({img.shape for img in images}) == 1:  # uncropped views may differ in size
+            points = np.stack([backproject(d.astype(np.float64), K, c.cam_from_world)
+                               for d, K, c in zip([depth, *view_depths], Ks, cams)])
+            stack = retexture_views(stack, points, trng)
         if o.jitter:
             gain = rng.uniform(0.75, 1.25, (n, 1, 1, 1)) * rng.uniform(0.92, 1.08, (n, 1, 1, 3))
             contrast = rng.uniform(0.8, 1.2, (n, 1, 1, 1))
@@ -232,6 +252,9 @@ def _resize(images: list[np.ndarray], depth: np.ndarray, Ks: list[np.ndarray], s
         out_images.append(cv2.resize(img, size, interpolation=cv2.INTER_AREA))
         out_K.append(scale_centre_K(K, size[0] / w, size[1] / h))
     h, w = depth.shape
-    depth = cv2.resize(depth.astype(np.float32), (max(1, round(w * scale)), max(1, round(h * scale))),
-                       interpolation=cv2.INTER_NEAREST_EXACT)
-    return out_images, depth, out_K
+    return out_images, _resize_depth(depth, max(1, round(w * scale)), max(1, round(h * scale))), out_K
+
+
+def _resize_depth(depth: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Nearest-neighbour resize, so no invalid/valid mixing."""
+    return cv2.resize(depth.astype(np.float32), (width, height), interpolation=cv2.INTER_NEAREST_EXACT)
