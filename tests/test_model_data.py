@@ -147,6 +147,43 @@ def test_retexture_changes_only_the_images_and_is_deterministic(tiny_whu):
     assert (WhuDataset(tiny_whu, off)[0]["images"] == plain["images"]).all()
 
 
+def test_retexture_places_each_view_through_its_own_cropped_depth(tiny_whu, monkeypatch):
+    """The source views' depth maps follow their resize and crop windows: a reference pixel's
+    world point, projected into a source, meets the same point in that source's depth."""
+    import sdlmvs_colmap.model.data as data
+    from sdlmvs_colmap.geometry import project
+
+    seen = {}
+    real = data.retexture_views
+
+    def spy(stack, points, rng):
+        seen["points"] = points
+        return real(stack, points, rng)
+
+    monkeypatch.setattr(data, "retexture_views", spy)
+    for seed, scale in ((0, (0.5, 1.0)), (1, None), (2, (0.5, 1.0))):
+        opts = DataOptions(views=5, crop=(128, 64), random_crop=True, seed=seed, scale_range=scale, retexture=1.0)
+        item = WhuDataset(tiny_whu, opts)[0]
+        points = seen["points"]
+        K = item["intrinsics"].numpy().astype(np.float64)
+        T = item["cam_from_world"].numpy().astype(np.float64)
+        X = points[0].reshape(-1, 3)
+        X = X[np.isfinite(X[:, 0])]
+        compared = 0
+        for v in range(1, len(points)):
+            u, w, z = project(X, K[v], T[v])
+            ui, wi = np.rint(u).astype(int), np.rint(w).astype(int)
+            inside = (ui >= 0) & (ui < 128) & (wi >= 0) & (wi < 64) & (z > 0)
+            if inside.sum() < 300:
+                continue
+            compared += 1
+            gap = np.linalg.norm(points[v][wi[inside], ui[inside]] - X[inside], axis=1)
+            # about a pixel's footprint; a source depth cropped at the reference's window puts
+            # roofs on the ground (p90 5-17 m on this scene)
+            assert np.nanpercentile(gap, 90) < 0.25
+        assert compared >= 2
+
+
 def test_decoded_cache_returns_the_same_items(tiny_whu):
     opts = DataOptions(views=3, crop=(128, 64), random_crop=True, jitter=True, seed=2)
     cached = WhuDataset(tiny_whu, DataOptions(**{**opts.__dict__, "cache_mb": 100.0}))

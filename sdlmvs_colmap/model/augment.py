@@ -98,11 +98,11 @@ def world_texture(points: np.ndarray, rng: np.random.Generator, terms: tuple[int
     float32 RGB factors around 1, and exactly 1 where a point is NaN.
 
     A sum of plane waves (their count drawn from ``terms``: few give regular rows and plaids,
-    many an irregular noise) with random 3-D directions (so facades are textured as well
-    as roofs and ground), log-uniform wavelengths, amplitudes growing as
-    sqrt(wavelength) as in natural images' falling spectra (the shortest 3 px at the training sets' coarsest GSD after
-    a 0.5 resize, so views sample it alike) and RGB tints, normalised to unit spread and
-    pushed through ``tanh`` with a random gain: smooth mottling at low gain, hard-edged
+    many an irregular noise) with random 3-D directions (so facades are textured as well as
+    roofs and ground), log-uniform wavelengths (the shortest is 3 px at the training sets'
+    coarsest GSD after a 0.5 resize, so views sample it alike), amplitudes growing as
+    sqrt(wavelength) as natural images' spectra fall, and RGB tints; normalised to unit spread
+    and pushed through ``tanh`` with a random gain: smooth mottling at low gain, hard-edged
     patches (tiles, paving, markings) at high gain. A solid texture needs no surface
     parametrisation, and one drawn pattern gives every view the same albedo at a point.
     """
