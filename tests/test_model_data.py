@@ -179,7 +179,7 @@ def test_retexture_places_each_view_through_its_own_cropped_depth(tiny_whu, monk
             compared += 1
             gap = np.linalg.norm(points[v][wi[inside], ui[inside]] - X[inside], axis=1)
             # about a pixel's footprint; a source depth cropped at the reference's window puts
-            # roofs on the ground (p90 5-17 m on this scene)
+            # roofs on the ground, metres off
             assert np.nanpercentile(gap, 90) < 0.25
         assert compared >= 2
 
