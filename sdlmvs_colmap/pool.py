@@ -13,6 +13,8 @@ from __future__ import annotations
 import collections
 import multiprocessing
 import os
+import threading
+import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 
@@ -47,10 +49,20 @@ class TaskGraph:
                 self.ready.appendleft(k)  # short, and it finishes an image: ahead of the queue
 
 
+def _exit_with_parent(parent: int) -> None:
+    """End this worker once ``parent`` is gone: a killed densify would otherwise leave its
+    workers waiting on the task queue for ever, each holding a network and its memory."""
+    while os.getppid() == parent:
+        time.sleep(1.0)
+    os._exit(1)
+
+
 def _init(job, threads: int) -> None:
     global _job
     import cv2
     import torch
+
+    threading.Thread(target=_exit_with_parent, args=(os.getppid(),), daemon=True).start()
 
     torch.set_num_threads(threads)  # the same thread count gives the same floating-point sums
     cv2.setNumThreads(threads)  # densify's refinement (refine.py): no oversubscription

@@ -44,6 +44,27 @@ def odd_input(tiny_flight, tmp_path_factory) -> Path:
 
 
 @pytest.mark.slow
+def _children(pid: int) -> list[int]:
+    """PIDs whose parent is ``pid`` (Linux /proc)."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    """Running, not gone or a zombie."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
 def test_kill_during_densify_then_resume(odd_input, tmp_path):
     out = tmp_path / "out"
     before = _hashes(odd_input)
@@ -55,9 +76,15 @@ def test_kill_during_densify_then_resume(odd_input, tmp_path):
             break
         time.sleep(0.2)
     assert proc.poll() is None, "reconstruct ended before it could be killed: " + proc.stderr.read().decode()[-2000:]
+    workers = _children(proc.pid)  # densify's pool (and its resource tracker)
+    assert workers, "densify ran without worker processes"
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     proc.stderr.close()
+    deadline = time.time() + 15
+    while time.time() < deadline and any(_alive(p) for p in workers):
+        time.sleep(0.2)
+    assert not [p for p in workers if _alive(p)], "densify's workers outlived the killed process"
     done = {p.name: p.stat().st_mtime_ns for p in maps.glob("*.photometric.bin")}
     assert done, "no depth map was finished before the kill"
     for p in maps.glob("*.bin"):  # every map under its final name is complete: atomic writes
