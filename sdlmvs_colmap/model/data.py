@@ -118,7 +118,8 @@ class WhuDataset(torch.utils.data.Dataset):
         trng = None  # retexture: its own stream, as randomize's below
         if o.retexture > 0:
             trng = np.random.default_rng([o.seed, self.epoch, index, 0x7E47])
-            trng = trng if trng.random() < o.retexture else None
+            # views of one size only (they are stacked); uncropped views may differ
+            trng = trng if trng.random() < o.retexture and len({img.shape for img in images}) == 1 else None
         # every view's depth, resized and cropped with its view, for the retexture
         view_depths = [self._read(whu.read_depth, p) for p in s.depths[1:n]] if trng is not None else None
         Ks = [c.K.copy() for c in cams]
@@ -173,7 +174,7 @@ class WhuDataset(torch.utils.data.Dataset):
             near, far = slab_depth_range(Ks[0], ref.cam_from_world, slab, (w, h), (depth_min, depth_max))
             range_min, range_max = torch.from_numpy(near), torch.from_numpy(far)
         stack = np.stack(images).astype(np.float32) / 255.0  # (N, H, W, 3)
-        if view_depths is not None and len({img.shape for img in images}) == 1:  # uncropped views may differ in size
+        if view_depths is not None:
             points = np.stack([backproject(d.astype(np.float64), K, c.cam_from_world)
                                for d, K, c in zip([depth, *view_depths], Ks, cams)])
             stack = retexture_views(stack, points, trng)
