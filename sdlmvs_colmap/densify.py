@@ -82,6 +82,11 @@ class DensifyOptions:
     # median 0.050 -> 0.054 m (bench/completeness.py --filter-seeing)
     filter_seeing: bool = True
     refine: RefineOptions | None = field(default_factory=RefineOptions)
+    # The classical ZNCC prior in stages 1-2 at this weight (SDLMVSConfig.zncc_weight,
+    # model/zncc.py); None: the weights' own (off in the shipped ones). At 10, bench/end_to_end.py
+    # filled DSM@1 m: family-A steep rig twin 89.00 -> 89.69 %, held-out family-B rig 84.76 ->
+    # 86.38 %; the network 4x slower, twice the memory (bench/infer_speed.py, 784 x 592, 5 views)
+    zncc_weight: float | None = None
     precision: str = "auto"
     volume_mb: float | None = 128.0
     view_options: ViewOptions = field(default_factory=ViewOptions)
@@ -294,6 +299,7 @@ class DensifyJob:
     volume_mb: float | None = None
     filter_seeing: bool = True
     refine: RefineOptions | None = None
+    zncc_weight: float | None = None
 
     @property
     def stereo(self) -> Path:
@@ -309,6 +315,12 @@ class DensifyJob:
             from .model import load_model
 
             self.model = load_model(self.weights, device=self.device)
+        if self.zncc_weight is not None:
+            config = getattr(self.model, "config", None)
+            if config is None:
+                raise SdlmvsError("zncc_weight needs an SDL-MVS network (the model has no config)")
+            if config.zncc_weight != self.zncc_weight:
+                self.model.config = dataclasses.replace(config, zncc_weight=self.zncc_weight)
 
     def depth(self, name: str) -> dict:
         """Network maps of ``name``; returns the input size (w, h) and the seconds taken."""
@@ -486,6 +498,8 @@ def densify(ws: Path, opts: DensifyOptions = DensifyOptions(), model=None) -> De
     settings["refine"] = None if opts.refine is None else dataclasses.asdict(opts.refine)
     if precision != "fp32":  # only then: fp32 workspaces of earlier versions stay valid
         settings["precision"] = precision
+    if opts.zncc_weight is not None:  # likewise
+        settings["zncc_weight"] = opts.zncc_weight
     for sub in _MAP_DIRS:
         sweep_temporaries(stereo / sub)  # leftovers of a killed run
     force = opts.force
@@ -508,7 +522,8 @@ def densify(ws: Path, opts: DensifyOptions = DensifyOptions(), model=None) -> De
     job = DensifyJob(dense=dense, views=views, selections=selections, max_size=opts.max_size,
                      device=device, weights=opts.weights, model=model, min_consistent=opts.min_consistent,
                      max_reproj_px=opts.max_reproj_px, max_rel_depth=opts.max_rel_depth, precision=precision,
-                     volume_mb=opts.volume_mb, filter_seeing=opts.filter_seeing, refine=opts.refine)
+                     volume_mb=opts.volume_mb, filter_seeing=opts.filter_seeing, refine=opts.refine,
+                     zncc_weight=opts.zncc_weight)
     to_filter = [n for n in names if refilter or n in todo or any(s in todo for s in selections[n].sources)
                  or not all(_paths(stereo, n)[k].exists() for k in _GEOMETRIC)]
     workers = 1 if opts.ray else _local_workers(opts, device, model, len(todo))

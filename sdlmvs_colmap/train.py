@@ -135,6 +135,13 @@ def autocast(device: torch.device, precision: str):
     return torch.autocast(device.type, dtype=dtype, enabled=precision != "fp32")
 
 
+def _same_weights(a: SDLMVSConfig, b: SDLMVSConfig) -> bool:
+    """Whether ``a`` and ``b`` differ at most in the ZNCC prior, which has no weights: an
+    --init checkpoint then starts a run with the prior on or off."""
+    prior = {f.name: getattr(a, f.name) for f in dataclasses.fields(a) if f.name.startswith("zncc_")}
+    return dataclasses.replace(b, **prior) == a
+
+
 def finite_gradients(model: torch.nn.Module, loss: torch.Tensor) -> bool:
     """True when the loss and every parameter gradient are finite (after ``backward``)."""
     return bool(torch.isfinite(loss)) and all(
@@ -285,10 +292,10 @@ def train(data: str | os.PathLike | list, out_dir: str | os.PathLike, options: T
     ckpt = read_checkpoint(start) if start else None
     if ckpt is not None:
         ckpt_config = SDLMVSConfig.from_dict(ckpt["config"])
-        if config is not None and config != ckpt_config:
+        if config is not None and config != ckpt_config and not (start != last and _same_weights(config, ckpt_config)):
             raise SdlmvsError(f"{start}: checkpoint config differs from the requested one; "
                               f"use a new --out folder or the same options")
-        config = ckpt_config
+        config = config if config is not None and start != last else ckpt_config
     config = config or SDLMVSConfig()
 
     torch.manual_seed(config.seed)

@@ -194,6 +194,20 @@ def test_rerun_skips_finished_images_and_force_redoes(plane_ws):
     assert res.computed == [] and strict.calls == [] and target.stat().st_mtime_ns != before
 
 
+def test_zncc_prior_is_a_densify_setting(plane_ws):
+    root, cams = plane_ws
+    stereo = root / "dense" / "stereo"
+    target = stereo / "depth_maps" / f"{cams[0]['name']}.photometric.bin"
+    densify(root, DensifyOptions(views=3, max_size=64, device="cpu", weights=None, refine=None))
+    plain = read_array(target)
+    res = densify(root, DensifyOptions(views=3, max_size=64, device="cpu", weights=None, refine=None, zncc_weight=10))
+    assert len(res.computed) == len(cams)  # maps made without the prior are not reused
+    assert json.loads((stereo / "densify.json").read_text())["zncc_weight"] == 10
+    assert not np.allclose(read_array(target), plain)
+    with pytest.raises(SdlmvsError, match="zncc_weight"):
+        densify(root, DensifyOptions(views=3, max_size=64, device="cpu", zncc_weight=5), model=OracleModel(plane_raycast))
+
+
 def test_geometric_filter_drops_inconsistent_pixels():
     K = np.array([[100.0, 0, 31.5], [0, 100.0, 23.5], [0, 0, 1]])
     Ts = [nadir_pose(x, 0.0, 50.0) for x in (0.0, 5.0, -5.0)]

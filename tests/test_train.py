@@ -1,4 +1,6 @@
 """Training: the cascade loss, a tiny overfit, resumable checkpoints with their config."""
+import dataclasses
+
 import pytest
 import torch
 
@@ -102,6 +104,13 @@ def test_train_resumes_and_embeds_config(tiny_whu, tmp_path):
     assert changed                                                   # it trained one more step
     with pytest.raises(SdlmvsError, match="config differs"):
         train(tiny_whu, tmp_path / "run", opts, SDLMVSConfig(planes=(8, 8, 4)))
+    # the ZNCC prior has no weights: an --init checkpoint starts a run with it, a resume keeps it
+    prior = dataclasses.replace(cfg, zncc_weight=10.0)
+    opts.steps, opts.init = 4, str(last)
+    ckpt3 = read_checkpoint(train(tiny_whu, tmp_path / "prior", opts, prior))
+    assert ckpt3["config"] == prior.to_dict() and ckpt3["step"] == 4  # on from the init's step 3
+    with pytest.raises(SdlmvsError, match="config differs"):
+        train(tiny_whu, tmp_path / "prior", opts, cfg)
 
 
 def test_train_cli_with_flight_augmentations(tiny_whu, tmp_path):

@@ -14,6 +14,8 @@
 # data/whu_tall", A + D without the rig views, which lost on the held-out B rig flight).
 # RETEXTURE=P retextures a sample's views with probability P (model/augment.py retexture_views;
 # training/retexture: SIGMA_LOSS=0.5 RETEXTURE=0.5 and nadir_sigma's data, to compare at equal steps).
+# ZNCC=W trains with the classical prior of model/zncc.py at weight W (training/zncc: ZNCC=10
+# SIGMA_LOSS=0.5 and nadir_sigma's data, to compare at equal steps).
 # Stop cleanly with `kill -TERM <pid of the train process>`: it saves last.pt.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -21,6 +23,7 @@ END=${1:-3000}
 OUT=${OUT:-training/rig}
 SIGMA_LOSS=${SIGMA_LOSS:-0}
 RETEXTURE=${RETEXTURE:-0}
+ZNCC=${ZNCC:-0}
 DATA=${DATA:-data/whu_train data/whu_tall data/whu_rig}
 PY=${PY:-.venv/bin/python}
 # shellcheck disable=SC2086  # DATA is a list of roots
@@ -29,4 +32,4 @@ exec "$PY" -m sdlmvs_colmap train \
   --views 5 --min-views 3 --scale-range 0.5,1 --colmap-range-prob 0.5 --slab-range-prob 0.5 \
   --randomize 0.25 --pss both --pss-stages 1,2 --pss-points 2 --dhd-range on --interval clid \
   --crop 256x128 --threads 1 --precision auto --seed 0 --checkpoint-every 600 \
-  --steps "$END" --lr 1e-4 --sigma-loss "$SIGMA_LOSS" --retexture "$RETEXTURE" --init sdlmvs_colmap/weights/default.pt --out "$OUT"
+  --steps "$END" --lr 1e-4 --sigma-loss "$SIGMA_LOSS" --retexture "$RETEXTURE" --zncc-weight "$ZNCC" --init sdlmvs_colmap/weights/default.pt --out "$OUT"

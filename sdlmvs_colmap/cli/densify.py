@@ -38,6 +38,9 @@ def register(subparsers) -> None:
                         "camera instead of parallel to the ground)")
     p.add_argument("--no-refine", action="store_true",
                    help="keep the network's depth: no ZNCC search inside its DHD range at full map resolution")
+    p.add_argument("--zncc-weight", type=float, default=None, metavar="W",
+                   help="add a classical 7x7 ZNCC score times W to the network's coarse stages (10 helps on "
+                        "unfamiliar, oblique scenes; the network runs ~4x slower with twice the memory; default: off)")
     p.set_defaults(func=run)
 
 
@@ -55,6 +58,6 @@ def run(args) -> int:
                                     volume_mb=args.volume_mb or None, ray=args.ray, ray_workers=args.ray_workers,
                                     ray_threads=args.ray_threads, workers=args.workers,
                                     filter_seeing=not args.no_filter_seeing,
-                                    refine=None if args.no_refine else RefineOptions(),
+                                    refine=None if args.no_refine else RefineOptions(), zncc_weight=args.zncc_weight,
                                     view_options=ViewOptions(slab=not args.no_slab)))
     return 0

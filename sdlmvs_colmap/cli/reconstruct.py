@@ -47,6 +47,8 @@ def register(subparsers) -> None:
     p.add_argument("--no-slab", action="store_true", help="densify with one depth range per image (`sdlmvs densify --help`)")
     p.add_argument("--no-refine", action="store_true",
                    help="densify keeps the network's depth (no photometric refinement, `sdlmvs densify --help`)")
+    p.add_argument("--zncc-weight", type=float, default=None, metavar="W",
+                   help="densify with the classical ZNCC prior at weight W (`sdlmvs densify --help`; default: off)")
     p.add_argument("--force", action="store_true",
                    help="redo every stage; also allows writing into a folder that holds something else")
     p.set_defaults(func=run)
@@ -61,7 +63,7 @@ def run(args) -> int:
         views=args.views, max_size=args.max_size, depth_size=args.depth_size, device=args.device, dsm_gsd=args.dsm_gsd,
         weights=args.weights, force=args.force, mesh_method=args.mesh, adapt_minutes=args.adapt, ray=args.ray,
         ray_workers=args.ray_workers, ray_threads=args.ray_threads, workers=args.workers, precision=args.precision, split=args.split, slab=not args.no_slab,
-        refine=not args.no_refine,
+        refine=not args.no_refine, zncc_weight=args.zncc_weight,
         split_options=SplitOptions(merged_laz=False) if args.no_merged_laz else None,
         sfm=SfmOptions(refine_intrinsics=not args.fixed_intrinsics, gcp_file=args.gcp,
                        georef=georef_options(args), focal_from_relative_altitude=args.focal_from_relative_altitude)))

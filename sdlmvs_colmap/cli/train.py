@@ -41,6 +41,8 @@ def register(subparsers) -> None:
                    help="cost volume: variance over the views (paper) or group-wise correlation")
     p.add_argument("--cost-groups", type=_stages, default=(8, 4, 4), metavar="8,4,4",
                    help="channel groups per stage of the gwc cost")
+    p.add_argument("--zncc-weight", type=float, default=0.0,
+                   help="weight of the classical ZNCC prior in stages 1-2 (SDLMVSConfig.zncc_weight; 0: off)")
     p.add_argument("--steps", type=int, default=None, help="total steps (batch 1)")
     p.add_argument("--lr", type=float, default=None)
     p.add_argument("--crop", type=_size, default=None, help="training crop WxH, multiples of 16")
@@ -82,7 +84,8 @@ def run(args) -> int:
 
     config = SDLMVSConfig(pss=args.pss, pss_stages=args.pss_stages, pss_points=args.pss_points,
                           dhd_range=args.dhd_range == "on", interval=args.interval, seed=args.seed or 0,
-                          visibility=args.visibility == "on", cost=args.cost, cost_groups=args.cost_groups)
+                          visibility=args.visibility == "on", cost=args.cost, cost_groups=args.cost_groups,
+                          zncc_weight=args.zncc_weight)
     given = dict(views=args.views, steps=args.steps, lr=args.lr, crop=args.crop, val_every=args.val_every,
                  val_scenes=args.val_scenes, val_crop=args.val_crop, checkpoint_every_s=args.checkpoint_every, seed=args.seed, threads=args.threads,
                  device=args.device, init=args.init, min_views=args.min_views,

@@ -44,6 +44,14 @@ class SDLMVSConfig:
     fixed_range: tuple[float, float] = (1.0 / 6, 1.0 / 48)     # fixed half-width / (dmax - dmin)
     loss_weights: tuple[float, float, float] = (0.5, 1.0, 2.0)
     seed: int = 0
+    # Not in the paper (model/zncc.py): each stage in zncc_stages adds zncc_weight x the
+    # sources' mean zncc_window ZNCC of the grey images, taken at zncc_upsample x the stage's
+    # resolution (at most full: 4 = full for stages 1 and 2), to its regularised cost before
+    # the softmax. 0: off. bench/zncc_prior.py, family-A crops: 2 x the resolution scored worse.
+    zncc_weight: float = 0.0
+    zncc_stages: tuple[int, ...] = (1, 2)
+    zncc_window: int = 7
+    zncc_upsample: int = 4
 
     def __post_init__(self):
         for name in ("planes", "feature_channels", "reg_channels", "loss_weights", "cost_groups"):
@@ -56,6 +64,11 @@ class SDLMVSConfig:
         if not set(self.pss_stages) <= {1, 2, 3}:
             raise SdlmvsError(f"pss_stages must be stage numbers 1-3, got {self.pss_stages}")
         self.fixed_range = tuple(self.fixed_range)
+        self.zncc_stages = tuple(sorted(set(int(k) for k in self.zncc_stages)))
+        if not set(self.zncc_stages) <= {1, 2, 3}:
+            raise SdlmvsError(f"zncc_stages must be stage numbers 1-3, got {self.zncc_stages}")
+        if self.zncc_weight < 0 or self.zncc_window < 1 or self.zncc_window % 2 == 0 or self.zncc_upsample < 1:
+            raise SdlmvsError("zncc_weight must be >= 0, zncc_window odd and zncc_upsample >= 1")
         if self.pss not in PSS_MODES:
             raise SdlmvsError(f"pss must be one of {PSS_MODES}, got {self.pss!r}")
         if self.interval not in INTERVALS:

@@ -12,6 +12,7 @@ from .dhd import DHD, depth_statistics
 from .layers import CostRegularization, FeaturePyramid
 from .pss import PSS
 from .warping import ref_to_src, sources_seeing
+from .zncc import grey_levels, zncc_volume
 
 STAGE_SCALES = (0.25, 0.5, 1.0)
 # Context rows added above and below each band of a banded forward pass (multiple of 4, the
@@ -90,6 +91,9 @@ class SDLMVS(nn.Module):
       8 um, 99th percentile 2.5 mm, ``tests/test_bands.py``).
       In eval mode the feature pyramid also runs one view at a time. None: one band.
 
+    With ``config.zncc_weight`` > 0 the stages in ``config.zncc_stages`` add a classical ZNCC
+    score to their regularised cost before the softmax (:mod:`.zncc`; not in the paper).
+
     Returns ``{"depth", "confidence", "sigma"}`` each (B, H, W) (metres, [0, 1], metres),
     ``"sources"`` (B, H, W) int64, how many sources see each pixel at its depth (0: the depth is
     a guess from context; the ZNCC floor and densify's geometric filter give no depth there),
@@ -129,6 +133,7 @@ class SDLMVS(nn.Module):
         depth_max = depth_max.float()
         stages = []
         depth = sigma = None
+        grey = grey_levels(images) if self.config.zncc_weight > 0 else None
         for k, scale in enumerate(STAGE_SCALES):
             f = feats[k].unflatten(0, (B, N))
             h, w = f.shape[-2:]
@@ -140,7 +145,8 @@ class SDLMVS(nn.Module):
             # the correlation cost holds every source's volume at once (pss.py), variance one
             held = f.shape[2] * (N - 1 if self.config.cost == "gwc" else 1)
             rows = band_rows(held, hyps.shape[1], w, volume_mb)
-            parts = [self._stage_band(k, f, Hs, hyps, centre, s0, s1, c0, c1)
+            prior = self._zncc_inputs(k, grey, intrinsics, cam_from_world) if grey is not None else None
+            parts = [self._stage_band(k, f, Hs, hyps, centre, s0, s1, c0, c1, prior)
                      for s0, s1, c0, c1 in bands(h, rows)]
             depth, sigma, conf = (torch.cat(maps, 1) for maps in zip(*parts))
             stages.append({"depth": depth, "sigma": sigma, "confidence": conf, "hypotheses": hyps})
@@ -150,17 +156,40 @@ class SDLMVS(nn.Module):
         return {"depth": last["depth"], "confidence": last["confidence"], "sigma": last["sigma"],
                 "sources": seeing, "stages": stages}
 
+    def _zncc_inputs(self, k: int, grey: torch.Tensor, intrinsics: torch.Tensor, cam_from_world: torch.Tensor):
+        """Stage ``k``'s ZNCC inputs: grey (B, N, H', W') at ``zncc_upsample`` x the stage's
+        resolution (at most full), the reference-to-source transforms there, and the factor
+        f = H' / h; None when the stage takes no ZNCC."""
+        cfg = self.config
+        if k + 1 not in cfg.zncc_stages:
+            return None
+        f = max(1, min(cfg.zncc_upsample, round(1 / STAGE_SCALES[k])))
+        s = STAGE_SCALES[k] * f
+        H, W = grey.shape[-2:]
+        g = grey if s == 1 else F.interpolate(grey, size=(round(H * s), round(W * s)), mode="area")
+        K = scale_intrinsics(intrinsics, s)
+        Hz = [ref_to_src(K[:, 0], cam_from_world[:, 0], K[:, i], cam_from_world[:, i]) for i in range(1, grey.shape[1])]
+        return g, Hz, f
+
     def _stage_band(self, k: int, f: torch.Tensor, Hs: list[torch.Tensor], hyps: torch.Tensor,
-                    centre: torch.Tensor, s0: int, s1: int, c0: int, c1: int):
+                    centre: torch.Tensor, s0: int, s1: int, c0: int, c1: int, prior=None):
         """Depth, sigma and confidence (B, c1 - c0, w) of stage ``k`` for rows [c0, c1), from
-        the band of rows [s0, s1) of the reference (the sources stay whole)."""
+        the band of rows [s0, s1) of the reference (the sources stay whole); ``prior``: the
+        stage's :meth:`_zncc_inputs` or None."""
         N = f.shape[1]
         Hb = [shift_rows(H, s0) for H in Hs] if s0 else Hs
         hb = hyps[:, :, s0:s1]
         volume = self.pss[k](f[:, 0, :, s0:s1], [f[:, i] for i in range(1, N)], Hb, hb, centre[:, s0:s1])
-        logits = self.regularization[k](volume)
+        logits = self.regularization[k](volume).float()
         del volume
-        prob = torch.softmax(logits.float(), 1)
+        if prior is not None:
+            grey, Hz, up = prior
+            with torch.autocast(hb.device.type, enabled=False):
+                Hzb = [shift_rows(H, s0 * up) for H in Hz] if s0 else Hz
+                score = zncc_volume(grey[:, 0, s0 * up:s1 * up], [grey[:, i] for i in range(1, N)], Hzb,
+                                    hb.detach().float(), self.config.zncc_window)
+            logits = logits + self.config.zncc_weight * score
+        prob = torch.softmax(logits, 1)
         depth, sigma = depth_statistics(prob, hb)
         core = slice(c0 - s0, c1 - s0)
         return depth[:, core], sigma[:, core], photometric_confidence(prob)[:, core]

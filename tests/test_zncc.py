@@ -1,0 +1,97 @@
+"""The cascade's classical prior (model/zncc.py, ``SDLMVSConfig.zncc_weight``)."""
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from sdlmvs_colmap.errors import SdlmvsError
+from sdlmvs_colmap.model import SDLMVSConfig, load_model
+from sdlmvs_colmap.model.data import DataOptions, WhuDataset
+from sdlmvs_colmap.model.warping import ref_to_src
+from sdlmvs_colmap.model.zncc import box_mean, zncc_volume
+
+F_PX, BASELINE = 100.0, 2.0  # disparity f b / d: 4 px at 50 m
+
+
+def _pair(h=48, w=96, seed=0):
+    """A textured reference and a source 2 m to its right seeing a plane at 50 m: the source
+    is the reference shifted 4 px left. Returns (ref, src, H) at h x w."""
+    g = torch.Generator().manual_seed(seed)
+    tex = torch.nn.functional.avg_pool2d(torch.rand(1, 1, h, w + 8, generator=g), 3, 1, 1)[0, 0] - 0.5
+    ref, src = tex[None, :, 4:4 + w], tex[None, :, 8:8 + w]  # src(x) = ref(x + 4)
+    K = torch.tensor([[[F_PX, 0, w / 2], [0, F_PX, h / 2], [0, 0, 1]]])
+    T_src = torch.eye(4)[None].clone()
+    T_src[0, 0, 3] = -BASELINE  # the source centre is 2 m along +x
+    return ref, src, ref_to_src(K, torch.eye(4)[None], K, T_src)
+
+
+def _planes(disparities, h, w, f=1):
+    d = F_PX * BASELINE / torch.tensor(disparities, dtype=torch.float32)
+    return d.view(1, -1, 1, 1).expand(1, len(disparities), h // f, w // f).contiguous()
+
+
+def test_box_mean_is_the_clipped_window_mean():
+    x = torch.randn(2, 9, 11, generator=torch.Generator().manual_seed(3))
+    m = box_mean(x, 5)
+    assert torch.allclose(m[0, 4, 5], x[0, 2:7, 3:8].mean(), atol=1e-6)
+    assert torch.allclose(m[1, 0, 0], x[1, 0:3, 0:3].mean(), atol=1e-6)  # corner: 3 x 3 inside
+
+
+def test_zncc_peaks_at_the_true_plane_and_ignores_gain_and_offset():
+    ref, src, H = _pair()
+    hyps = _planes([2, 3, 4, 5, 6], 48, 96)
+    score = zncc_volume(ref, [src], [H], hyps)
+    inner = score[0, :, 4:-4, 8:-4]  # the true plane's windows wholly inside both images
+    assert (inner.argmax(0) == 2).float().mean() > 0.99
+    assert inner[2].mean() > 0.97 and inner[[0, 4]].mean() < 0.5
+    brighter = zncc_volume(ref, [0.8 * src + 0.2], [H], hyps)  # every plane's windows inside:
+    torch.testing.assert_close(brighter[0, :, 4:-4, 10:-4], score[0, :, 4:-4, 10:-4], atol=0.02, rtol=0)
+
+
+def test_zncc_pools_full_resolution_scores_to_the_stage_and_skips_unseen_pixels():
+    ref, src, H = _pair()
+    coarse = zncc_volume(ref, [src], [H], _planes([2, 4, 6], 48, 96, f=4))
+    assert coarse.shape == (1, 3, 12, 24)
+    assert (coarse[0, :, 1:-1, 2:-1].argmax(0) == 1).all()
+    # a source that sees nothing: score 0, not a vote
+    far = H.clone()
+    far[0, 0, 3] += 1e4
+    assert zncc_volume(ref, [src], [far], _planes([4], 48, 96)).abs().max() == 0
+    with pytest.raises(ValueError, match="integer multiple"):
+        zncc_volume(ref, [src], [H], _planes([4], 48, 96)[..., :47, :])
+
+
+def test_config_checks_and_old_checkpoints_load_without_the_prior():
+    assert load_model("default").config.zncc_weight == 0  # shipped weights: the paper's network
+    with pytest.raises(SdlmvsError, match="zncc"):
+        SDLMVSConfig(zncc_weight=-1)
+    with pytest.raises(SdlmvsError, match="zncc"):
+        SDLMVSConfig(zncc_window=4)
+    with pytest.raises(SdlmvsError, match="zncc_stages"):
+        SDLMVSConfig(zncc_stages=(0,))
+
+
+def _forward(model, item, **kw):
+    b = {k: v[None] for k, v in item.items() if torch.is_tensor(v)}
+    with torch.no_grad():
+        return model(b["images"], b["intrinsics"], b["cam_from_world"], b["depth_min"], b["depth_max"], **kw)
+
+
+def test_prior_moves_the_depth_towards_the_truth_and_bands_agree(tiny_whu):
+    item = WhuDataset(tiny_whu, DataOptions(views=3, crop=(256, 128)))[0]
+    model = load_model("default")
+    plain = _forward(model, item)
+    model.config = dataclasses.replace(model.config, zncc_weight=10.0)
+    prior = _forward(model, item)
+    gt = item["depth"].numpy()
+    valid = gt > 0
+    err_plain = np.abs(plain["depth"][0].numpy() - gt)[valid]
+    err_prior = np.abs(prior["depth"][0].numpy() - gt)[valid]
+    assert not np.allclose(err_plain, err_prior)  # the prior is applied
+    # on textured crops of the training family it must not hurt: mean error within 5 %
+    assert err_prior.mean() <= 1.05 * err_plain.mean(), (err_prior.mean(), err_plain.mean())
+    banded = _forward(model, item, volume_mb=0.75)
+    span = float(item["depth_max"] - item["depth_min"])
+    diff = (banded["depth"] - prior["depth"]).abs().flatten().numpy()
+    assert np.median(diff) <= 0.0005 * span and np.percentile(diff, 99) <= 0.005 * span
