@@ -477,6 +477,8 @@ def densify(ws: Path, opts: DensifyOptions = DensifyOptions(), model=None) -> De
     from .model.weights import weights_checksum
 
     t0 = time.perf_counter()
+    if opts.zncc_weight is not None and not opts.zncc_weight >= 0:
+        raise SdlmvsError(f"zncc_weight must be >= 0, got {opts.zncc_weight}")
     dense = find_dense_workspace(ws)
     stereo = dense / "stereo"
     rec = pycolmap.Reconstruction(dense / "sparse")

@@ -206,6 +206,8 @@ def test_zncc_prior_is_a_densify_setting(plane_ws):
     assert not np.allclose(read_array(target), plain)
     with pytest.raises(SdlmvsError, match="zncc_weight"):
         densify(root, DensifyOptions(views=3, max_size=64, device="cpu", zncc_weight=5), model=OracleModel(plane_raycast))
+    with pytest.raises(SdlmvsError, match="zncc_weight must be"):
+        densify(root, DensifyOptions(views=3, max_size=64, device="cpu", weights=None, zncc_weight=-1))
 
 
 def test_geometric_filter_drops_inconsistent_pixels():
