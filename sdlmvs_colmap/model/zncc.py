@@ -55,11 +55,9 @@ def zncc_volume(ref: torch.Tensor, sources: list[torch.Tensor], Hs: list[torch.T
     if f < 1 or (H, W) != (f * hyps.shape[-2], f * hyps.shape[-1]):
         raise ValueError(f"grey size {(H, W)} is not an integer multiple of the hypotheses' {tuple(hyps.shape[-2:])}")
     planes = F.interpolate(hyps.float(), scale_factor=f, mode="nearest") if f > 1 else hyps.float()
-    D = planes.shape[1]
     mu = box_mean(ref, window)
     mu_r = mu[:, None]
     var_r = (box_mean(ref * ref, window) - mu * mu).clamp_min(0)[:, None]
-    ref_d = ref.repeat_interleave(D, 0)  # (B D, H, W), matches src.flatten(0, 1)
     total = torch.zeros_like(planes)
     count = torch.zeros_like(planes)
     u, v = pixel_grid(H, W, ref.device)
@@ -70,7 +68,7 @@ def zncc_volume(ref: torch.Tensor, sources: list[torch.Tensor], Hs: list[torch.T
         s = src.flatten(0, 1)
         mu_s = box_mean(s, window).view_as(src)
         var_s = (box_mean(s * s, window).view_as(src) - mu_s * mu_s).clamp_min(0)
-        cross = box_mean(s * ref_d, window).view_as(src)
+        cross = box_mean((src * ref[:, None]).flatten(0, 1), window).view_as(src)  # no D copies of ref
         score = (cross - mu_r * mu_s) / torch.sqrt((var_r + eps ** 2) * (var_s + eps ** 2))
         total += torch.where(inside, score, 0)
         count += inside
