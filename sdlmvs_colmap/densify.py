@@ -21,6 +21,7 @@ here uses the pixel-centre K (``geometry.colmap_to_centre_K`` at the boundary).
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import time
@@ -320,6 +321,8 @@ class DensifyJob:
             if config is None:
                 raise SdlmvsError("zncc_weight needs an SDL-MVS network (the model has no config)")
             if config.zncc_weight != self.zncc_weight:
+                # a shallow copy (shared weights): a caller's network keeps its own config
+                self.model = copy.copy(self.model)
                 self.model.config = dataclasses.replace(config, zncc_weight=self.zncc_weight)
 
     def depth(self, name: str) -> dict:

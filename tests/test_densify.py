@@ -206,6 +206,10 @@ def test_zncc_prior_is_a_densify_setting(plane_ws):
     assert not np.allclose(read_array(target), plain)
     with pytest.raises(SdlmvsError, match="zncc_weight"):
         densify(root, DensifyOptions(views=3, max_size=64, device="cpu", zncc_weight=5), model=OracleModel(plane_raycast))
+    from sdlmvs_colmap.model import load_model
+    mine = load_model(None)
+    densify(root, DensifyOptions(views=3, max_size=64, device="cpu", refine=None, zncc_weight=5, force=True), model=mine)
+    assert mine.config.zncc_weight == 0  # a caller's network is not changed
     with pytest.raises(SdlmvsError, match="zncc_weight must be"):
         densify(root, DensifyOptions(views=3, max_size=64, device="cpu", weights=None, zncc_weight=-1))
 
