@@ -9,6 +9,7 @@ from sdlmvs_colmap.errors import SdlmvsError
 from sdlmvs_colmap.model import SDLMVSConfig, load_model
 from sdlmvs_colmap.model.data import DataOptions, WhuDataset
 from sdlmvs_colmap.model.warping import ref_to_src
+from sdlmvs_colmap.model import zncc
 from sdlmvs_colmap.model.zncc import box_mean, zncc_volume
 
 F_PX, BASELINE = 100.0, 2.0  # disparity f b / d: 4 px at 50 m
@@ -36,6 +37,18 @@ def test_box_mean_is_the_clipped_window_mean():
     m = box_mean(x, 5)
     assert torch.allclose(m[0, 4, 5], x[0, 2:7, 3:8].mean(), atol=1e-6)
     assert torch.allclose(m[1, 0, 0], x[1, 0:3, 0:3].mean(), atol=1e-6)  # corner: 3 x 3 inside
+    # the CPU's OpenCV sums and the pooling other devices use agree, maps smaller than a window too
+    for shape, window in (((2, 9, 11), 5), ((1, 3, 40), 7), ((3, 1, 1), 7)):
+        y = torch.randn(*shape, generator=torch.Generator().manual_seed(4))
+        torch.testing.assert_close(box_mean(y, window), zncc._box_mean_pool(y, window), atol=1e-6, rtol=0)
+
+
+def test_chunks_of_planes_change_nothing(monkeypatch):
+    ref, src, H = _pair()
+    hyps = _planes([2, 3, 4, 5, 6], 48, 96, f=2)
+    whole = zncc_volume(ref, [src, src.flip(-1)], [H, H], hyps)
+    monkeypatch.setattr(zncc, "_CHUNK_PIXELS", 2 * 48 * 96)  # two planes a chunk: 2 + 2 + 1
+    torch.testing.assert_close(zncc_volume(ref, [src, src.flip(-1)], [H, H], hyps), whole, atol=0, rtol=0)
 
 
 def test_zncc_peaks_at_the_true_plane_and_ignores_gain_and_offset():

@@ -33,12 +33,27 @@ def project(H: torch.Tensor, u: torch.Tensor, v: torch.Tensor, depth: torch.Tens
     H: (B, 4, 4). u, v, depth: tensors broadcastable to (B, ...). Returns (x, y) of that
     shape; points behind or on the source camera get coordinates far outside the image.
     """
+    n = max(u.dim(), v.dim(), depth.dim())  # u and v broadcast against depth from the right
+    u, v = (t.reshape(*([1] * (n - t.dim())), *t.shape) for t in (u, v))
+    return project_rays(H, rays(H, u, v), depth)
+
+
+def rays(H: torch.Tensor, u: torch.Tensor, v: torch.Tensor) -> list[torch.Tensor]:
+    """The per-pixel part of :func:`project`: the rows of ``H[:3, :3] (u, v, 1)``, each of u
+    and v's broadcast shape (B, ...); u and v carry the batch dim first (e.g. (1, 1, 1, w))."""
     B = H.shape[0]
-    Hb = H.view(B, 4, 4, *([1] * (max(u.dim(), v.dim(), depth.dim()) - 1)))
+    Hb = H.view(B, 4, 4, *([1] * (max(u.dim(), v.dim()) - 1)))
+    return [Hb[:, j, 0] * u + Hb[:, j, 1] * v + Hb[:, j, 2] for j in range(3)]
+
+
+def project_rays(H: torch.Tensor, r: list[torch.Tensor], depth: torch.Tensor):
+    """:func:`project` from the :func:`rays` ``r`` of the same H: reuse them across chunks
+    of planes. depth broadcastable with them to (B, ...)."""
+    B = H.shape[0]
+    t = H[:, :3, 3].reshape(B, 3, *([1] * (max(r[0].dim(), depth.dim()) - 1)))
     # H (u d, v d, d, 1) = d * H[:3, :3] (u, v, 1) + H[:3, 3]: the ray is per pixel, only the
     # last multiply-add is per plane (3 full-size ops instead of 12)
-    x, y, z = (torch.addcmul(Hb[:, j, 3], Hb[:, j, 0] * u + Hb[:, j, 1] * v + Hb[:, j, 2], depth)
-               for j in range(3))
+    x, y, z = (torch.addcmul(t[:, j], r[j], depth) for j in range(3))
     valid = z > 1e-6
     z = torch.where(valid, z, torch.ones_like(z))
     far = torch.tensor(-1e4, dtype=z.dtype, device=z.device)

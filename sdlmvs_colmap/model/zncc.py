@@ -13,13 +13,17 @@ camera z).
 """
 from __future__ import annotations
 
+import cv2
+import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .warping import pixel_grid, project, sample
+from .warping import pixel_grid, project_rays, rays, sample
 
 # ITU-R BT.601 luma, the grey the classical floor (bench/classical_floor.py) matches on
 GREY = (0.299, 0.587, 0.114)
+# warped pixels per chunk of planes in zncc_volume
+_CHUNK_PIXELS = 1 << 20
 
 
 def grey_levels(images: torch.Tensor) -> torch.Tensor:
@@ -31,10 +35,32 @@ def grey_levels(images: torch.Tensor) -> torch.Tensor:
 
 def box_mean(x: torch.Tensor, window: int) -> torch.Tensor:
     """Window means of (M, H, W), the same size (the border averages what lies inside).
-    Separable: a clipped window is still a rectangle, so row means of column means are exact."""
+    Separable: a clipped window is still a rectangle, so row means of column means are exact.
+    On a CPU, OpenCV's box sums over zero padding divided by the inside count: about 10x
+    faster than torch's average pooling, which was most of the prior's time."""
+    if x.device.type == "cpu":
+        a = x.detach().float().contiguous().numpy()
+        out = np.empty_like(a)
+        k = np.ones(window, np.float32)
+        for i in range(len(a)):
+            cv2.sepFilter2D(a[i], -1, k, k, dst=out[i], borderType=cv2.BORDER_CONSTANT)
+        return torch.from_numpy(out).mul_(_inside_count(*a.shape[1:], window).reciprocal_())
+    return _box_mean_pool(x, window)
+
+
+def _box_mean_pool(x: torch.Tensor, window: int) -> torch.Tensor:
+    """:func:`box_mean` by torch's average pooling (any device)."""
     r = window // 2
     x = F.avg_pool2d(x[:, None], (1, window), 1, (0, r), count_include_pad=False)
     return F.avg_pool2d(x, (window, 1), 1, (r, 0), count_include_pad=False)[:, 0]
+
+
+def _inside_count(h: int, w: int, window: int) -> torch.Tensor:
+    """(h, w) float32: how many pixels of each window lie inside an h x w map."""
+    r = window // 2
+    rows = (torch.arange(h).clamp(max=r) + (h - 1 - torch.arange(h)).clamp(max=r) + 1).float()
+    cols = (torch.arange(w).clamp(max=r) + (w - 1 - torch.arange(w)).clamp(max=r) + 1).float()
+    return rows[:, None] * cols[None, :]
 
 
 def zncc_volume(ref: torch.Tensor, sources: list[torch.Tensor], Hs: list[torch.Tensor],
@@ -51,26 +77,36 @@ def zncc_volume(ref: torch.Tensor, sources: list[torch.Tensor], Hs: list[torch.T
     flat windows score near 0, not noise. Returns (B, D, h, w) float32 in [-1, 1].
     """
     B, H, W = ref.shape
-    f = H // hyps.shape[-2]
-    if f < 1 or (H, W) != (f * hyps.shape[-2], f * hyps.shape[-1]):
-        raise ValueError(f"grey size {(H, W)} is not an integer multiple of the hypotheses' {tuple(hyps.shape[-2:])}")
-    planes = F.interpolate(hyps.float(), scale_factor=f, mode="nearest") if f > 1 else hyps.float()
+    D, h, w = hyps.shape[-3:]
+    f = H // h
+    if f < 1 or (H, W) != (f * h, f * w):
+        raise ValueError(f"grey size {(H, W)} is not an integer multiple of the hypotheses' {(h, w)}")
     mu = box_mean(ref, window)
     mu_r = mu[:, None]
     var_r = (box_mean(ref * ref, window) - mu * mu).clamp_min(0)[:, None]
-    total = torch.zeros_like(planes)
-    count = torch.zeros_like(planes)
     u, v = pixel_grid(H, W, ref.device)
-    for grey, H_src in zip(sources, Hs):
-        x, y = project(H_src, u[:, None], v[:, None], planes)
-        src = sample(grey[:, None], x, y)[:, 0]  # (B, D, H, W), 0 outside
-        inside = (x >= 0) & (x <= grey.shape[-1] - 1) & (y >= 0) & (y <= grey.shape[-2] - 1)
-        s = src.flatten(0, 1)
-        mu_s = box_mean(s, window).view_as(src)
-        var_s = (box_mean(s * s, window).view_as(src) - mu_s * mu_s).clamp_min(0)
-        cross = box_mean((src * ref[:, None]).flatten(0, 1), window).view_as(src)  # no D copies of ref
-        score = (cross - mu_r * mu_s) / torch.sqrt((var_r + eps ** 2) * (var_s + eps ** 2))
-        total += torch.where(inside, score, 0)
-        count += inside
-    mean = torch.where(count > 0, total / count.clamp_min(1), 0)
-    return F.avg_pool2d(mean, f) if f > 1 else mean
+    src_rays = [rays(H_src, u[:, None], v[:, None]) for H_src in Hs]  # (B, 1, H, W) each, reused per chunk
+    out = torch.empty(B, D, h, w, device=ref.device)
+    # a few planes at a time: the full-resolution warps and window sums stay in cache (1.4x
+    # faster than all planes at once on a 2-core EPYC, and no (B, D, H, W) buffers)
+    step = max(1, _CHUNK_PIXELS // (B * H * W))
+    for d0 in range(0, D, step):
+        planes = hyps[:, d0:d0 + step].float()
+        if f > 1:
+            planes = planes.repeat_interleave(f, -2).repeat_interleave(f, -1)
+        total = torch.zeros_like(planes)
+        count = torch.zeros_like(planes)
+        for grey, H_src, r_src in zip(sources, Hs, src_rays):
+            x, y = project_rays(H_src, r_src, planes)
+            src = sample(grey[:, None], x, y)[:, 0]  # (B, n, H, W), 0 outside
+            inside = (x >= 0) & (x <= grey.shape[-1] - 1) & (y >= 0) & (y <= grey.shape[-2] - 1)
+            s = src.flatten(0, 1)
+            mu_s = box_mean(s, window).view_as(src)
+            var_s = (box_mean(s * s, window).view_as(src) - mu_s * mu_s).clamp_min(0)
+            cross = box_mean((src * ref[:, None]).flatten(0, 1), window).view_as(src)  # no n copies of ref
+            score = (cross - mu_r * mu_s) / torch.sqrt((var_r + eps ** 2) * (var_s + eps ** 2))
+            total += torch.where(inside, score, 0)
+            count += inside
+        mean = torch.where(count > 0, total / count.clamp_min(1), 0)
+        out[:, d0:d0 + planes.shape[1]] = F.avg_pool2d(mean, f) if f > 1 else mean
+    return out
