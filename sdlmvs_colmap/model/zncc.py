@@ -13,6 +13,8 @@ camera z).
 """
 from __future__ import annotations
 
+import functools
+
 import cv2
 import numpy as np
 import torch
@@ -44,7 +46,7 @@ def box_mean(x: torch.Tensor, window: int) -> torch.Tensor:
         k = np.ones(window, np.float32)
         for i in range(len(a)):
             cv2.sepFilter2D(a[i], -1, k, k, dst=out[i], borderType=cv2.BORDER_CONSTANT)
-        return torch.from_numpy(out).mul_(_inside_count(*a.shape[1:], window).reciprocal_())
+        return torch.from_numpy(out).mul_(_inverse_inside_count(*a.shape[1:], window))
     return _box_mean_pool(x, window)
 
 
@@ -55,12 +57,14 @@ def _box_mean_pool(x: torch.Tensor, window: int) -> torch.Tensor:
     return F.avg_pool2d(x, (window, 1), 1, (r, 0), count_include_pad=False)[:, 0]
 
 
-def _inside_count(h: int, w: int, window: int) -> torch.Tensor:
-    """(h, w) float32: how many pixels of each window lie inside an h x w map."""
+@functools.lru_cache(maxsize=8)
+def _inverse_inside_count(h: int, w: int, window: int) -> torch.Tensor:
+    """(h, w) float32: 1 / how many pixels of each window lie inside an h x w map. Cached: the
+    prior asks for the same map three times per source and chunk of planes (read-only)."""
     r = window // 2
     rows = (torch.arange(h).clamp(max=r) + (h - 1 - torch.arange(h)).clamp(max=r) + 1).float()
     cols = (torch.arange(w).clamp(max=r) + (w - 1 - torch.arange(w)).clamp(max=r) + 1).float()
-    return rows[:, None] * cols[None, :]
+    return (rows[:, None] * cols[None, :]).reciprocal_()
 
 
 def zncc_volume(ref: torch.Tensor, sources: list[torch.Tensor], Hs: list[torch.Tensor],
