@@ -8,6 +8,12 @@ points on the ground. The network input is bounded by ``--max-size`` (default 16
 20 MP photo costs about what a 2 MP one does. ``--weights none`` times a random-init network
 with the paper's layout (PSS at every stage, 4 points: slower than the shipped ``default``).
 Prints JSON.
+
+    .venv/bin/python bench/densify_speed.py --workspace WS --max-size 800 --views 5 --zncc-weight none 10
+
+times ``densify`` on copies of an existing workspace's images and model instead (a real
+flight, e.g. a ``bench/end_to_end.py`` run's ``out``), once per ``--zncc-weight`` setting
+("none": the weights' own), each in its own subprocess, back to back.
 """
 from __future__ import annotations
 
@@ -64,6 +70,26 @@ def run_one(width: int, height: int, args) -> dict:
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
 
+def run_workspace(ws: Path, zncc_weight: str, args) -> dict:
+    import shutil
+
+    from sdlmvs_colmap.densify import DensifyOptions, densify, find_dense_workspace
+
+    dense = find_dense_workspace(ws)
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp) / "dense"
+        for sub in ("images", "sparse"):
+            shutil.copytree(dense / sub, root / sub)
+        weights = None if args.weights.lower() == "none" else args.weights
+        res = densify(root, DensifyOptions(views=args.views, max_size=args.max_size, weights=weights, device=args.device,
+                                           zncc_weight=None if zncc_weight == "none" else float(zncc_weight)))
+    usage = [resource.getrusage(who).ru_maxrss / 1024 for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
+    return {"workspace": str(ws), "zncc_weight": zncc_weight, "images": len(res.input_size),
+            "network_input": sorted(set(map(tuple, res.input_size.values()))), "views": args.views,
+            "weights": args.weights, "device": res.device, "seconds_densify": res.seconds,
+            "seconds_per_image": res.seconds_per_image, "peak_rss_mb_largest_process": max(usage)}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", nargs="+", default=["1600x1200", "5472x3648"])
@@ -72,8 +98,22 @@ def main() -> None:
     ap.add_argument("--max-size", type=int, default=1600)
     ap.add_argument("--weights", default="default")
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--workspace", type=Path, help="time densify on a copy of this workspace instead")
+    ap.add_argument("--zncc-weight", nargs="+", default=["none"], help="with --workspace: settings to time")
     ap.add_argument("--one", help=argparse.SUPPRESS)  # internal: run one size in this process
     args = ap.parse_args()
+    if args.workspace and args.one:
+        print(json.dumps(run_workspace(args.workspace, args.one, args)))
+        return
+    if args.workspace:
+        results = []
+        for z in args.zncc_weight:
+            cmd = [sys.executable, __file__, "--workspace", str(args.workspace), "--one", z, "--views", str(args.views),
+                   "--max-size", str(args.max_size), "--weights", args.weights, "--device", args.device]
+            proc = subprocess.run(cmd, capture_output=True, text=True, check=True)
+            results.append(json.loads(proc.stdout.strip().splitlines()[-1]))
+        print(json.dumps({"benchmark": "densify_speed", "results": results}, indent=2))
+        return
     if args.one:
         w, h = map(int, args.one.split("x"))
         print(json.dumps(run_one(w, h, args)))

@@ -43,12 +43,41 @@ def test_box_mean_is_the_clipped_window_mean():
         torch.testing.assert_close(box_mean(y, window), zncc._box_mean_pool(y, window), atol=1e-6, rtol=0)
 
 
+def _torch_volume(ref, sources, Hs, hyps, window=7, eps=1e-2):
+    """zncc_volume's torch path (other devices), on the CPU."""
+    mu = box_mean(ref, window)
+    var = (box_mean(ref * ref, window) - mu * mu).clamp_min(0)
+    return zncc._zncc_volume_torch(ref, mu[:, None], var[:, None], sources, Hs, hyps, window, eps)
+
+
 def test_chunks_of_planes_change_nothing(monkeypatch):
     ref, src, H = _pair()
     hyps = _planes([2, 3, 4, 5, 6], 48, 96, f=2)
-    whole = zncc_volume(ref, [src, src.flip(-1)], [H, H], hyps)
+    whole = _torch_volume(ref, [src, src.flip(-1)], [H, H], hyps)
     monkeypatch.setattr(zncc, "_CHUNK_PIXELS", 2 * 48 * 96)  # two planes a chunk: 2 + 2 + 1
-    torch.testing.assert_close(zncc_volume(ref, [src, src.flip(-1)], [H, H], hyps), whole, atol=0, rtol=0)
+    torch.testing.assert_close(_torch_volume(ref, [src, src.flip(-1)], [H, H], hyps), whole, atol=0, rtol=0)
+
+
+@pytest.mark.parametrize("f,window", [(1, 7), (2, 5), (4, 7)])
+def test_the_compiled_cpu_volume_is_the_torch_volume(f, window):
+    """model/zncc_cpu.py against the torch path: two batch elements, sources that see part of
+    the reference, one behind whose camera some planes fall, per-pixel depths, image edges."""
+    g = torch.Generator().manual_seed(5)
+    B, h, w = 2, 40, 56
+    ref = torch.rand(B, h, w, generator=g) - 0.5
+    sources = [torch.rand(B, h + 4, w - 6, generator=g) - 0.5 for _ in range(3)]  # other sizes
+    K = torch.tensor([[[60.0, 0, w / 2], [0, 60.0, h / 2], [0, 0, 1]]]).expand(B, 3, 3)
+    Hs = []
+    for shift in ((12.0, 0.5, 0.0), (16.0, 2.0, 1.0), (1.0, -1.0, -30.0)):  # the last: z < 0 near
+        T = torch.eye(4).repeat(B, 1, 1)
+        T[:, :3, 3] = torch.tensor(shift)
+        T[1, :3, 3] *= 0.5
+        Hs.append(ref_to_src(K, torch.eye(4).repeat(B, 1, 1), K, T))
+    hyps = 20 + 15 * torch.rand(B, 6, h // f, w // f, generator=g)
+    cpu = zncc_volume(ref, sources, Hs, hyps, window)
+    ref_volume = _torch_volume(ref, sources, Hs, hyps, window)
+    assert (ref_volume == 0).float().mean() > 0.05 and (ref_volume != 0).float().mean() > 0.5  # both cases met
+    torch.testing.assert_close(cpu, ref_volume, atol=2e-4, rtol=0)
 
 
 def test_zncc_peaks_at_the_true_plane_and_ignores_gain_and_offset():

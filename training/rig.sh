@@ -16,6 +16,9 @@
 # training/retexture: SIGMA_LOSS=0.5 RETEXTURE=0.5 and nadir_sigma's data, to compare at equal steps).
 # ZNCC=W trains with the classical prior of model/zncc.py at weight W (training/zncc: ZNCC=10
 # SIGMA_LOSS=0.5 and nadir_sigma's data, to compare at equal steps).
+# LR=X sets the learning rate and INIT=CKPT the starting weights (snapshots hold no Adam state, so
+# the run counts from step 0; training/zncc_lr3e5: ZNCC=10 SIGMA_LOSS=0.5 and nadir_sigma's data from
+# training/zncc's step-1000 snapshot at LR=3e-5).
 # Stop cleanly with `kill -TERM <pid of the train process>`: it saves last.pt.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -24,6 +27,8 @@ OUT=${OUT:-training/rig}
 SIGMA_LOSS=${SIGMA_LOSS:-0}
 RETEXTURE=${RETEXTURE:-0}
 ZNCC=${ZNCC:-0}
+LR=${LR:-1e-4}
+INIT=${INIT:-sdlmvs_colmap/weights/default.pt}
 DATA=${DATA:-data/whu_train data/whu_tall data/whu_rig}
 PY=${PY:-.venv/bin/python}
 # shellcheck disable=SC2086  # DATA is a list of roots
@@ -32,4 +37,4 @@ exec "$PY" -m sdlmvs_colmap train \
   --views 5 --min-views 3 --scale-range 0.5,1 --colmap-range-prob 0.5 --slab-range-prob 0.5 \
   --randomize 0.25 --pss both --pss-stages 1,2 --pss-points 2 --dhd-range on --interval clid \
   --crop 256x128 --threads 1 --precision auto --seed 0 --checkpoint-every 600 \
-  --steps "$END" --lr 1e-4 --sigma-loss "$SIGMA_LOSS" --retexture "$RETEXTURE" --zncc-weight "$ZNCC" --init sdlmvs_colmap/weights/default.pt --out "$OUT"
+  --steps "$END" --lr "$LR" --sigma-loss "$SIGMA_LOSS" --retexture "$RETEXTURE" --zncc-weight "$ZNCC" --init "$INIT" --out "$OUT"

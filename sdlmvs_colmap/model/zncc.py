@@ -79,6 +79,7 @@ def zncc_volume(ref: torch.Tensor, sources: list[torch.Tensor], Hs: list[torch.T
     theirs. A source counts where the warp lands inside it; where none does the score is 0.
     eps: floor of the ZNCC denominator's standard deviations (grey levels in [-0.5, 0.5]):
     flat windows score near 0, not noise. Returns (B, D, h, w) float32 in [-1, 1].
+    On a CPU one compiled pass (:mod:`.zncc_cpu`; the prior about 4x cheaper), elsewhere torch.
     """
     B, H, W = ref.shape
     D, h, w = hyps.shape[-3:]
@@ -86,8 +87,20 @@ def zncc_volume(ref: torch.Tensor, sources: list[torch.Tensor], Hs: list[torch.T
     if f < 1 or (H, W) != (f * h, f * w):
         raise ValueError(f"grey size {(H, W)} is not an integer multiple of the hypotheses' {(h, w)}")
     mu = box_mean(ref, window)
-    mu_r = mu[:, None]
-    var_r = (box_mean(ref * ref, window) - mu * mu).clamp_min(0)[:, None]
+    var = (box_mean(ref * ref, window) - mu * mu).clamp_min(0)
+    if ref.device.type == "cpu" and len({tuple(s.shape) for s in sources}) == 1:
+        from .zncc_cpu import zncc_volume_cpu  # numba: compiled once, cached on disk
+        return zncc_volume_cpu(ref, mu, var, _inverse_inside_count(H, W, window), sources, Hs,
+                               hyps, window, eps)
+    return _zncc_volume_torch(ref, mu[:, None], var[:, None], sources, Hs, hyps, window, eps)
+
+
+def _zncc_volume_torch(ref, mu_r, var_r, sources, Hs, hyps, window, eps):
+    """:func:`zncc_volume` in torch (any device); mu_r, var_r: (B, 1, H, W) the reference's
+    window means and variances."""
+    B, H, W = ref.shape
+    D, h, w = hyps.shape[-3:]
+    f = H // h
     u, v = pixel_grid(H, W, ref.device)
     src_rays = [rays(H_src, u[:, None], v[:, None]) for H_src in Hs]  # (B, 1, H, W) each, reused per chunk
     out = torch.empty(B, D, h, w, device=ref.device)
