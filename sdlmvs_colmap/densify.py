@@ -86,7 +86,8 @@ class DensifyOptions:
     # The classical ZNCC prior in stages 1-2 at this weight (SDLMVSConfig.zncc_weight,
     # model/zncc.py); None: the weights' own (off in the shipped ones). At 10, bench/end_to_end.py
     # filled DSM@1 m: family-A steep rig twin 89.00 -> 89.69 %, held-out family-B rig 84.76 ->
-    # 86.38 %; the network 2.2x slower (bench/infer_speed.py, 784 x 592, 5 views), densify 1.6x
+    # 86.38 %; the network 1.37x slower (bench/infer_speed.py, 784 x 592, 5 views), densify
+    # 1.25-1.4x (bench/densify_speed.py --workspace, the B flight's 40 photos: 157 -> 196 s)
     zncc_weight: float | None = None
     precision: str = "auto"
     volume_mb: float | None = 128.0

@@ -40,7 +40,7 @@ def register(subparsers) -> None:
                    help="keep the network's depth: no ZNCC search inside its DHD range at full map resolution")
     p.add_argument("--zncc-weight", type=float, default=None, metavar="W",
                    help="add a classical 7x7 ZNCC score times W to the network's coarse stages (10 helps on "
-                        "unfamiliar, oblique scenes; the network runs ~2x slower, densify ~1.6x; default: off)")
+                        "unfamiliar, oblique scenes; densify runs ~1.3x longer; default: off)")
     p.set_defaults(func=run)
 
 
