@@ -105,24 +105,20 @@ def main() -> None:
     if args.workspace and args.one:
         print(json.dumps(run_workspace(args.workspace, args.one, args)))
         return
-    if args.workspace:
-        results = []
-        for z in args.zncc_weight:
-            cmd = [sys.executable, __file__, "--workspace", str(args.workspace), "--one", z, "--views", str(args.views),
-                   "--max-size", str(args.max_size), "--weights", args.weights, "--device", args.device]
-            proc = subprocess.run(cmd, capture_output=True, text=True, check=True)
-            results.append(json.loads(proc.stdout.strip().splitlines()[-1]))
-        print(json.dumps({"benchmark": "densify_speed", "results": results}, indent=2))
-        return
     if args.one:
         w, h = map(int, args.one.split("x"))
         print(json.dumps(run_one(w, h, args)))
         return
+    # each setting in its own subprocess: peak RSS is that setting's alone
+    common = ["--views", str(args.views), "--images", str(args.images), "--max-size", str(args.max_size),
+              "--weights", args.weights, "--device", args.device]
+    if args.workspace:
+        runs = [["--workspace", str(args.workspace), "--one", z] for z in args.zncc_weight]
+    else:
+        runs = [["--one", size] for size in args.sizes]
     results = []
-    for size in args.sizes:
-        cmd = [sys.executable, __file__, "--one", size, "--views", str(args.views), "--images", str(args.images),
-               "--max-size", str(args.max_size), "--weights", args.weights, "--device", args.device]
-        proc = subprocess.run(cmd, capture_output=True, text=True, check=True)
+    for run in runs:
+        proc = subprocess.run([sys.executable, __file__, *run, *common], capture_output=True, text=True, check=True)
         results.append(json.loads(proc.stdout.strip().splitlines()[-1]))
     print(json.dumps({"benchmark": "densify_speed", "results": results}, indent=2))
 

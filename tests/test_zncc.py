@@ -45,8 +45,7 @@ def test_box_mean_is_the_clipped_window_mean():
 
 def _torch_volume(ref, sources, Hs, hyps, window=7, eps=1e-2):
     """zncc_volume's torch path (other devices), on the CPU."""
-    mu = box_mean(ref, window)
-    var = (box_mean(ref * ref, window) - mu * mu).clamp_min(0)
+    mu, var = zncc.reference_stats(ref, window)
     return zncc._zncc_volume_torch(ref, mu[:, None], var[:, None], sources, Hs, hyps, window, eps)
 
 

@@ -67,6 +67,12 @@ def _inverse_inside_count(h: int, w: int, window: int) -> torch.Tensor:
     return (rows[:, None] * cols[None, :]).reciprocal_()
 
 
+def reference_stats(ref: torch.Tensor, window: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Window means and variances (B, H, W) of the reference grey, the ZNCC's fixed half."""
+    mu = box_mean(ref, window)
+    return mu, (box_mean(ref * ref, window) - mu * mu).clamp_min(0)
+
+
 def zncc_volume(ref: torch.Tensor, sources: list[torch.Tensor], Hs: list[torch.Tensor],
                 hyps: torch.Tensor, window: int = 7, eps: float = 1e-2) -> torch.Tensor:
     """Mean ZNCC over the sources of each reference pixel at each of its hypotheses.
@@ -86,8 +92,7 @@ def zncc_volume(ref: torch.Tensor, sources: list[torch.Tensor], Hs: list[torch.T
     f = H // h
     if f < 1 or (H, W) != (f * h, f * w):
         raise ValueError(f"grey size {(H, W)} is not an integer multiple of the hypotheses' {(h, w)}")
-    mu = box_mean(ref, window)
-    var = (box_mean(ref * ref, window) - mu * mu).clamp_min(0)
+    mu, var = reference_stats(ref, window)
     if ref.device.type == "cpu" and len({tuple(s.shape) for s in sources}) == 1:
         from .zncc_cpu import zncc_volume_cpu  # numba: compiled once, cached on disk
         return zncc_volume_cpu(ref, mu, var, _inverse_inside_count(H, W, window), sources, Hs,
