@@ -60,7 +60,7 @@ def main() -> None:
     if a.save:
         ckpt = read_checkpoint(resolve_weights(a.weights))
         model = with_prior(a.weights, a.beta[0], a.stages, a.window, a.upsample)
-        torch.save({"config": model.config.to_dict(), "model": ckpt["model"]}, a.save)
+        torch.save({**ckpt, "config": model.config.to_dict()}, a.save)  # step and provenance kept
         print(json.dumps({"saved": str(a.save), "config": model.config.to_dict()}, indent=1))
         return
     runs = []

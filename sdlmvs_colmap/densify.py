@@ -84,10 +84,10 @@ class DensifyOptions:
     filter_seeing: bool = True
     refine: RefineOptions | None = field(default_factory=RefineOptions)
     # The classical ZNCC prior in stages 1-2 at this weight (SDLMVSConfig.zncc_weight,
-    # model/zncc.py); None: the weights' own (off in the shipped ones). At 10, bench/end_to_end.py
-    # filled DSM@1 m: family-A steep rig twin 89.00 -> 89.69 %, held-out family-B rig 84.76 ->
-    # 86.38 %; the network 1.37x slower (bench/infer_speed.py, 784 x 592, 5 views), densify
-    # 1.25-1.4x (bench/densify_speed.py --workspace, the B flight's 40 photos: 157 -> 196 s)
+    # model/zncc.py); None: the weights' own (the shipped default's: 10, stage 1's at half
+    # resolution, since session 28); 0: off. Held-out family-B crops MAE 1.377 -> 1.241 m at 3
+    # views, 1.497 -> 1.231 m at 5 (bench/zncc_prior.py); densify of the B rig flight's 40 photos
+    # 105 s without it, 154 s with it at full resolution (bench/densify_speed.py --workspace)
     zncc_weight: float | None = None
     precision: str = "auto"
     volume_mb: float | None = 128.0

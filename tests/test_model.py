@@ -183,3 +183,47 @@ def test_per_pixel_depth_ranges():
     assert ((out["depth"] >= lo.min() - 1e-4) & (out["depth"] <= hi.max() + 1e-4)).all()
     with pytest.raises(SdlmvsError, match=r"\(B,\) or \(B, H, W\)"):
         model(images, K, T, lo[:, :16], hi[:, :16])
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_the_compiled_upsampling_is_torchs(threads):
+    """The 3D U-Net's 2x trilinear upsampling without autograd on a CPU (model/layers_cpu.py)
+    is torch's, also from a bf16 input (interpolated in float32, where torch rounds to bf16)."""
+    import torch.nn.functional as F
+
+    from sdlmvs_colmap.model.layers_cpu import upsample2_add
+
+    g = torch.Generator().manual_seed(5)
+    x = torch.randn(2, 3, 4, 6, 10, generator=g)
+    base = torch.randn(2, 3, 8, 12, 20, generator=g)
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        for src in (x, x.bfloat16()):
+            expected = base + F.interpolate(src.float(), size=(8, 12, 20), mode="trilinear", align_corners=False)
+            got = upsample2_add(base, src)
+            assert got.dtype == torch.float32
+            torch.testing.assert_close(got, expected, atol=1e-6, rtol=0)
+    finally:
+        torch.set_num_threads(before)
+    assert not torch.equal(base, got)  # a new tensor: base is not written
+
+
+def test_inference_forward_is_the_autograd_forward():
+    """The shipped network's compiled CPU inference kernels (PSS sampling, the U-Net's
+    upsampling) give the depth of the torch paths that training runs through. Without the
+    ZNCC prior (tests/test_zncc.py pins its kernel): its sharp scores turn float-rounding
+    differences of the volumes into a few pixels' plane changes."""
+    import dataclasses
+
+    model = load_model("default")
+    model.config = dataclasses.replace(model.config, zncc_weight=0.0)
+    images, K, T, dmin, dmax = _inputs(N=4, H=64, W=96)
+    K[..., :2, :] *= 2
+    with torch.enable_grad():
+        reference = model(images, K, T, dmin, dmax)
+    with torch.no_grad():
+        compiled = model(images, K, T, dmin, dmax)
+    for key in ("depth", "sigma"):
+        torch.testing.assert_close(compiled[key], reference[key].detach(), atol=2e-3, rtol=0)
+    torch.testing.assert_close(compiled["confidence"], reference["confidence"].detach(), atol=1e-3, rtol=0)

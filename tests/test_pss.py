@@ -163,7 +163,7 @@ def test_hand_written_backwards_match_autograd():
 
 
 @pytest.mark.parametrize("mode,visibility", [("both", False), ("3d", False), ("2d", False),
-                                             ("both", True), ("off", True)])
+                                             ("off", False), ("both", True), ("off", True)])
 def test_streamed_inference_volume_equals_the_autograd_path(mode, visibility):
     """Without autograd, PSS accumulates the volume one source and one point at a time
     (memory); it must give the training path's cost volume."""
@@ -287,3 +287,44 @@ def test_group_correlation_network_trains_and_infers():
     for bad in (dict(cost="ncc"), dict(cost="gwc", cost_groups=(3, 4, 4)), dict(cost="gwc", visibility=True)):
         with pytest.raises(SdlmvsError):
             SDLMVSConfig(**bad)
+
+
+@pytest.mark.parametrize("points,threads", [(0, 1), (1, 1), (3, 1), (3, 2)])
+def test_the_compiled_cpu_warp_is_the_torch_warp(points, threads):
+    """Without autograd on a CPU, warp_points is one numba pass (model/warping_cpu.py); it
+    must sample what the torch path samples: two batch elements, a source of another size
+    that sees only part of the reference, 2D offsets that leave it, and planes behind the
+    source camera (zeros)."""
+    from sdlmvs_colmap.model.warping import pixel_grid, warp_points
+
+    g = torch.Generator().manual_seed(3)
+    B, C, h, w, D = 2, 5, 14, 19, 6
+    feat = torch.randn(B, C, 11, 27, generator=g)
+    K = torch.tensor([[18.0, 0.0, 9.0], [0.0, 18.0, 6.5], [0.0, 0.0, 1.0]]).expand(B, 3, 3)
+    Ks = torch.tensor([[22.0, 0.0, 13.0], [0.0, 22.0, 5.0], [0.0, 0.0, 1.0]]).expand(B, 3, 3)
+    T_src = torch.eye(4).repeat(B, 1, 1)
+    T_src[:, 0, 3] = torch.tensor([-2.0, 1.5])
+    T_src[1, 2, 3] = -9.0  # source 9 m ahead along z: the nearest planes fall behind it
+    H = ref_to_src(K, torch.eye(4).expand(B, 4, 4), Ks, T_src)
+    u, v = pixel_grid(h, w, "cpu")
+    u = u + 0.7 * torch.randn(B, h, w, generator=g)
+    v = v + 0.7 * torch.randn(B, h, w, generator=g)
+    depth = torch.linspace(4.0, 16.0, D).view(1, D, 1, 1) + torch.rand(B, D, h, w, generator=g)
+    off = wts = None
+    if points:
+        off = 3 * torch.randn(B, points, 2, h, w, generator=g)
+        wts = torch.softmax(torch.randn(B, points, h, w, generator=g), 1)
+    with torch.enable_grad():
+        reference = warp_points(feat, H, u, v, depth, off, wts)
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        with torch.no_grad():
+            compiled = warp_points(feat, H, u, v, depth, off, wts)
+    finally:
+        torch.set_num_threads(before)
+    assert compiled.shape == (B, C, D, h, w) and compiled.dtype == torch.float32
+    zero = reference == 0
+    assert 0.05 < zero.float().mean() < 0.8  # both inside and outside the source are tested
+    assert (compiled[zero] == 0).float().mean() > 0.85  # outside: zeros (but at the border's rounding)
+    torch.testing.assert_close(compiled, reference, atol=2e-4, rtol=0)

@@ -104,7 +104,9 @@ def test_zncc_pools_full_resolution_scores_to_the_stage_and_skips_unseen_pixels(
 
 
 def test_config_checks_and_old_checkpoints_load_without_the_prior():
-    assert load_model("default").config.zncc_weight == 0  # shipped weights: the paper's network
+    shipped = load_model("default").config  # session 28: the prior ships on, stage 1 at half resolution
+    assert (shipped.zncc_weight, shipped.zncc_stages, shipped.zncc_upsample) == (10.0, (1, 2), 2)
+    assert load_model("baseline").config.zncc_weight == 0  # written before the prior existed
     with pytest.raises(SdlmvsError, match="zncc"):
         SDLMVSConfig(zncc_weight=-1)
     with pytest.raises(SdlmvsError, match="zncc"):
@@ -122,8 +124,9 @@ def _forward(model, item, **kw):
 def test_prior_moves_the_depth_towards_the_truth_and_bands_agree(tiny_whu):
     item = WhuDataset(tiny_whu, DataOptions(views=3, crop=(256, 128)))[0]
     model = load_model("default")
+    model.config = dataclasses.replace(model.config, zncc_weight=0.0)
     plain = _forward(model, item)
-    model.config = dataclasses.replace(model.config, zncc_weight=10.0)
+    model.config = dataclasses.replace(model.config, zncc_weight=10.0, zncc_upsample=4)
     prior = _forward(model, item)
     gt = item["depth"].numpy()
     valid = gt > 0

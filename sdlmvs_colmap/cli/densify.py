@@ -39,8 +39,8 @@ def register(subparsers) -> None:
     p.add_argument("--no-refine", action="store_true",
                    help="keep the network's depth: no ZNCC search inside its DHD range at full map resolution")
     p.add_argument("--zncc-weight", type=float, default=None, metavar="W",
-                   help="add a classical 7x7 ZNCC score times W to the network's coarse stages (10 helps on "
-                        "unfamiliar, oblique scenes; densify runs ~1.3x longer; default: off)")
+                   help="weight of the classical 7x7 ZNCC score in the network's coarse stages (default: the "
+                        "weights' own, 10 for the shipped default; 0: off, densify runs ~1.3x faster)")
     p.set_defaults(func=run)
 
 

@@ -48,7 +48,8 @@ def register(subparsers) -> None:
     p.add_argument("--no-refine", action="store_true",
                    help="densify keeps the network's depth (no photometric refinement, `sdlmvs densify --help`)")
     p.add_argument("--zncc-weight", type=float, default=None, metavar="W",
-                   help="densify with the classical ZNCC prior at weight W (`sdlmvs densify --help`; default: off)")
+                   help="densify with the classical ZNCC prior at weight W (`sdlmvs densify --help`; default: the weights' own, "
+                        "10 for the shipped default; 0: off)")
     p.add_argument("--force", action="store_true",
                    help="redo every stage; also allows writing into a folder that holds something else")
     p.set_defaults(func=run)

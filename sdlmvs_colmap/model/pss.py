@@ -51,7 +51,7 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 
-from .warping import homography_warp, pixel_grid, project, sample
+from .warping import homography_warp, pixel_grid, project, rays, sample, warp_points
 
 
 class PSS(nn.Module):
@@ -125,25 +125,15 @@ class PSS(nn.Module):
         0.0 (else None). ``raw``: the head's output if already predicted."""
         if self.mode == "off":
             u, v = pixel_grid(*hyps.shape[-2:], hyps.device)
-            x, y = project(H, u[:, None], v[:, None], hyps.float())
-            off = None
+            depth, off, pw = hyps.float(), None, None
         else:
             raw = self.predict(ref, src, H, centre) if raw is None else raw
-            x, y, off, pw = self.sample_points(raw, H, hyps)
-        if off is None:
-            vol = sample(src, x, y)
-        else:  # one 2D point at a time: their stack would be the largest tensor here
-            grad, vol = torch.is_grad_enabled(), None
-            for p in range(self.points):
-                s, wp = sample(src, x + off[:, p, 0, None], y + off[:, p, 1, None]), pw[:, p, None, None]
-                if vol is None:
-                    vol = s * wp if grad else s.mul_(wp)
-                else:
-                    vol = vol + s * wp if grad else vol.addcmul_(s, wp)
-                del s
+            u, v, depth, off, pw = self.frustum_points(raw, hyps)
+        vol = warp_points(src, H, u, v, depth, off, pw)
         seen = None
         if self.visibility:
             h, w = src.shape[-2:]
+            x, y = project(H, u[:, None], v[:, None], depth)
             seen = ((x >= 0) & (x <= w - 1) & (y >= 0) & (y <= h - 1)).to(vol.dtype)[:, None]
         return vol, None if raw is None else raw[:, -1], seen
 
@@ -173,11 +163,16 @@ class PSS(nn.Module):
         weights need only the (2D) heads, so ``F^_1``, the sum and the sum of squares of the
         ``Y_i`` are accumulated one source at a time (with ``visibility``, the count of the
         views that see each point and the sum of their weights too)."""
+        compiled = ref.device.type == "cpu" and not self.visibility
         if self.mode == "off" and not self.visibility:  # plain warping: nothing to stream
+            if compiled:
+                return self._accumulated(ref, srcs, Hs, hyps, [None] * len(srcs), None)
             return _variance(ref[:, :, None], (homography_warp(src, H, hyps) for src, H in zip(srcs, Hs)),
                              len(srcs) + 1)
         raws = [None if self.mode == "off" else self.predict(ref, src, H, centre) for src, H in zip(srcs, Hs)]
         w = self._weights(ref, [None if r is None else r[:, -1] for r in raws])
+        if compiled:
+            return self._accumulated(ref, srcs, Hs, hyps, raws, w)
         fused = total = sq = count = wsum = None
         for i, (src, H) in enumerate(zip(srcs, Hs), start=1):
             vol, _, seen = self._source(ref, src, H, hyps, centre, raws[i - 1])
@@ -203,15 +198,40 @@ class PSS(nn.Module):
         mean = total.add_(fused).div_(n)
         return sq.addcmul_(fused, fused).div_(n).addcmul_(mean, mean, value=-1)
 
+    def _accumulated(self, ref, srcs, Hs, hyps, raws, w) -> torch.Tensor:
+        """:meth:`_streamed` on a CPU without visibility: each source's samples go straight
+        into the sums (``warping_cpu.accumulate_points_cpu``), no ``Y_i`` volume is written.
+        raws: the heads' outputs (None: plain warping); w: the view weights or None."""
+        from .warping_cpu import accumulate_points_cpu
+
+        B, C = ref.shape[:2]
+        shape = (B, C, *hyps.shape[1:])
+        total, sq = torch.zeros(shape), torch.zeros(shape)
+        fused = None if w is None else (ref.float()[:, :, None] * w[:, 0, None, None]).expand(shape).contiguous()
+        for i, (src, H, raw) in enumerate(zip(srcs, Hs, raws), start=1):
+            if raw is None:
+                u, v = pixel_grid(*hyps.shape[-2:], hyps.device)
+                depth, off, pw = hyps.float(), None, None
+            else:
+                u, v, depth, off, pw = self.frustum_points(raw, hyps)
+            accumulate_points_cpu(src, rays(H, u, v), H[:, :3, 3].float(), depth, off, pw, total, sq,
+                                  fused, None if w is None else w[:, i])
+        if fused is None:
+            fused = ref.float()[:, :, None]
+        n = len(srcs) + 1
+        mean = total.add_(fused).div_(n)
+        return sq.addcmul_(fused, fused).div_(n).addcmul_(mean, mean, value=-1)
+
     def predict(self, ref: torch.Tensor, src: torch.Tensor, H: torch.Tensor, centre: torch.Tensor) -> torch.Tensor:
         """Raw head output (B, n_out, h, w) from the source aligned at ``centre``; the last
         channel is the view logit."""
         aligned = homography_warp(src, H, centre[:, None])[:, :, 0]
         return self.head(torch.cat([ref, aligned], 1)).float()
 
-    def sample_points(self, raw: torch.Tensor, H: torch.Tensor, hyps: torch.Tensor):
-        """Source coordinates of the frustum points: x, y (B, D, h, w), and with 2D points
-        their offsets (B, P, 2, h, w) and softmax weights (B, P, h, w) (else None, None)."""
+    def frustum_points(self, raw: torch.Tensor, hyps: torch.Tensor):
+        """The frustum points of the head output ``raw``: reference coordinates u, v (B, h, w)
+        (or :func:`pixel_grid`'s without 3D offsets) and depths (B, D, h, w), and with 2D points
+        their source offsets (B, P, 2, h, w) and softmax weights (B, P, h, w) (else None, None)."""
         B, D, h, w = hyps.shape
         u, v = pixel_grid(h, w, hyps.device)
         depth = hyps.float()
@@ -223,12 +243,18 @@ class PSS(nn.Module):
             v = v + self.max_shift_px * shift[:, 1]
             depth = (depth + (self.max_shift_planes * shift[:, 2] * spacing)[:, None]).clamp(min=1e-3)
             k = 3
-        x, y = project(H, u[:, None], v[:, None], depth)  # (B, D, h, w)
         if not self.use_2d:
-            return x, y, None, None
+            return u, v, depth, None, None
         P = self.points
         off = self.max_offset_px * torch.tanh(raw[:, k:k + 2 * P]).view(B, P, 2, h, w)
-        return x, y, off, torch.softmax(raw[:, k + 2 * P:k + 3 * P], 1)
+        return u, v, depth, off, torch.softmax(raw[:, k + 2 * P:k + 3 * P], 1)
+
+    def sample_points(self, raw: torch.Tensor, H: torch.Tensor, hyps: torch.Tensor):
+        """Source coordinates of the frustum points: x, y (B, D, h, w), and with 2D points
+        their offsets (B, P, 2, h, w) and softmax weights (B, P, h, w) (else None, None)."""
+        u, v, depth, off, weights = self.frustum_points(raw, hyps)
+        x, y = project(H, u[:, None], v[:, None], depth)  # (B, D, h, w)
+        return x, y, off, weights
 
     def sample_source(self, ref: torch.Tensor, src: torch.Tensor, H: torch.Tensor, hyps: torch.Tensor,
                       centre: torch.Tensor):

@@ -104,7 +104,31 @@ def homography_warp(src_feat: torch.Tensor, H: torch.Tensor, hyps: torch.Tensor)
     src_feat: (B, C, h, w); H: (B, 4, 4) from :func:`ref_to_src`; hyps: (B, D, h, w).
     Returns (B, C, D, h, w).
     """
-    h, w = hyps.shape[-2:]
-    u, v = pixel_grid(h, w, hyps.device)
-    x, y = project(H, u[:, None], v[:, None], hyps.float())
-    return sample(src_feat, x, y)
+    u, v = pixel_grid(*hyps.shape[-2:], hyps.device)
+    return warp_points(src_feat, H, u, v, hyps)
+
+
+def warp_points(feat: torch.Tensor, H: torch.Tensor, u: torch.Tensor, v: torch.Tensor, depth: torch.Tensor,
+                off: torch.Tensor | None = None, weights: torch.Tensor | None = None) -> torch.Tensor:
+    """Source features at reference points ``(u, v, depth)``, each sampled at P 2D offsets in
+    the source and mixed with per-pixel weights: ``sum_p weights_p sample(feat, project(H, u,
+    v, depth) + off_p)`` (PSS's ``Y_i``; without ``off``, plain warping).
+
+    feat: (B, C, hs, ws); H: (B, 4, 4); u, v: reference pixel coordinates broadcastable to
+    (B, h, w) (e.g. :func:`pixel_grid`'s); depth: (B, D, h, w); off: (B, P, 2, h, w) source
+    pixels; weights: (B, P, h, w). Returns (B, C, D, h, w) float32, zero outside the source.
+    Without autograd on a CPU, one compiled pass (:mod:`.warping_cpu`).
+    """
+    if feat.device.type == "cpu" and not torch.is_grad_enabled():
+        from .warping_cpu import warp_points_cpu  # numba compiles on first use
+
+        return warp_points_cpu(feat, rays(H, u, v), H[:, :3, 3].float(), depth.float(), off, weights)
+    x, y = project(H, u[:, None], v[:, None], depth.float())
+    if off is None:
+        return sample(feat, x, y)
+    # one 2D point at a time: their stack would be the largest tensor here
+    vol = None
+    for p in range(off.shape[1]):
+        s = sample(feat, x + off[:, p, 0, None], y + off[:, p, 1, None]) * weights[:, p, None, None]
+        vol = s if vol is None else vol + s
+    return vol
