@@ -87,7 +87,7 @@ class DensifyOptions:
     # model/zncc.py); None: the weights' own (the shipped default's: 10, stage 1's at half
     # resolution, since session 28); 0: off. Held-out family-B crops MAE 1.377 -> 1.241 m at 3
     # views, 1.497 -> 1.231 m at 5 (bench/zncc_prior.py); densify of the B rig flight's 40 photos
-    # 105 s without it, 154 s with it at full resolution (bench/densify_speed.py --workspace)
+    # 1.2-1.3x longer with it (bench/densify_speed.py --workspace: 72-87 s -> 94-103 s)
     zncc_weight: float | None = None
     precision: str = "auto"
     volume_mb: float | None = 128.0

@@ -145,7 +145,7 @@ class CostRegularization(nn.Module):
 
 def _upsample2_add(base: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     """``base`` plus ``x`` upsampled trilinearly to its size (2x: sizes are multiples of 4);
-    without autograd on a CPU compiled (:mod:`.layers_cpu`), 4x faster than torch's."""
+    without autograd on a CPU compiled (:mod:`.layers_cpu`), 3-7x faster than torch's."""
     if x.device.type == "cpu" and not torch.is_grad_enabled():
         from .layers_cpu import upsample2_add  # numba compiles on first use
 

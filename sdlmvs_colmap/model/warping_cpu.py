@@ -5,9 +5,11 @@ grid_sample's [-1, 1] grid, samples each 2D point into its own volume and mixes 
 grid_sample alone was the largest cost of a densify forward pass (1.9 of 6.6 s a map). Here
 each row of a plane is projected, offset, sampled from channels-last features (the four
 corners' channels are contiguous) and mixed while it is in cache, and only the mixed volume
-is written. The samples are the torch path's to float32 rounding (``tests/test_warping.py``);
-the differences come from grid_sample's coordinate normalisation. Loops are laid out for LLVM
-to vectorise, as in :mod:`.zncc_cpu`; planes run in parallel on torch's thread count.
+is written (or, for PSS's streamed variance, only added into its sums:
+:func:`accumulate_points_cpu`). The samples are the torch path's to float32 rounding
+(``tests/test_pss.py``); the differences come from grid_sample's coordinate normalisation.
+Loops are laid out for LLVM to vectorise, as in :mod:`.zncc_cpu`; planes run in parallel on
+torch's thread count.
 """
 from __future__ import annotations
 
