@@ -4,15 +4,15 @@ torch's trilinear interpolation took 0.4 s of a 4.3 s densify forward pass on th
 (about 6 ns an output element, bf16 or float32). :func:`upsample2_add` does the U-Net's
 exact 2x case as three separable linear passes, the last one adding into the skip volume,
 in float32 (torch rounds a bf16 input's interpolation to bf16; this does not). Planes of the
-channels run in parallel on torch's thread count, as in :mod:`.zncc_cpu`.
+channels run in parallel on torch's thread count (:mod:`.cpu_threads`).
 """
 from __future__ import annotations
-
-from concurrent.futures import ThreadPoolExecutor
 
 import numba
 import numpy as np
 import torch
+
+from .cpu_threads import run_threads, thread_slices
 
 
 @numba.njit(cache=True, nogil=True)
@@ -61,12 +61,6 @@ def upsample2_add(base: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     out = base.detach().float().contiguous().clone()
     src = x.detach().float().contiguous()
     B, C = x.shape[:2]
-    parts = np.array_split(np.arange(C), min(torch.get_num_threads(), C))
-    jobs = [(src[b, p[0]:p[-1] + 1].numpy(), out[b, p[0]:p[-1] + 1].numpy()) for b in range(B) for p in parts]
-    if len(parts) == 1:
-        for job in jobs:
-            upsample2_add_channels(*job)
-    else:  # the kernel releases the GIL
-        with ThreadPoolExecutor(len(parts)) as pool:
-            list(pool.map(lambda job: upsample2_add_channels(*job), jobs))
+    run_threads(upsample2_add_channels,
+                [(src[b, s].numpy(), out[b, s].numpy()) for b in range(B) for s in thread_slices(C)])
     return out

@@ -51,7 +51,7 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 
-from .warping import homography_warp, pixel_grid, project, rays, sample, warp_points
+from .warping import homography_warp, pixel_grid, project, sample, warp_points
 
 
 class PSS(nn.Module):
@@ -123,12 +123,9 @@ class PSS(nn.Module):
         """``Y_i`` (B, C, D, h, w), its view logit (B, h, w) or None (plain warping), and with
         ``visibility`` where the frustum points land inside the source (B, 1, D, h, w), 1.0 /
         0.0 (else None). ``raw``: the head's output if already predicted."""
-        if self.mode == "off":
-            u, v = pixel_grid(*hyps.shape[-2:], hyps.device)
-            depth, off, pw = hyps.float(), None, None
-        else:
-            raw = self.predict(ref, src, H, centre) if raw is None else raw
-            u, v, depth, off, pw = self.frustum_points(raw, hyps)
+        if self.mode != "off" and raw is None:
+            raw = self.predict(ref, src, H, centre)
+        u, v, depth, off, pw = self.frustum_points(raw, hyps)
         vol = warp_points(src, H, u, v, depth, off, pw)
         seen = None
         if self.visibility:
@@ -163,16 +160,13 @@ class PSS(nn.Module):
         weights need only the (2D) heads, so ``F^_1``, the sum and the sum of squares of the
         ``Y_i`` are accumulated one source at a time (with ``visibility``, the count of the
         views that see each point and the sum of their weights too)."""
-        compiled = ref.device.type == "cpu" and not self.visibility
-        if self.mode == "off" and not self.visibility:  # plain warping: nothing to stream
-            if compiled:
-                return self._accumulated(ref, srcs, Hs, hyps, [None] * len(srcs), None)
-            return _variance(ref[:, :, None], (homography_warp(src, H, hyps) for src, H in zip(srcs, Hs)),
-                             len(srcs) + 1)
         raws = [None if self.mode == "off" else self.predict(ref, src, H, centre) for src, H in zip(srcs, Hs)]
         w = self._weights(ref, [None if r is None else r[:, -1] for r in raws])
-        if compiled:
+        if ref.device.type == "cpu" and not self.visibility:
             return self._accumulated(ref, srcs, Hs, hyps, raws, w)
+        if self.mode == "off" and not self.visibility:  # plain warping: nothing to stream
+            return _variance(ref[:, :, None], (homography_warp(src, H, hyps) for src, H in zip(srcs, Hs)),
+                             len(srcs) + 1)
         fused = total = sq = count = wsum = None
         for i, (src, H) in enumerate(zip(srcs, Hs), start=1):
             vol, _, seen = self._source(ref, src, H, hyps, centre, raws[i - 1])
@@ -194,9 +188,7 @@ class PSS(nn.Module):
             del vol
         if wsum is not None:
             fused.div_(wsum)  # renormalised over the views that see the point
-        n = count if count is not None else len(srcs) + 1
-        mean = total.add_(fused).div_(n)
-        return sq.addcmul_(fused, fused).div_(n).addcmul_(mean, mean, value=-1)
+        return _variance_of_sums(total, sq, fused, count if count is not None else len(srcs) + 1)
 
     def _accumulated(self, ref, srcs, Hs, hyps, raws, w) -> torch.Tensor:
         """:meth:`_streamed` on a CPU without visibility: each source's samples go straight
@@ -209,18 +201,9 @@ class PSS(nn.Module):
         total, sq = torch.zeros(shape), torch.zeros(shape)
         fused = None if w is None else (ref.float()[:, :, None] * w[:, 0, None, None]).expand(shape).contiguous()
         for i, (src, H, raw) in enumerate(zip(srcs, Hs, raws), start=1):
-            if raw is None:
-                u, v = pixel_grid(*hyps.shape[-2:], hyps.device)
-                depth, off, pw = hyps.float(), None, None
-            else:
-                u, v, depth, off, pw = self.frustum_points(raw, hyps)
-            accumulate_points_cpu(src, rays(H, u, v), H[:, :3, 3].float(), depth, off, pw, total, sq,
+            accumulate_points_cpu(src, H, *self.frustum_points(raw, hyps), total, sq,
                                   fused, None if w is None else w[:, i])
-        if fused is None:
-            fused = ref.float()[:, :, None]
-        n = len(srcs) + 1
-        mean = total.add_(fused).div_(n)
-        return sq.addcmul_(fused, fused).div_(n).addcmul_(mean, mean, value=-1)
+        return _variance_of_sums(total, sq, ref.float()[:, :, None] if fused is None else fused, len(srcs) + 1)
 
     def predict(self, ref: torch.Tensor, src: torch.Tensor, H: torch.Tensor, centre: torch.Tensor) -> torch.Tensor:
         """Raw head output (B, n_out, h, w) from the source aligned at ``centre``; the last
@@ -228,10 +211,11 @@ class PSS(nn.Module):
         aligned = homography_warp(src, H, centre[:, None])[:, :, 0]
         return self.head(torch.cat([ref, aligned], 1)).float()
 
-    def frustum_points(self, raw: torch.Tensor, hyps: torch.Tensor):
+    def frustum_points(self, raw: torch.Tensor | None, hyps: torch.Tensor):
         """The frustum points of the head output ``raw``: reference coordinates u, v (B, h, w)
         (or :func:`pixel_grid`'s without 3D offsets) and depths (B, D, h, w), and with 2D points
-        their source offsets (B, P, 2, h, w) and softmax weights (B, P, h, w) (else None, None)."""
+        their source offsets (B, P, 2, h, w) and softmax weights (B, P, h, w) (else None, None).
+        With ``mode`` "off" (plain warping) ``raw`` is unused: None."""
         B, D, h, w = hyps.shape
         u, v = pixel_grid(h, w, hyps.device)
         depth = hyps.float()
@@ -402,6 +386,13 @@ class _GroupCorrelation(torch.autograd.Function):
 def _group_mean(x: torch.Tensor, groups: int) -> torch.Tensor:
     """(B, C, ...) -> (B, G, ...): the mean over each group of C / G channels."""
     return x.unflatten(1, (groups, -1)).mean(2)
+
+
+def _variance_of_sums(total: torch.Tensor, sq: torch.Tensor, fused: torch.Tensor, n) -> torch.Tensor:
+    """Variance over ``n`` views (a number or a per-point count) from the sum and the sum of
+    squares of the source volumes and the mixed reference ``fused``; total and sq are reused."""
+    mean = total.add_(fused).div_(n)
+    return sq.addcmul_(fused, fused).div_(n).addcmul_(mean, mean, value=-1)
 
 
 def _variance(first: torch.Tensor, ys, n: int) -> torch.Tensor:

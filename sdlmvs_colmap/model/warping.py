@@ -122,7 +122,7 @@ def warp_points(feat: torch.Tensor, H: torch.Tensor, u: torch.Tensor, v: torch.T
     if feat.device.type == "cpu" and not torch.is_grad_enabled():
         from .warping_cpu import warp_points_cpu  # numba compiles on first use
 
-        return warp_points_cpu(feat, rays(H, u, v), H[:, :3, 3].float(), depth.float(), off, weights)
+        return warp_points_cpu(feat, H, u, v, depth, off, weights)
     x, y = project(H, u[:, None], v[:, None], depth.float())
     if off is None:
         return sample(feat, x, y)

@@ -9,16 +9,18 @@ is written (or, for PSS's streamed variance, only added into its sums:
 :func:`accumulate_points_cpu`). The samples are the torch path's to float32 rounding
 (``tests/test_pss.py``); the differences come from grid_sample's coordinate normalisation.
 Loops are laid out for LLVM to vectorise, as in :mod:`.zncc_cpu`; planes run in parallel on
-torch's thread count.
+torch's thread count (:mod:`.cpu_threads`).
 """
 from __future__ import annotations
-
-from concurrent.futures import ThreadPoolExecutor
 
 import numba
 import numpy as np
 import torch
 import torch.nn.functional as F
+
+from .cpu_threads import run_threads, thread_slices
+from .cpu_threads import to_numpy as _np
+from .warping import rays
 
 _F0, _F1 = np.float32(0), np.float32(1)
 
@@ -88,50 +90,38 @@ def sample_planes(src, Hs, Ws, ray, t, depth, off, weights, out, sq, fused, view
                         fused[c, d, yy, x] += view[yy, x] * acc[x, c]
 
 
-def warp_points_cpu(feat: torch.Tensor, ray: list[torch.Tensor], t: torch.Tensor, depth: torch.Tensor,
+def warp_points_cpu(feat: torch.Tensor, H: torch.Tensor, u: torch.Tensor, v: torch.Tensor, depth: torch.Tensor,
                     off: torch.Tensor | None, weights: torch.Tensor | None) -> torch.Tensor:
-    """The body of :func:`~.warping.warp_points` on CPU tensors: feat (B, C, hs, ws); ray: the
-    three (B, h, w) rows of :func:`~.warping.rays` (any broadcastable shape); t: (B, 3);
-    depth: (B, D, h, w); off: (B, P, 2, h, w) and weights (B, P, h, w), or None for one point
-    at offset 0 and weight 1. Returns (B, C, D, h, w) float32."""
-    B, C = feat.shape[:2]
-    out = torch.empty(B, C, *depth.shape[-3:])
-    _run(feat, ray, t, depth, off, weights, out, None, None, None)
+    """:func:`~.warping.warp_points` on CPU tensors (arguments there). Returns (B, C, D, h, w)
+    float32."""
+    out = torch.empty(*feat.shape[:2], *depth.shape[-3:])
+    _run(feat, H, u, v, depth, off, weights, out, None, None, None)
     return out
 
 
-def accumulate_points_cpu(feat, ray, t, depth, off, weights, total: torch.Tensor, sq: torch.Tensor,
+def accumulate_points_cpu(feat, H, u, v, depth, off, weights, total: torch.Tensor, sq: torch.Tensor,
                           fused: torch.Tensor | None = None, view: torch.Tensor | None = None) -> None:
     """PSS's streamed variance sums without the volume: ``total += Y``, ``sq += Y^2`` and, with
     ``fused``, ``fused += view Y``, for Y = :func:`warp_points_cpu` of the same arguments.
     total, sq, fused: (B, C, D, h, w) contiguous float32, written in place; view: (B, h, w)."""
-    _run(feat, ray, t, depth, off, weights, total, sq, fused, view)
+    _run(feat, H, u, v, depth, off, weights, total, sq, fused, view)
 
 
-def _run(feat, ray, t, depth, off, weights, out, sq, fused, view) -> None:
+def _run(feat, H, u, v, depth, off, weights, out, sq, fused, view) -> None:
     B, C = feat.shape[:2]
     D, h, w = depth.shape[-3:]
     mode = 0 if sq is None else 1 if fused is None else 2
     if off is None:
         off, weights = torch.zeros(B, 1, 2, h, w), torch.ones(B, 1, h, w)
-    ray = torch.stack([r.expand(B, h, w) for r in ray], 1)
+    ray = torch.stack([r.expand(B, h, w) for r in rays(H, u, v)], 1)
+    t = H[:, :3, 3]
     src = F.pad(feat.detach().float(), (1, 1, 1, 1)).permute(0, 2, 3, 1)  # (B, hs + 2, ws + 2, C)
     Hs, Ws = feat.shape[-2:]
-    dummy = np.zeros((1, 1, 1, 1), np.float32)
+    unused = np.zeros((1, 1, 1, 1), np.float32)  # sq, fused and view in mode 0
     for b in range(B):
         args = (_np(src[b]).reshape(-1, C), Hs, Ws, _np(ray[b]), _np(t[b]))
         planes, o, wts = _np(depth[b].expand(D, h, w)), _np(off[b]), _np(weights[b])
-        dst = [a[b].numpy() if a is not None else dummy for a in (out, sq, fused)]
-        v = _np(view[b]) if view is not None else dummy[0, 0]
-        parts = np.array_split(np.arange(D), min(torch.get_num_threads(), D))
-        jobs = [(*args, planes[p[0]:p[-1] + 1], o, wts,
-                 *(a[:, p[0]:p[-1] + 1] if a is not dummy else a for a in dst), v, mode) for p in parts]
-        if len(jobs) == 1:
-            sample_planes(*jobs[0])
-        else:  # the kernel releases the GIL: planes split between torch's thread count of threads
-            with ThreadPoolExecutor(len(jobs)) as pool:
-                list(pool.map(lambda job: sample_planes(*job), jobs))
-
-
-def _np(x: torch.Tensor) -> np.ndarray:
-    return x.detach().float().contiguous().numpy()
+        dst = [a[b].numpy() if a is not None else unused for a in (out, sq, fused)]
+        v = _np(view[b]) if view is not None else unused[0, 0]
+        run_threads(sample_planes, [(*args, planes[s], o, wts, *(a[:, s] if a is not unused else a for a in dst),
+                                     v, mode) for s in thread_slices(D)])

@@ -7,20 +7,18 @@ and scored while it is in cache. The scores are the torch version's to float32 r
 division and index arithmetic in one loop, the gathers in another, masks as 0/1 floats (as
 one branchy, mixed-precision loop the warp stayed scalar and ran 3x slower). Sources of one
 size only (zncc_volume falls back to torch otherwise). Planes run in parallel on
-torch's thread count (Python threads: the kernel releases the GIL; numba's own threading
-layer fought torch's OpenMP for the cores); each plane's sums are its own, so the result
-does not depend on the thread count.
+torch's thread count (:mod:`.cpu_threads`).
 """
 from __future__ import annotations
 
 import math
-from concurrent.futures import ThreadPoolExecutor
-
 import numba
 import numpy as np
 import torch
 import torch.nn.functional as F
 
+from .cpu_threads import run_threads, thread_slices
+from .cpu_threads import to_numpy as _np
 from .warping import pixel_grid, rays
 
 _F0, _F1 = np.float32(0), np.float32(1)
@@ -148,15 +146,5 @@ def zncc_volume_cpu(ref: torch.Tensor, mu_r: torch.Tensor, var_r: torch.Tensor, 
         args = (_np(F.pad(ref[b].float(), (R, R))), _np(mu_r[b]), _np(var_r[b]), _np(inv_n),
                 _np(src.flatten(1)), src.shape[-2] - 2, src.shape[-1] - 2, _np(ray), _np(t))
         planes, dst = _np(hyps[b]), out[b].numpy()
-        parts = np.array_split(np.arange(D), min(torch.get_num_threads(), D))
-        jobs = [(*args, planes[p[0]:p[-1] + 1], H // h, window, eps, dst[p[0]:p[-1] + 1]) for p in parts]
-        if len(jobs) == 1:
-            zncc_planes(*jobs[0])
-        else:  # the kernel releases the GIL: torch's thread count, planes split between threads
-            with ThreadPoolExecutor(len(jobs)) as pool:
-                list(pool.map(lambda job: zncc_planes(*job), jobs))
+        run_threads(zncc_planes, [(*args, planes[s], H // h, window, eps, dst[s]) for s in thread_slices(D)])
     return out
-
-
-def _np(x: torch.Tensor) -> np.ndarray:
-    return x.detach().float().contiguous().numpy()
