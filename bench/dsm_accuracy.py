@@ -100,18 +100,15 @@ def build_gt_workspace(work: Path, flight: Path, truth: dict, opts, depth_scale:
     return ws
 
 
-def inner_footprint_mask(truth: dict, gt_tif: Path, out_tif: Path, min_cover: int) -> Path:
-    """uint8 raster on the GT grid: 1 where >= min_cover cameras see the GT surface point."""
+def camera_cover(truth: dict, transform, heights: np.ndarray) -> np.ndarray:
+    """(rows, cols) count of the truth's cameras whose frame holds each cell's point at
+    ``heights`` (the GT surface; occlusion ignored), on the grid of ``transform``."""
     import rasterio
 
-    with rasterio.open(gt_tif) as ds:
-        gt = ds.read(1).astype(np.float64)
-        profile = ds.profile
-        rows, cols = np.mgrid[0:ds.height, 0:ds.width]
-        xs, ys = rasterio.transform.xy(ds.transform, rows.ravel(), cols.ravel())
-        valid = gt != ds.nodata
+    rows, cols = np.mgrid[0:heights.shape[0], 0:heights.shape[1]]
+    xs, ys = rasterio.transform.xy(transform, rows.ravel(), cols.ravel())
     off = np.asarray(truth["offset"], np.float64)
-    pts = np.column_stack([np.asarray(xs) - off[0], np.asarray(ys) - off[1], gt.ravel() - off[2]])
+    pts = np.column_stack([np.asarray(xs) - off[0], np.asarray(ys) - off[1], heights.ravel() - off[2]])
     cover = np.zeros(len(pts), np.int32)
     for im in truth["images"]:
         K, T = np.array(im["K"]), np.array(im["cam_from_world"])
@@ -120,7 +117,19 @@ def inner_footprint_mask(truth: dict, gt_tif: Path, out_tif: Path, min_cover: in
             u = K[0, 0] * pc[:, 0] / pc[:, 2] + K[0, 2]
             v = K[1, 1] * pc[:, 1] / pc[:, 2] + K[1, 2]
         cover += (pc[:, 2] > 0) & (u >= 0) & (u <= im["width"] - 1) & (v >= 0) & (v <= im["height"] - 1)
-    mask = ((cover.reshape(gt.shape) >= min_cover) & valid).astype(np.uint8)
+    return cover.reshape(heights.shape)
+
+
+def inner_footprint_mask(truth: dict, gt_tif: Path, out_tif: Path, min_cover: int) -> Path:
+    """uint8 raster on the GT grid: 1 where >= min_cover cameras see the GT surface point."""
+    import rasterio
+
+    with rasterio.open(gt_tif) as ds:
+        gt = ds.read(1).astype(np.float64)
+        profile = ds.profile
+        cover = camera_cover(truth, ds.transform, gt)
+        valid = gt != ds.nodata
+    mask = ((cover >= min_cover) & valid).astype(np.uint8)
     profile.update(dtype="uint8", nodata=None, count=1)
     with rasterio.open(out_tif, "w", **profile) as dst:
         dst.write(mask, 1)

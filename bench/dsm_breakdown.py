@@ -10,15 +10,22 @@ than that come off, slopes stay), else "ground"; and by the DSM's mask: nodata, 
 filled, or measured by the DSM's support cloud only (nearest cell). Per class and state: share, share within 1 m, median |dz| and mean dz.
 Raised cells are split once more by the truth's roughness (standard deviation over
 ``--rough-window`` cells): "raised_smooth" (below ``--rough`` metres: roofs) and
-"raised_rough" (canopies, roof edges, small structures). Prints JSON.
+"raised_rough" (canopies, roof edges, small structures). ``by_cover`` splits the cells once
+more by how many photos hold the true surface point in their frame (``flight/truth.json``'s
+cameras, occlusion ignored, as the inner footprint's ``--min-cover`` counts them): the
+footprint's rim, seen by a few tilted photos from far, against its core. Prints JSON.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from dsm_accuracy import camera_cover  # noqa: E402
 
 
 def _onto(path: Path, grid, resampling) -> np.ndarray:
@@ -41,6 +48,9 @@ def _stats(dz: np.ndarray, n_class: int) -> dict:
         return {"share": share, "within_1m": 0.0 if dz.size else None, "median_abs_dz": None, "mean_dz": None}
     return {"share": share, "within_1m": float(np.mean(np.abs(d) < 1.0)),
             "median_abs_dz": float(np.median(np.abs(d))), "mean_dz": float(np.mean(d))}
+
+
+COVER_BANDS = ((0, 4), (5, 7), (8, 11), (12, 19), (20, None))
 
 
 def breakdown(work: Path, dsm: Path, raised_m: float = 2.5, ground_window_m: float = 40.0,
@@ -76,6 +86,25 @@ def breakdown(work: Path, dsm: Path, raised_m: float = 2.5, ground_window_m: flo
                            ("supported", state == 3)):
             row[sname] = _stats(dz[cls & sel], n)
         out[name] = row
+    truth_json = work / "flight" / "truth.json"
+    if truth_json.exists():
+        with rasterio.open(work / "flight" / "dsm_gt.tif") as gt:
+            cover = camera_cover(json.loads(truth_json.read_text()), gt.transform, np.where(np.isfinite(g), g, 0.0))
+        ok = np.abs(np.where(np.isfinite(pred - g), pred - g, np.inf)) < 1.0
+        bands = {}
+        for lo, hi in COVER_BANDS:
+            sel = region & (cover >= lo) & ((cover <= hi) if hi is not None else True)
+            n = int(sel.sum())
+            if n == 0:
+                continue
+            bands[f"{lo}-{hi}" if hi is not None else f"{lo}+"] = {
+                "share": n / max(int(region.sum()), 1), "within_1m": float(ok[sel].mean()),
+                "measured": float(np.isin(state[sel], (1, 3)).mean()),
+                "measured_within_1m": float(ok[sel & np.isin(state, (1, 3))].mean()) if (sel & np.isin(state, (1, 3))).any() else None,
+                "filled_within_1m": float(ok[sel & (state == 2)].mean()) if (sel & (state == 2)).any() else None,
+                "raised": float(raised[sel].mean()),
+                "raised_within_1m": float(ok[sel & raised].mean()) if (sel & raised).any() else None}
+        out["by_cover"] = bands
     return out
 
 

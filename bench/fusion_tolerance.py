@@ -3,14 +3,14 @@
     nice -n 5 .venv/bin/python bench/fusion_tolerance.py --work /tmp/e2e/A_rig [/tmp/e2e/A_rig_obl ...]
         [--max-rel-depth 0.01 0.005] [--max-reproj 1.0 0.5] [--max-rel-sigma off 0.005]
         [--two-view-sigma off 0.002] [--sigma-weight-floor off 0.1] [--percentile 75 90]
-        [--min-confidence-weight 0.05 1] [--fill-terrain off 80]
+        [--min-confidence-weight 0.05 1] [--fill-terrain off 80] [--gsd-factor 2 1.5]
 
 For each WORK (an ``end_to_end.py --work`` folder: ``flight/`` with the truth, ``out/`` with
 the densified workspace) and each combination, the product's own ``fuse`` and ``make_dsm``
 run as ``reconstruct`` runs them (the same ``FusionOptions`` for both, the other fields at
 their defaults; each cloud makes one DSM per ``--sigma-weight-floor``, ``--percentile`` and
-``--min-confidence-weight`` and ``--fill-terrain`` (``fill_terrain_window_m``; off = None),
-the ``DsmOptions`` fields of those names) into ``WORK/fusion_tolerance/``, and the DSM is scored like
+``--min-confidence-weight``, ``--fill-terrain`` (``fill_terrain_window_m``; off = None) and
+``--gsd-factor``, the ``DsmOptions`` fields of those names) into ``WORK/fusion_tolerance/``, and the DSM is scored like
 ``end_to_end.py`` scores ``out/dsm.tif`` (completeness@1 m, median |dz| over the inner
 footprint), with the cloud's unfilled 90th-percentile grid beside it. No network runs.
 ``bench/completeness.py`` sweeps the other fusion switches on the grid only. Tune on family A;
@@ -46,6 +46,8 @@ def main() -> None:
     ap.add_argument("--buffer", type=float, default=2.0, help="as end_to_end.py --buffer")
     ap.add_argument("--fill-terrain", nargs="+", default=["80"],
                     help="DsmOptions.fill_terrain_window_m (m); off = None (hole planes only)")
+    ap.add_argument("--gsd-factor", type=float, nargs="+", default=[2.0],
+                    help="DsmOptions.gsd_factor: the DSM cell in depth-map GSDs")
     ap.add_argument("--min-cover", type=int, default=3, help="as end_to_end.py --min-cover")
     args = ap.parse_args()
 
@@ -76,18 +78,19 @@ def main() -> None:
             ply = dest / f"fused_{tag}.ply"
             fuse(out, ply, opts)
             grid = cloud_grid_vs_dsm(read_ply(ply).xyz + offset, flight / "dsm_gt.tif", mask=mask)
-            for floor, pct, cmin, terrain in itertools.product(args.sigma_weight_floor, args.percentile,
-                                                               args.min_confidence_weight, args.fill_terrain):
-                tif = dest / f"dsm_{tag}_{floor}_{pct:g}_{cmin:g}_{terrain}.tif"
+            for floor, pct, cmin, terrain, factor in itertools.product(
+                    args.sigma_weight_floor, args.percentile, args.min_confidence_weight, args.fill_terrain,
+                    args.gsd_factor):
+                tif = dest / f"dsm_{tag}_{floor}_{pct:g}_{cmin:g}_{terrain}_{factor:g}.tif"
                 window = None if terrain == "off" else float(terrain)
                 make_dsm(out, tif, DsmOptions(points=ply, fusion=opts, percentile=pct, min_confidence_weight=cmin,
                                               sigma_weight_floor_m=None if floor == "off" else float(floor),
-                                              fill_terrain_window_m=window))
+                                              fill_terrain_window_m=window, gsd_factor=factor))
                 dsm = eval_dsm(tif, flight / "dsm_gt.tif", EvalOptions(mask=mask, buffer_m=args.buffer))
                 runs.append({"work": str(work), "weights": weights, "max_rel_depth": rel, "max_reproj_px": reproj,
                              "max_rel_sigma": sigma, "two_view_max_rel_sigma": two_view,
                              "sigma_weight_floor_m": None if floor == "off" else float(floor), "percentile": pct,
-                             "min_confidence_weight": cmin, "fill_terrain_window_m": window,
+                             "min_confidence_weight": cmin, "fill_terrain_window_m": window, "gsd_factor": factor,
                              "seconds": round(time.perf_counter() - t, 1),
                              "dsm": {k: dsm[k] for k in ("completeness_1m", "median_abs_dz", "mean_dz")},
                              "grid90": {k: grid[k] for k in ("completeness_1m", "median_abs_dz")}})

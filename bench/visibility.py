@@ -18,6 +18,11 @@ and for each class the JSON gives:
   (geometric) depth at the cell agrees with it to the same tolerance, and whose raw depth
   lies beyond it (farther along the ray: the cell put on what stands behind it), also for
   the class's raised cells that the DSM fills and those it measures.
+``by_cover`` splits the cells by how many photos hold them in their frame (occlusion
+ignored, ``dsm_accuracy.camera_cover``, the count the inner footprint thresholds): per band,
+its share, the shares of its cells that 0-1, 2 and 3+ photos actually see, and the DSM
+within 1 m over the band and over its 3+ cells. The footprint's rim (few frames, all of
+them tilted and far) is where occlusion hides the most.
 No network runs, and no 2 m edge buffer (``end_to_end.py`` trims one), so ``within_1m`` is
 not its completeness. A fused point needs two photos, so the "0-1" class is filling's alone.
 """
@@ -59,8 +64,8 @@ def visibility(work: Path, dsm: Path, rel: float = 0.01, min_cover: int = 3) -> 
     from rasterio.enums import Resampling
     from scipy import ndimage
 
-    from dsm_accuracy import inner_footprint_mask
-    from dsm_breakdown import _onto
+    from dsm_accuracy import camera_cover, inner_footprint_mask
+    from dsm_breakdown import COVER_BANDS, _onto
     from slab_depth import dsm_raycast
 
     from sdlmvs_colmap.workspace import open_workspace
@@ -128,6 +133,17 @@ def visibility(work: Path, dsm: Path, rel: float = 0.01, min_cover: int = 3) -> 
             "photos_raised_filled": photos(cls & raised & filled),
             "photos_raised_measured": photos(cls & raised & measured),
         }
+    cover = camera_cover(truth_json, transform, surface)[rows, cols]
+    out["by_cover"] = {}
+    for lo, hi in COVER_BANDS:
+        band = (cover >= lo) & ((cover <= hi) if hi is not None else True)
+        if not band.any():
+            continue
+        seen3 = band & (seen >= 3)
+        out["by_cover"][f"{lo}-{hi}" if hi is not None else f"{lo}+"] = {
+            "share": float(band.mean()), "within_1m": float(ok[band].mean()),
+            **{f"seen_{name}": float(((seen >= a) & (seen <= b))[band].mean()) for name, a, b in CLASSES},
+            "within_1m_seen_3+": float(ok[seen3].mean()) if seen3.any() else None}
     return out
 
 

@@ -27,6 +27,7 @@ from .atomic import atomic_path, write_json
 from .errors import SdlmvsError
 from .io import whu
 from .model import SDLMVS, SDLMVSConfig
+from .model.augment import load_texture_photos
 from .model.data import DataOptions, WhuDataset
 from .model.layers import cpu_has_fast_bf16
 from .model.memory import reuse_freed_buffers
@@ -58,6 +59,7 @@ class TrainOptions:
     slab_range_prob: float = 0.0     # per-pixel scene-slab ranges (model/data.py)
     randomize: float = 0.0           # per-view effect probability of model/augment.py (0 = off)
     retexture: float = 0.0           # per-sample probability of a world-space retexture (model/augment.py)
+    texture_photos: str | None = None  # folder of photos the retexture lays over the scene; None: procedural
     sigma_weight: float = 0.0        # weight of the DHD sigma calibration term (sigma_calibration_loss)
     # autocast: "auto" = bf16 where the hardware has it (CPU AMX/AVX-512-BF16, CUDA), else fp32;
     # "fp16" = CUDA AMP with a gradient scaler
@@ -320,15 +322,17 @@ def train(data: str | os.PathLike | list, out_dir: str | os.PathLike, options: T
         o.views, tuple(o.crop), True, True, o.seed, min_views=o.min_views,
         scale_range=tuple(o.scale_range) if o.scale_range else None,
         colmap_range_prob=o.colmap_range_prob, randomize=o.randomize, slab_range_prob=o.slab_range_prob,
-        retexture=o.retexture, cache_mb=o.cache_mb), train_samples)
+        retexture=o.retexture, cache_mb=o.cache_mb,
+        texture_photos=load_texture_photos(o.texture_photos) if o.texture_photos and o.retexture > 0 else ()),
+        train_samples)
     # validation stays at the WHU setting (fewest views, camera-file ranges) so runs compare
     val_set = WhuDataset(roots[0], DataOptions(o.min_views or o.views, tuple(o.val_crop), False, False, o.seed),
                          val_samples) if val_samples else None
     logger.info("training on %d samples (%d held out), %s views, crop %s, device %s, %s, randomize %g, "
-                "retexture %g",
+                "retexture %g%s",
                 len(train_set), len(val_samples),
                 f"{o.min_views}-{o.views}" if o.min_views else o.views, o.crop, device, precision, o.randomize,
-                o.retexture)
+                o.retexture, f" ({len(train_set.options.texture_photos)} photos)" if train_set.options.texture_photos else "")
 
     def save():
         payload = {"config": config.to_dict(), "model": model.state_dict(),

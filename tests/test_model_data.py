@@ -133,6 +133,66 @@ def test_world_texture_is_a_function_of_the_world_point():
     assert (again == factor).all()
 
 
+def _photo(h: int = 96, w: int = 128) -> np.ndarray:
+    """A colourful test "photo": stripes, a gradient and a red square, float32 RGB in [0, 1]."""
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    img = np.stack([0.5 + 0.4 * np.sin(xx / 3), yy / h, 0.5 + 0.4 * np.cos((xx + yy) / 5)], -1)
+    img[10:30, 10:30] = (1.0, 0.0, 0.0)
+    return img.astype(np.float32)
+
+
+def test_photo_texture_is_a_function_of_the_world_point():
+    from sdlmvs_colmap.model.augment import photo_texture
+
+    rng = np.random.default_rng(0)
+    yy, xx = np.mgrid[0:40, 0:30].astype(np.float64) * 0.1  # 0.1 m apart, as a view's neighbours
+    pts = np.stack([xx, yy, rng.uniform(0, 10, xx.shape)], -1) + [4e5, 5.6e6, 30.0]
+    pts[:3] = np.nan
+    other = pts[::-1, ::-1]
+    photos = (_photo(), _photo(64, 64)[..., ::-1].copy())
+    factor = photo_texture(np.stack([pts, other]), np.random.default_rng(7), photos)
+    assert factor.shape == (2, 40, 30, 3) and factor.dtype == np.float32
+    assert np.allclose(factor[1], factor[0][::-1, ::-1], atol=1e-5)  # one albedo per point
+    assert (factor[0][:3] == 1).all()  # no surface, no change
+    inside = factor[0][3:]
+    assert inside.min() >= 0.2 and inside.max() <= 2.5 and inside.std() > 0.02
+    assert (photo_texture(np.stack([pts, other]), np.random.default_rng(7), photos) == factor).all()
+    # finer than the views' sampling, the photo is blurred first: a 0.1 m-GSD view of a photo at
+    # 0.001 m a pixel sees its mean colour, not aliased stripes
+    fine = photo_texture(pts[None], np.random.default_rng(7), photos, scale_m=(0.001, 0.001))
+    assert fine[0][3:].std() < 0.5 * inside.std()
+
+
+def test_texture_photos_load_as_rgb_and_bad_folders_fail(tmp_path):
+    import cv2
+
+    from sdlmvs_colmap.errors import SdlmvsError
+    from sdlmvs_colmap.model.augment import load_texture_photos
+
+    img = np.zeros((600, 2400, 3), np.uint8)
+    img[:, :, 2] = 255  # BGR: red
+    cv2.imwrite(str(tmp_path / "b_red.png"), img)
+    cv2.imwrite(str(tmp_path / "a_grey.jpg"), np.full((100, 80), 128, np.uint8))
+    (tmp_path / "notes.txt").write_text("not a photo")
+    grey, red = load_texture_photos(tmp_path, max_side=1200)
+    assert red.shape == (300, 1200, 3) and red.dtype == np.float32
+    assert np.allclose(red[..., 0], 1.0) and np.allclose(red[..., 1:], 0.0)
+    assert grey.shape == (100, 80, 3) and np.allclose(grey, 128 / 255, atol=0.01)
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(SdlmvsError, match="no readable"):
+        load_texture_photos(empty)
+
+
+def test_photo_retexture_changes_the_images_deterministically(tiny_whu):
+    base = DataOptions(views=3, crop=(128, 64), random_crop=True, seed=1, retexture=1.0)
+    photo = DataOptions(**{**base.__dict__, "texture_photos": (_photo(),)})
+    procedural, a, b = WhuDataset(tiny_whu, base)[0], WhuDataset(tiny_whu, photo)[0], WhuDataset(tiny_whu, photo)[0]
+    assert (a["images"] == b["images"]).all()
+    assert (a["depth"] == procedural["depth"]).all()
+    assert np.abs(a["images"].numpy() - procedural["images"].numpy()).mean() > 0.005
+
+
 def test_retexture_changes_only_the_images_and_is_deterministic(tiny_whu):
     base = DataOptions(views=3, crop=(128, 64), random_crop=True, jitter=True, seed=1, scale_range=(0.5, 1.0))
     tex = DataOptions(**{**base.__dict__, "retexture": 1.0})
@@ -156,9 +216,9 @@ def test_retexture_places_each_view_through_its_own_cropped_depth(tiny_whu, monk
     seen = {}
     real = data.retexture_views
 
-    def spy(stack, points, rng):
+    def spy(stack, points, rng, *args):
         seen["points"] = points
-        return real(stack, points, rng)
+        return real(stack, points, rng, *args)
 
     monkeypatch.setattr(data, "retexture_views", spy)
     for seed, scale in ((0, (0.5, 1.0)), (1, None), (2, (0.5, 1.0))):

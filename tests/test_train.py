@@ -117,9 +117,15 @@ def test_train_cli_with_flight_augmentations(tiny_whu, tmp_path):
     """The CLI passes the flight-like augmentations through and records them in the checkpoint."""
     from sdlmvs_colmap.cli import main
 
+    import cv2
+    import numpy as np
+
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    cv2.imwrite(str(photos / "noise.png"), np.random.default_rng(0).integers(0, 255, (64, 64, 3), dtype=np.uint8))
     rc = main(["train", "--data", str(tiny_whu), "--out", str(tmp_path / "run"), "--views", "5",
                "--min-views", "3", "--scale-range", "0.5,1", "--colmap-range-prob", "0.5", "--steps", "2",
-               "--slab-range-prob", "0.5",
+               "--slab-range-prob", "0.5", "--retexture", "1", "--texture-photos", str(photos),
                "--crop", "64x32", "--pss", "off", "--dhd-range", "off", "--interval", "uniform",
                "--val-every", "100", "--val-scenes", "1",
                "--val-crop", "64x32"])
@@ -128,6 +134,7 @@ def test_train_cli_with_flight_augmentations(tiny_whu, tmp_path):
     assert ckpt["step"] == 2
     assert ckpt["train"]["min_views"] == 3 and tuple(ckpt["train"]["scale_range"]) == (0.5, 1.0)
     assert ckpt["train"]["colmap_range_prob"] == 0.5 and ckpt["train"]["slab_range_prob"] == 0.5
+    assert ckpt["train"]["retexture"] == 1.0 and ckpt["train"]["texture_photos"] == str(photos)
     # the shipped default's cheaper PSS layout is a CLI choice, stored in the config
     rc = main(["train", "--data", str(tiny_whu), "--out", str(tmp_path / "pss"), "--views", "3", "--steps", "1",
                "--crop", "64x32", "--pss-stages", "1,2", "--pss-points", "2", "--val-every", "100",

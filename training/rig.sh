@@ -14,6 +14,9 @@
 # data/whu_tall", A + D without the rig views, which lost on the held-out B rig flight).
 # RETEXTURE=P retextures a sample's views with probability P (model/augment.py retexture_views;
 # training/retexture: SIGMA_LOSS=0.5 RETEXTURE=0.5 and nadir_sigma's data, to compare at equal steps).
+# PHOTOS=DIR lays photos over the scene in the retexture instead of a procedural pattern
+# (training/texture_photos.py DIR fetches them; training/photo_tex: ZNCC=10 SIGMA_LOSS=0.5 RETEXTURE=0.5
+# PHOTOS=data/texture_photos and nadir_sigma's data, to compare with training/zncc at equal steps).
 # ZNCC=W trains with the classical prior of model/zncc.py at weight W (training/zncc: ZNCC=10
 # SIGMA_LOSS=0.5 and nadir_sigma's data, to compare at equal steps).
 # LR=X sets the learning rate and INIT=CKPT the starting weights (snapshots hold no Adam state, so
@@ -31,10 +34,12 @@ LR=${LR:-1e-4}
 INIT=${INIT:-sdlmvs_colmap/weights/default.pt}
 DATA=${DATA:-data/whu_train data/whu_tall data/whu_rig}
 PY=${PY:-.venv/bin/python}
+PHOTO_ARGS=()
+if [ -n "${PHOTOS:-}" ]; then PHOTO_ARGS=(--texture-photos "$PHOTOS"); fi
 # shellcheck disable=SC2086  # DATA is a list of roots
 exec "$PY" -m sdlmvs_colmap train \
   --data $DATA --format whu \
   --views 5 --min-views 3 --scale-range 0.5,1 --colmap-range-prob 0.5 --slab-range-prob 0.5 \
   --randomize 0.25 --pss both --pss-stages 1,2 --pss-points 2 --dhd-range on --interval clid \
   --crop 256x128 --threads 1 --precision auto --seed 0 --checkpoint-every 600 \
-  --steps "$END" --lr "$LR" --sigma-loss "$SIGMA_LOSS" --retexture "$RETEXTURE" --zncc-weight "$ZNCC" --init "$INIT" --out "$OUT"
+  --steps "$END" --lr "$LR" --sigma-loss "$SIGMA_LOSS" --retexture "$RETEXTURE" "${PHOTO_ARGS[@]}" --zncc-weight "$ZNCC" --init "$INIT" --out "$OUT"

@@ -68,6 +68,8 @@ def register(subparsers) -> None:
     p.add_argument("--retexture", type=float, default=None,
                    help="probability that a sample's views get a random solid texture, placed through "
                         "each view's depth map (model/augment.py retexture_views); 0 = off")
+    p.add_argument("--texture-photos", default=None, metavar="DIR",
+                   help="with --retexture: lay photos from DIR (.jpg/.png) over the scene instead of a procedural texture")
     p.add_argument("--sigma-loss", type=float, default=None,
                    help="weight of the term regressing each stage's DHD sigma onto its depth error (0 = off)")
     p.add_argument("--precision", choices=("auto", "fp32", "bf16", "fp16"), default=None,
@@ -91,7 +93,8 @@ def run(args) -> int:
                  device=args.device, init=args.init, min_views=args.min_views,
                  scale_range=args.scale_range, colmap_range_prob=args.colmap_range_prob,
                  slab_range_prob=args.slab_range_prob,
-                 randomize=args.randomize, retexture=args.retexture, sigma_weight=args.sigma_loss, precision=args.precision, cache_mb=args.cache_mb,
+                 randomize=args.randomize, retexture=args.retexture,
+                 texture_photos=args.texture_photos, sigma_weight=args.sigma_loss, precision=args.precision, cache_mb=args.cache_mb,
                  workers=args.workers, time_limit_s=args.time_limit)
     options = TrainOptions(**{k: v for k, v in given.items() if v is not None})
     last = train(args.data, args.out, options, config, data_format=args.format)

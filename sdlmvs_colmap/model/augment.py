@@ -9,14 +9,21 @@ network must match structure, not brightness. Geometry (depth, cameras) is untou
 
 :func:`retexture_views` changes the scene instead: it replaces part of every view's fine
 texture with one new pattern fixed in world space, so the views still agree where the scene
-does and the network meets textures the generator never made.
+does and the network meets textures the generator never made. The pattern is procedural
+(:func:`world_texture`) or, given photos, a photo laid over the scene (:func:`photo_texture`):
+FlyingThings3D's lesson (Mayer et al. 2016) that stereo networks trained on objects textured
+with arbitrary photos generalise, because the photos bring natural images' statistics.
 
 Deterministic: every draw comes from the caller's ``numpy.random.Generator``.
 """
 from __future__ import annotations
 
+from pathlib import Path
+
 import cv2
 import numpy as np
+
+from ..errors import SdlmvsError
 
 
 def randomize_views(stack: np.ndarray, rng: np.random.Generator, p: float) -> np.ndarray:
@@ -129,12 +136,82 @@ def world_texture(points: np.ndarray, rng: np.random.Generator, terms: tuple[int
     return np.where(valid[..., None], factor, 1.0).astype(np.float32)
 
 
-def retexture_views(stack: np.ndarray, points: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+def load_texture_photos(folder: str | Path, max_side: int = 1024) -> tuple[np.ndarray, ...]:
+    """The JPEG/PNG photos of ``folder`` (sorted by name) as (H, W, 3) float32 RGB in [0, 1],
+    shrunk to at most ``max_side`` pixels a side; greyscale ones are repeated over RGB."""
+    folder = Path(folder)
+    paths = sorted(p for p in folder.glob("*") if p.suffix.lower() in (".jpg", ".jpeg", ".png"))
+    photos = []
+    for p in paths:
+        img = cv2.imread(str(p), cv2.IMREAD_COLOR)  # BGR uint8, greyscale expanded
+        if img is None or min(img.shape[:2]) < 32:
+            continue
+        k = max_side / max(img.shape[:2])
+        if k < 1:
+            img = cv2.resize(img, (round(img.shape[1] * k), round(img.shape[0] * k)), interpolation=cv2.INTER_AREA)
+        photos.append(np.ascontiguousarray(img[..., ::-1], np.float32) / 255.0)
+    if not photos:
+        raise SdlmvsError(f"{folder}: no readable .jpg or .png photos for the texture")
+    return tuple(photos)
+
+
+def _mirror(x: np.ndarray, n: int) -> np.ndarray:
+    """Coordinates ``x`` folded into [0, n - 1] by mirroring (a tiling without seams)."""
+    period = 2.0 * (n - 1)
+    return (n - 1) - np.abs(np.mod(x, period) - (n - 1))
+
+
+def photo_texture(points: np.ndarray, rng: np.random.Generator, photos: tuple[np.ndarray, ...],
+                  scale_m: tuple[float, float] = (0.02, 0.25), shear: float = 1.0) -> np.ndarray:
+    """One of ``photos`` laid over world ``points`` (N, H, W, 3) metres (NaN = no surface):
+    (N, H, W, 3) float32 RGB factors around 1 (the photo over its mean colour, at a random
+    contrast in [0.4, 1]), exactly 1 where a point is NaN.
+
+    The photo is a planar map of the world: rotated by a random angle, ``scale_m`` metres a
+    photo pixel (log-uniform), mirrored without seams past its edges, and sheared by up to
+    ``shear`` x the height so facades get texture too (a plain top-down map would smear one
+    column of the photo down each wall). Being a function of the point alone, it gives every
+    view the same albedo at a point. Detail finer than half the views' ground sample distance
+    (from the first view's neighbouring points) is blurred away first, so no view aliases it
+    differently from another.
+    """
+    photo = photos[int(rng.integers(len(photos)))]
+    h_p, w_p = photo.shape[:2]
+    scale = float(np.exp(rng.uniform(np.log(scale_m[0]), np.log(scale_m[1]))))
+    angle = rng.uniform(0, 2 * np.pi)
+    a, b = rng.uniform(-shear, shear, 2)
+    u0, v0 = rng.uniform(0, w_p), rng.uniform(0, h_p)
+    contrast = np.float32(rng.uniform(0.4, 1.0))
+    valid = np.isfinite(points).all(-1)
+    if not valid.any():
+        return np.ones(points.shape, np.float32)
+    step = np.linalg.norm(np.diff(points[0], axis=1), axis=-1)
+    step = step[np.isfinite(step)]
+    gsd = float(np.median(step)) if step.size else scale
+    sigma = 0.5 * gsd / scale  # photo pixels
+    if sigma > 0.3:
+        photo = cv2.GaussianBlur(photo, (0, 0), sigma)
+    x = np.where(valid[..., None], points - points[valid].mean(axis=0), 0.0)
+    c, s = np.cos(angle), np.sin(angle)
+    u = _mirror(((c * x[..., 0] - s * x[..., 1]) + a * x[..., 2]) / scale + u0, w_p).astype(np.float32)
+    v = _mirror(((s * x[..., 0] + c * x[..., 1]) + b * x[..., 2]) / scale + v0, h_p).astype(np.float32)
+    mean = photo.reshape(-1, 3).mean(axis=0) + 1e-3
+    out = np.ones(points.shape, np.float32)
+    for i in range(points.shape[0]):
+        tex = cv2.remap(photo, u[i], v[i], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+        factor = 1 + contrast * (tex / mean - 1)
+        out[i] = np.where(valid[i][..., None], np.clip(factor, 0.2, 2.5), 1.0)
+    return out
+
+
+def retexture_views(stack: np.ndarray, points: np.ndarray, rng: np.random.Generator,
+                    photos: tuple[np.ndarray, ...] | None = None) -> np.ndarray:
     """``stack`` (N, H, W, 3) float32 RGB in [0, 1] with each view's world points (N, H, W, 3)
     (from its own depth map, NaN = none): a copy whose fine texture is replaced, by a random
-    fraction in [0.3, 0.9], with one :func:`world_texture` pattern over the views' local mean
-    (a Gaussian blur of 2-6 px), which keeps shading, shadows and the scene's large shapes."""
-    factor = world_texture(points, rng)
+    fraction in [0.3, 0.9], with one pattern over the views' local mean (a Gaussian blur of
+    2-6 px), which keeps shading, shadows and the scene's large shapes. The pattern is a
+    :func:`photo_texture` of ``photos`` when given, else a :func:`world_texture`."""
+    factor = photo_texture(points, rng, photos) if photos else world_texture(points, rng)
     beta = np.float32(rng.uniform(0.3, 0.9))
     radius = float(rng.uniform(2.0, 6.0))
     out = np.empty_like(stack)

@@ -73,6 +73,7 @@ class DataOptions:
     slab_margin: tuple[float, float] = (0.1, 0.4)  # margins drawn from [0, lo] and [0, hi]
     slab_tilt_deg: float = 2.0
     retexture: float = 0.0
+    texture_photos: tuple[np.ndarray, ...] = ()  # the retexture's photos (augment.load_texture_photos); () = procedural
     cache_mb: float = 0.0    # keep decoded images and depths in memory up to this size
 
 
@@ -177,7 +178,7 @@ class WhuDataset(torch.utils.data.Dataset):
         if view_depths is not None:
             points = np.stack([backproject(d.astype(np.float64), K, c.cam_from_world)
                                for d, K, c in zip([depth, *view_depths], Ks, cams)])
-            stack = retexture_views(stack, points, trng)
+            stack = retexture_views(stack, points, trng, o.texture_photos or None)
         if o.jitter:
             gain = rng.uniform(0.75, 1.25, (n, 1, 1, 1)) * rng.uniform(0.92, 1.08, (n, 1, 1, 3))
             contrast = rng.uniform(0.8, 1.2, (n, 1, 1, 1))
