@@ -53,6 +53,19 @@ def _stats(dz: np.ndarray, n_class: int) -> dict:
 COVER_BANDS = ((0, 4), (5, 7), (8, 11), (12, 19), (20, None))
 
 
+def cover_bands(cover: np.ndarray):
+    """(label, mask) of each non-empty :data:`COVER_BANDS` band of a camera-cover count array."""
+    for lo, hi in COVER_BANDS:
+        band = (cover >= lo) & ((cover <= hi) if hi is not None else True)
+        if band.any():
+            yield (f"{lo}-{hi}" if hi is not None else f"{lo}+"), band
+
+
+def mean_or_none(values: np.ndarray, sel: np.ndarray) -> float | None:
+    """Mean of ``values[sel]``, None where ``sel`` selects nothing."""
+    return float(values[sel].mean()) if sel.any() else None
+
+
 def breakdown(work: Path, dsm: Path, raised_m: float = 2.5, ground_window_m: float = 40.0,
               rough_m: float = 0.3, rough_window: int = 5) -> dict:
     """The JSON of this bench for ``dsm`` on the run ``work``."""
@@ -67,8 +80,11 @@ def breakdown(work: Path, dsm: Path, raised_m: float = 2.5, ground_window_m: flo
         pred = _onto(dsm, gt, Resampling.nearest)
         state = _onto(dsm.with_name(dsm.stem + "_mask.tif"), gt, Resampling.nearest)
         inner = _onto(work / "inner_mask.tif", gt, Resampling.nearest)
-        cell = gt.transform.a
+        transform = gt.transform
+    cell = transform.a
     region = np.isfinite(g) & (inner > 0)
+    dz = pred - g
+    ok = np.abs(np.where(np.isfinite(dz), dz, np.inf)) < 1.0
     ground = ndimage.grey_opening(np.where(np.isfinite(g), g, np.nanmin(g)), size=max(3, int(ground_window_m / cell)))
     raised = g - ground > raised_m
     filled_g = np.where(np.isfinite(g), g, ground)
@@ -79,32 +95,22 @@ def breakdown(work: Path, dsm: Path, raised_m: float = 2.5, ground_window_m: flo
     for name, cls in (("ground", region & ~raised), ("raised", region & raised),
                       ("raised_smooth", region & raised & ~rough), ("raised_rough", region & raised & rough)):
         n = int(cls.sum())
-        dz = pred - g
-        row = {"share": n / max(int(region.sum()), 1),
-               "within_1m": float(np.mean(np.abs(np.where(np.isfinite(dz), dz, np.inf))[cls] < 1.0))}
+        row = {"share": n / max(int(region.sum()), 1), "within_1m": float(np.mean(ok[cls]))}
         for sname, sel in (("nodata", ~(state > 0)), ("measured", state == 1), ("filled", state == 2),
                            ("supported", state == 3)):
             row[sname] = _stats(dz[cls & sel], n)
         out[name] = row
     truth_json = work / "flight" / "truth.json"
     if truth_json.exists():
-        with rasterio.open(work / "flight" / "dsm_gt.tif") as gt:
-            cover = camera_cover(json.loads(truth_json.read_text()), gt.transform, np.where(np.isfinite(g), g, 0.0))
-        ok = np.abs(np.where(np.isfinite(pred - g), pred - g, np.inf)) < 1.0
-        bands = {}
-        for lo, hi in COVER_BANDS:
-            sel = region & (cover >= lo) & ((cover <= hi) if hi is not None else True)
-            n = int(sel.sum())
-            if n == 0:
-                continue
-            bands[f"{lo}-{hi}" if hi is not None else f"{lo}+"] = {
-                "share": n / max(int(region.sum()), 1), "within_1m": float(ok[sel].mean()),
-                "measured": float(np.isin(state[sel], (1, 3)).mean()),
-                "measured_within_1m": float(ok[sel & np.isin(state, (1, 3))].mean()) if (sel & np.isin(state, (1, 3))).any() else None,
-                "filled_within_1m": float(ok[sel & (state == 2)].mean()) if (sel & (state == 2)).any() else None,
-                "raised": float(raised[sel].mean()),
-                "raised_within_1m": float(ok[sel & raised].mean()) if (sel & raised).any() else None}
-        out["by_cover"] = bands
+        cover = camera_cover(json.loads(truth_json.read_text()), transform, np.where(np.isfinite(g), g, 0.0))
+        measured = np.isin(state, (1, 3))
+        out["by_cover"] = {label: {
+            "share": float(sel.sum() / max(int(region.sum()), 1)), "within_1m": float(ok[sel].mean()),
+            "measured": float(measured[sel].mean()),
+            "measured_within_1m": mean_or_none(ok, sel & measured),
+            "filled_within_1m": mean_or_none(ok, sel & (state == 2)),
+            "raised": float(raised[sel].mean()),
+            "raised_within_1m": mean_or_none(ok, sel & raised)} for label, sel in cover_bands(np.where(region, cover, -1))}
     return out
 
 

@@ -65,7 +65,7 @@ def visibility(work: Path, dsm: Path, rel: float = 0.01, min_cover: int = 3) -> 
     from scipy import ndimage
 
     from dsm_accuracy import camera_cover, inner_footprint_mask
-    from dsm_breakdown import COVER_BANDS, _onto
+    from dsm_breakdown import _onto, cover_bands, mean_or_none
     from slab_depth import dsm_raycast
 
     from sdlmvs_colmap.workspace import open_workspace
@@ -134,16 +134,10 @@ def visibility(work: Path, dsm: Path, rel: float = 0.01, min_cover: int = 3) -> 
             "photos_raised_measured": photos(cls & raised & measured),
         }
     cover = camera_cover(truth_json, transform, surface)[rows, cols]
-    out["by_cover"] = {}
-    for lo, hi in COVER_BANDS:
-        band = (cover >= lo) & ((cover <= hi) if hi is not None else True)
-        if not band.any():
-            continue
-        seen3 = band & (seen >= 3)
-        out["by_cover"][f"{lo}-{hi}" if hi is not None else f"{lo}+"] = {
-            "share": float(band.mean()), "within_1m": float(ok[band].mean()),
-            **{f"seen_{name}": float(((seen >= a) & (seen <= b))[band].mean()) for name, a, b in CLASSES},
-            "within_1m_seen_3+": float(ok[seen3].mean()) if seen3.any() else None}
+    out["by_cover"] = {label: {
+        "share": float(band.mean()), "within_1m": float(ok[band].mean()),
+        **{f"seen_{name}": float(((seen >= a) & (seen <= b))[band].mean()) for name, a, b in CLASSES},
+        "within_1m_seen_3+": mean_or_none(ok, band & (seen >= 3))} for label, band in cover_bands(cover)}
     return out
 
 

@@ -58,7 +58,7 @@ def upsample2_add_channels(x, out):  # pragma: no cover
 def upsample2_add(base: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     """``base + F.interpolate(x, size=base.shape[2:], mode="trilinear", align_corners=False)``
     for base (B, C, 2D, 2h, 2w) and x (B, C, D, h, w) CPU tensors: a new float32 tensor."""
-    out = base.detach().float().contiguous().clone()
+    out = base.detach().to(torch.float32, memory_format=torch.contiguous_format, copy=True)  # one copy
     src = x.detach().float().contiguous()
     B, C = x.shape[:2]
     run_threads(upsample2_add_channels,
