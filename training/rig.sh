@@ -16,7 +16,10 @@
 # training/retexture: SIGMA_LOSS=0.5 RETEXTURE=0.5 and nadir_sigma's data, to compare at equal steps).
 # PHOTOS=DIR lays photos over the scene in the retexture instead of a procedural pattern
 # (training/texture_photos.py DIR fetches them; training/photo_tex: ZNCC=10 SIGMA_LOSS=0.5 RETEXTURE=0.5
-# PHOTOS=data/texture_photos and nadir_sigma's data, to compare with training/zncc at equal steps).
+# PHOTOS=data/texture_photos and nadir_sigma's data, to compare with training/zncc at equal steps;
+# training/photo_fg: the same with PHOTOS=data/texture_photos2, 269 photos from
+# `training/texture_photos.py data/texture_photos2 --sources skimage,flightgear,mate,plasma`,
+# from the shipped photo_tex step 3000).
 # ZNCC=W trains with the classical prior of model/zncc.py at weight W (training/zncc: ZNCC=10
 # SIGMA_LOSS=0.5 and nadir_sigma's data, to compare at equal steps).
 # LR=X sets the learning rate and INIT=CKPT the starting weights (snapshots hold no Adam state, so
