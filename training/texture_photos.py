@@ -92,6 +92,7 @@ def _contrast(data: bytes) -> float:
 
 
 def _debian(source: str, out: Path, tmp: Path) -> None:
+    keep: dict[str, bytes] = {}  # output name -> file
     for name, data in sorted(_deb_members(source, tmp).items()):
         if source == "flightgear":
             if any(s in name.lower() for s in FLIGHTGEAR_SKIP) or _contrast(data) < 4.0:
@@ -101,11 +102,13 @@ def _debian(source: str, out: Path, tmp: Path) -> None:
             wall = name.split("/")[0]
             if wall not in PLASMA_PHOTOS or "/contents/images/" not in name:
                 continue
-            dest = wall + Path(name).suffix  # one size per wallpaper: the largest file wins below
-            if (out / f"plasma_{dest}").exists() and (out / f"plasma_{dest}").stat().st_size >= len(data):
+            dest = wall + Path(name).suffix  # one file per wallpaper: its largest size
+            if len(keep.get(dest, b"")) >= len(data):
                 continue
         else:
             dest = Path(name).name
+        keep[dest] = data
+    for dest, data in keep.items():
         (out / f"{source}_{dest}").write_bytes(data)
 
 
@@ -124,7 +127,10 @@ def main() -> int:
         if done.exists():
             continue
         with tempfile.TemporaryDirectory() as tmp:
-            (_skimage if source == "skimage" else lambda o, t: _debian(source, o, t))(args.out, Path(tmp))
+            if source == "skimage":
+                _skimage(args.out, Path(tmp))
+            else:
+                _debian(source, args.out, Path(tmp))
         done.touch()
     n = sum(1 for p in args.out.iterdir() if p.suffix.lower() in (".png", ".jpg"))
     print(n, "photos in", args.out)
