@@ -9,11 +9,12 @@ points on the ground. The network input is bounded by ``--max-size`` (default 16
 with the paper's layout (PSS at every stage, 4 points: slower than the shipped ``default``).
 Prints JSON.
 
-    .venv/bin/python bench/densify_speed.py --workspace WS --max-size 800 --views 5 --zncc-weight none 10
+    .venv/bin/python bench/densify_speed.py --workspace WS --max-size 800 --views 5 --zncc-weight none 10 \
+        [--test-passes none 2]
 
 times ``densify`` on copies of an existing workspace's images and model instead (a real
-flight, e.g. a ``bench/end_to_end.py`` run's ``out``), once per ``--zncc-weight`` setting
-("none": the weights' own), each in its own subprocess, back to back.
+flight, e.g. a ``bench/end_to_end.py`` run's ``out``), once per ``--zncc-weight`` and
+``--test-passes`` setting ("none": the weights' own), each in its own subprocess, back to back.
 """
 from __future__ import annotations
 
@@ -70,7 +71,7 @@ def run_one(width: int, height: int, args) -> dict:
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
 
-def run_workspace(ws: Path, zncc_weight: str, args) -> dict:
+def run_workspace(ws: Path, zncc_weight: str, test_passes: str, args) -> dict:
     import shutil
 
     from sdlmvs_colmap.densify import DensifyOptions, densify, find_dense_workspace
@@ -82,9 +83,10 @@ def run_workspace(ws: Path, zncc_weight: str, args) -> dict:
             shutil.copytree(dense / sub, root / sub)
         weights = None if args.weights.lower() == "none" else args.weights
         res = densify(root, DensifyOptions(views=args.views, max_size=args.max_size, weights=weights, device=args.device,
-                                           zncc_weight=None if zncc_weight == "none" else float(zncc_weight)))
+                                           zncc_weight=None if zncc_weight == "none" else float(zncc_weight),
+                                           test_passes=None if test_passes == "none" else int(test_passes)))
     usage = [resource.getrusage(who).ru_maxrss / 1024 for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
-    return {"workspace": str(ws), "zncc_weight": zncc_weight, "images": len(res.input_size),
+    return {"workspace": str(ws), "zncc_weight": zncc_weight, "test_passes": test_passes, "images": len(res.input_size),
             "network_input": sorted(set(map(tuple, res.input_size.values()))), "views": args.views,
             "weights": args.weights, "device": res.device, "seconds_densify": res.seconds,
             "seconds_per_image": res.seconds_per_image, "peak_rss_mb_largest_process": max(usage)}
@@ -100,10 +102,12 @@ def main() -> None:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--workspace", type=Path, help="time densify on a copy of this workspace instead")
     ap.add_argument("--zncc-weight", nargs="+", default=["none"], help="with --workspace: settings to time")
+    ap.add_argument("--test-passes", nargs="+", default=["none"], help="with --workspace: settings to time")
     ap.add_argument("--one", help=argparse.SUPPRESS)  # internal: run one size in this process
+    ap.add_argument("--one-passes", default="none", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.workspace and args.one:
-        print(json.dumps(run_workspace(args.workspace, args.one, args)))
+        print(json.dumps(run_workspace(args.workspace, args.one, args.one_passes, args)))
         return
     if args.one:
         w, h = map(int, args.one.split("x"))
@@ -113,7 +117,8 @@ def main() -> None:
     common = ["--views", str(args.views), "--images", str(args.images), "--max-size", str(args.max_size),
               "--weights", args.weights, "--device", args.device]
     if args.workspace:
-        runs = [["--workspace", str(args.workspace), "--one", z] for z in args.zncc_weight]
+        runs = [["--workspace", str(args.workspace), "--one", z, "--one-passes", n]
+                for z in args.zncc_weight for n in args.test_passes]
     else:
         runs = [["--one", size] for size in args.sizes]
     results = []

@@ -89,6 +89,10 @@ class DensifyOptions:
     # views, 1.497 -> 1.231 m at 5 (bench/zncc_prior.py); densify of the B rig flight's 40 photos
     # 1.2-1.3x longer with it (bench/densify_speed.py --workspace: 72-87 s -> 94-103 s)
     zncc_weight: float | None = None
+    # Network passes over each view set: as shot, mirrored left-right, turned by 180 degrees,
+    # mirrored up-down (1-4), each pixel's lowest-sigma depth kept (SDLMVSConfig.test_passes, model/tta.py); None: the
+    # weights' own (1 for the shipped default). Densify's network time grows with the passes.
+    test_passes: int | None = None
     precision: str = "auto"
     volume_mb: float | None = 128.0
     view_options: ViewOptions = field(default_factory=ViewOptions)
@@ -302,6 +306,7 @@ class DensifyJob:
     filter_seeing: bool = True
     refine: RefineOptions | None = None
     zncc_weight: float | None = None
+    test_passes: int | None = None
 
     @property
     def stereo(self) -> Path:
@@ -317,14 +322,16 @@ class DensifyJob:
             from .model import load_model
 
             self.model = load_model(self.weights, device=self.device)
-        if self.zncc_weight is not None:
+        overrides = {k: v for k, v in (("zncc_weight", self.zncc_weight), ("test_passes", self.test_passes))
+                     if v is not None}
+        if overrides:
             config = getattr(self.model, "config", None)
             if config is None:
-                raise SdlmvsError("zncc_weight needs an SDL-MVS network (the model has no config)")
-            if config.zncc_weight != self.zncc_weight:
+                raise SdlmvsError(f"{' and '.join(overrides)} need an SDL-MVS network (the model has no config)")
+            if any(getattr(config, k) != v for k, v in overrides.items()):
                 # a shallow copy (shared weights): a caller's network keeps its own config
                 self.model = copy.copy(self.model)
-                self.model.config = dataclasses.replace(config, zncc_weight=self.zncc_weight)
+                self.model.config = dataclasses.replace(config, **overrides)
 
     def depth(self, name: str) -> dict:
         """Network maps of ``name``; returns the input size (w, h) and the seconds taken."""
@@ -483,6 +490,8 @@ def densify(ws: Path, opts: DensifyOptions = DensifyOptions(), model=None) -> De
     t0 = time.perf_counter()
     if opts.zncc_weight is not None and not opts.zncc_weight >= 0:
         raise SdlmvsError(f"zncc_weight must be >= 0, got {opts.zncc_weight}")
+    if opts.test_passes not in (None, 1, 2, 3, 4):
+        raise SdlmvsError(f"test_passes must be 1-4, got {opts.test_passes}")
     dense = find_dense_workspace(ws)
     stereo = dense / "stereo"
     rec = pycolmap.Reconstruction(dense / "sparse")
@@ -506,6 +515,8 @@ def densify(ws: Path, opts: DensifyOptions = DensifyOptions(), model=None) -> De
         settings["precision"] = precision
     if opts.zncc_weight is not None:  # likewise
         settings["zncc_weight"] = opts.zncc_weight
+    if opts.test_passes is not None:
+        settings["test_passes"] = opts.test_passes
     for sub in _MAP_DIRS:
         sweep_temporaries(stereo / sub)  # leftovers of a killed run
     force = opts.force
@@ -529,7 +540,7 @@ def densify(ws: Path, opts: DensifyOptions = DensifyOptions(), model=None) -> De
                      device=device, weights=opts.weights, model=model, min_consistent=opts.min_consistent,
                      max_reproj_px=opts.max_reproj_px, max_rel_depth=opts.max_rel_depth, precision=precision,
                      volume_mb=opts.volume_mb, filter_seeing=opts.filter_seeing, refine=opts.refine,
-                     zncc_weight=opts.zncc_weight)
+                     zncc_weight=opts.zncc_weight, test_passes=opts.test_passes)
     to_filter = [n for n in names if refilter or n in todo or any(s in todo for s in selections[n].sources)
                  or not all(_paths(stereo, n)[k].exists() for k in _GEOMETRIC)]
     workers = 1 if opts.ray else _local_workers(opts, device, model, len(todo))

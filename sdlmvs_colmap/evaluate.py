@@ -16,6 +16,8 @@ image, averaged; 0.5 = no better than chance), since fusion and the DSM weigh po
 """
 from __future__ import annotations
 
+import copy
+import dataclasses
 import os
 import time
 from dataclasses import dataclass
@@ -103,7 +105,8 @@ class EvalOptions:
     """views: 3 or 5 (reference + sources); limit: evaluate only the first N samples
     (spread evenly over the set) when > 0; device: "cpu" or "cuda" (AMP on CUDA); refine:
     score the depth after densify's photometric refinement (:mod:`sdlmvs_colmap.refine`)
-    instead of the network's own."""
+    instead of the network's own; test_passes: the network's test-time flips
+    (``SDLMVSConfig.test_passes``, :mod:`sdlmvs_colmap.model.tta`), None: the weights' own."""
 
     views: int = 3
     weights: str | None = "default"
@@ -111,6 +114,7 @@ class EvalOptions:
     device: str = "cpu"
     threads: int | None = None
     refine: RefineOptions | None = None
+    test_passes: int | None = None
 
 
 def evaluate(data: str | os.PathLike, options: EvalOptions | None = None, model=None,
@@ -135,6 +139,9 @@ def evaluate(data: str | os.PathLike, options: EvalOptions | None = None, model=
     if device.type == "cuda" and not torch.cuda.is_available():
         raise SdlmvsError("--device cuda requested but CUDA is not available")
     model = (model or load_model(o.weights, device=device)).to(device).eval()
+    if o.test_passes is not None and o.test_passes != model.config.test_passes:
+        model = copy.copy(model)  # shared weights: a caller's network keeps its own config
+        model.config = dataclasses.replace(model.config, test_passes=o.test_passes)
     dataset = WhuDataset(data, DataOptions(views=o.views))
     indices = sample_indices(len(dataset), o.limit)
     rows, seen_rows, seconds = [], [], 0.0

@@ -70,6 +70,7 @@ class ReconstructOptions:
     slab: bool = True  # per-pixel depth ranges from the scene slab (ViewOptions.slab)
     refine: bool = True  # densify's photometric refinement (DensifyOptions.refine, refine.py)
     zncc_weight: float | None = None  # densify's classical ZNCC prior (DensifyOptions.zncc_weight)
+    test_passes: int | None = None  # densify's network passes per image (DensifyOptions.test_passes)
     sfm: SfmOptions = field(default_factory=SfmOptions)
     fusion: FusionOptions = field(default_factory=FusionOptions)
     # Photos per block: a flight with more photos takes the split-merge path (split.py).
@@ -230,7 +231,8 @@ def densify_options(opts: ReconstructOptions, depth_size: int, weights: str | No
         views=opts.views, max_size=depth_size, weights=weights, device=device, force=opts.force,
         ray=opts.ray, ray_workers=opts.ray_workers, ray_threads=opts.ray_threads, workers=opts.workers,
         precision=opts.precision, view_options=ViewOptions(slab=opts.slab),
-        refine=RefineOptions() if opts.refine else None, zncc_weight=opts.zncc_weight)
+        refine=RefineOptions() if opts.refine else None, zncc_weight=opts.zncc_weight,
+        test_passes=opts.test_passes)
 
 
 def _run_stages(images: Path, out: Path, opts: ReconstructOptions, device: str, state: Path) -> dict:

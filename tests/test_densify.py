@@ -214,6 +214,24 @@ def test_zncc_prior_is_a_densify_setting(plane_ws):
         densify(root, DensifyOptions(views=3, max_size=64, device="cpu", weights=None, zncc_weight=-1))
 
 
+def test_test_passes_are_a_densify_setting(plane_ws):
+    root, cams = plane_ws
+    stereo = root / "dense" / "stereo"
+    target = stereo / "sigma_maps" / f"{cams[0]['name']}.bin"
+    densify(root, DensifyOptions(views=3, max_size=64, device="cpu", weights=None, refine=None, force=True))
+    plain = read_array(target)
+    res = densify(root, DensifyOptions(views=3, max_size=64, device="cpu", weights=None, refine=None, test_passes=2))
+    assert len(res.computed) == len(cams)  # maps of one pass are not reused
+    assert json.loads((stereo / "densify.json").read_text())["test_passes"] == 2
+    assert (read_array(target) <= plain).all() and not np.array_equal(read_array(target), plain)
+    from sdlmvs_colmap.model import load_model
+    mine = load_model(None)
+    densify(root, DensifyOptions(views=3, max_size=64, device="cpu", refine=None, test_passes=4, force=True), model=mine)
+    assert mine.config.test_passes == 1  # a caller's network is not changed
+    with pytest.raises(SdlmvsError, match="test_passes must be"):
+        densify(root, DensifyOptions(views=3, max_size=64, device="cpu", weights=None, test_passes=0))
+
+
 def test_geometric_filter_drops_inconsistent_pixels():
     K = np.array([[100.0, 0, 31.5], [0, 100.0, 23.5], [0, 0, 1]])
     Ts = [nadir_pose(x, 0.0, 50.0) for x in (0.0, 5.0, -5.0)]

@@ -92,5 +92,9 @@ def test_cli_evaluate_writes_json_and_rejects_missing_weights(tiny_whu, tmp_path
     assert rc == 0
     data = json.loads(out.read_text())
     assert data["n_images"] == 1 and "MAE" in capsys.readouterr().out
+    assert main(["evaluate", "--data", str(tiny_whu), "--views", "3", "--weights", str(weights),
+                 "--limit", "1", "--json", str(out), "--test-passes", "2"]) == 0
+    flipped = json.loads(out.read_text())
+    assert flipped["n_images"] == 1 and flipped["mae"] != data["mae"]  # a second opinion per pixel
     assert main(["evaluate", "--data", str(tiny_whu), "--weights", str(tmp_path / "none.pt"),
                  "--json", str(out)]) == 2

@@ -19,7 +19,7 @@
 # PHOTOS=data/texture_photos and nadir_sigma's data, to compare with training/zncc at equal steps;
 # training/photo_fg: the same with PHOTOS=data/texture_photos2, 269 photos from
 # `training/texture_photos.py data/texture_photos2 --sources skimage,flightgear,mate,plasma`,
-# from the shipped photo_tex step 3000).
+# from the shipped photo_tex step 3000; training/photo_fg_rig: photo_fg's with set F added to DATA).
 # ZNCC=W trains with the classical prior of model/zncc.py at weight W (training/zncc: ZNCC=10
 # SIGMA_LOSS=0.5 and nadir_sigma's data, to compare at equal steps).
 # LR=X sets the learning rate and INIT=CKPT the starting weights (snapshots hold no Adam state, so

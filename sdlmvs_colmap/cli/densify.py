@@ -41,6 +41,10 @@ def register(subparsers) -> None:
     p.add_argument("--zncc-weight", type=float, default=None, metavar="W",
                    help="weight of the classical 7x7 ZNCC score in the network's coarse stages (default: the "
                         "weights' own, 10 for the shipped default; 0: off, densify runs ~1.3x faster)")
+    p.add_argument("--test-passes", type=int, default=None, choices=(1, 2, 3, 4), metavar="N",
+                   help="network passes per image: as shot, mirrored left-right, turned 180 degrees, mirrored up-down; "
+                        "each pixel keeps the lowest-sigma depth (default: the weights' own, 1; the network "
+                        "time grows N-fold)")
     p.set_defaults(func=run)
 
 
@@ -59,5 +63,5 @@ def run(args) -> int:
                                     ray_threads=args.ray_threads, workers=args.workers,
                                     filter_seeing=not args.no_filter_seeing,
                                     refine=None if args.no_refine else RefineOptions(), zncc_weight=args.zncc_weight,
-                                    view_options=ViewOptions(slab=not args.no_slab)))
+                                    test_passes=args.test_passes, view_options=ViewOptions(slab=not args.no_slab)))
     return 0

@@ -17,6 +17,9 @@ def register(subparsers) -> None:
     p.add_argument("--limit", type=int, default=0, help="evaluate N samples spread over the set")
     p.add_argument("--device", default="cpu", help="cpu or cuda (AMP on cuda)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.add_argument("--test-passes", type=int, choices=(1, 2, 3, 4), default=None, metavar="N",
+                   help="network passes per sample, the views as shot and flipped (`sdlmvs densify --help`; "
+                        "default: the weights' own, 1)")
     p.set_defaults(func=run)
 
 
@@ -25,7 +28,8 @@ def run(args) -> int:
     from ..evaluate import EvalOptions, evaluate, format_table
 
     result = evaluate(args.data, EvalOptions(views=args.views, weights=args.weights, limit=args.limit,
-                                             device=args.device, threads=args.threads),
+                                             device=args.device, threads=args.threads,
+                                             test_passes=args.test_passes),
                       data_format=args.format)
     write_json(args.json, result)
     print(format_table({str(args.weights): result}))

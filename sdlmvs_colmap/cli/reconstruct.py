@@ -50,6 +50,8 @@ def register(subparsers) -> None:
     p.add_argument("--zncc-weight", type=float, default=None, metavar="W",
                    help="densify with the classical ZNCC prior at weight W (`sdlmvs densify --help`; default: the weights' own, "
                         "10 for the shipped default; 0: off)")
+    p.add_argument("--test-passes", type=int, default=None, choices=(1, 2, 3, 4), metavar="N",
+                   help="densify's network passes per image (`sdlmvs densify --help`; default: the weights' own, 1)")
     p.add_argument("--force", action="store_true",
                    help="redo every stage; also allows writing into a folder that holds something else")
     p.set_defaults(func=run)
@@ -65,7 +67,7 @@ def run(args) -> int:
         weights=args.weights, force=args.force, mesh_method=args.mesh, adapt_minutes=args.adapt, ray=args.ray,
         ray_workers=args.ray_workers, ray_threads=args.ray_threads, workers=args.workers, precision=args.precision, split=args.split, slab=not args.no_slab,
         refine=not args.no_refine, zncc_weight=args.zncc_weight,
-        split_options=SplitOptions(merged_laz=False) if args.no_merged_laz else None,
+        test_passes=args.test_passes, split_options=SplitOptions(merged_laz=False) if args.no_merged_laz else None,
         sfm=SfmOptions(refine_intrinsics=not args.fixed_intrinsics, gcp_file=args.gcp,
                        georef=georef_options(args), focal_from_relative_altitude=args.focal_from_relative_altitude)))
     return 0

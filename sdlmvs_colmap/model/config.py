@@ -52,6 +52,10 @@ class SDLMVSConfig:
     zncc_stages: tuple[int, ...] = (1, 2)
     zncc_window: int = 7
     zncc_upsample: int = 4
+    # Not in the paper (model/tta.py): in eval mode, forward runs this many passes over the
+    # views as shot, mirrored left-right, turned by 180 degrees, mirrored up-down (1-4), and
+    # keeps each pixel's lowest-sigma depth. 1: one pass, as trained.
+    test_passes: int = 1
 
     def __post_init__(self):
         for name in ("planes", "feature_channels", "reg_channels", "loss_weights", "cost_groups"):
@@ -69,6 +73,8 @@ class SDLMVSConfig:
             raise SdlmvsError(f"zncc_stages must be stage numbers 1-3, got {self.zncc_stages}")
         if self.zncc_weight < 0 or self.zncc_window < 1 or self.zncc_window % 2 == 0 or self.zncc_upsample < 1:
             raise SdlmvsError("zncc_weight must be >= 0, zncc_window odd and zncc_upsample >= 1")
+        if self.test_passes not in (1, 2, 3, 4):
+            raise SdlmvsError(f"test_passes must be 1-4, got {self.test_passes}")
         if self.pss not in PSS_MODES:
             raise SdlmvsError(f"pss must be one of {PSS_MODES}, got {self.pss!r}")
         if self.interval not in INTERVALS:

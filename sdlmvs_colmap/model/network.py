@@ -11,6 +11,7 @@ from .config import SDLMVSConfig
 from .dhd import DHD, depth_statistics
 from .layers import CostRegularization, FeaturePyramid
 from .pss import PSS
+from .tta import FLIPS, flip_views, lowest_sigma, unflip_maps
 from .warping import ref_to_src, sources_seeing
 from .zncc import grey_levels, zncc_volume
 
@@ -93,6 +94,8 @@ class SDLMVS(nn.Module):
 
     With ``config.zncc_weight`` > 0 the stages in ``config.zncc_stages`` add a classical ZNCC
     score to their regularised cost before the softmax (:mod:`.zncc`; not in the paper).
+    In eval mode with ``config.test_passes`` > 1 the views are also run mirrored and turned
+    and each pixel keeps its lowest-sigma pass (:mod:`.tta`; not in the paper).
 
     Returns ``{"depth", "confidence", "sigma"}`` each (B, H, W) (metres, [0, 1], metres),
     ``"sources"`` (B, H, W) int64, how many sources see each pixel at its depth (0: the depth is
@@ -120,6 +123,16 @@ class SDLMVS(nn.Module):
     def forward(self, images: torch.Tensor, intrinsics: torch.Tensor, cam_from_world: torch.Tensor,
                 depth_min: torch.Tensor, depth_max: torch.Tensor, volume_mb: float | None = None) -> dict:
         self._check_inputs(images, intrinsics, cam_from_world, depth_min, depth_max)
+        passes = 1 if self.training else self.config.test_passes
+        if passes == 1:
+            return self._forward(images, intrinsics, cam_from_world, depth_min, depth_max, volume_mb)
+        outs = [self._forward(*flip_views(images, intrinsics, cam_from_world, depth_min, depth_max, fx, fy),
+                              volume_mb) for fx, fy in FLIPS[:passes]]
+        best = lowest_sigma([unflip_maps(out, fx, fy) for out, (fx, fy) in zip(outs, FLIPS)])
+        return {**best, "stages": outs[0]["stages"]}  # stage maps as shot: the first pass's
+
+    def _forward(self, images, intrinsics, cam_from_world, depth_min, depth_max, volume_mb):
+        """One pass of :meth:`forward` over the views as given."""
         B, N, _, H, W = images.shape
         if self.training:  # batch norm statistics over all views at once
             feats = self.features(images.flatten(0, 1))
