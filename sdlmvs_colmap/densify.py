@@ -21,7 +21,6 @@ here uses the pixel-centre K (``geometry.colmap_to_centre_K`` at the boundary).
 """
 from __future__ import annotations
 
-import copy
 import dataclasses
 import json
 import time
@@ -318,20 +317,16 @@ class DensifyJob:
 
     def load(self) -> None:
         """Load the network once (a filter-only run never needs it)."""
-        if self.model is None:
-            from .model import load_model
+        from .model.weights import load_model, with_config
 
+        if self.model is None:
             self.model = load_model(self.weights, device=self.device)
         overrides = {k: v for k, v in (("zncc_weight", self.zncc_weight), ("test_passes", self.test_passes))
                      if v is not None}
         if overrides:
-            config = getattr(self.model, "config", None)
-            if config is None:
+            if getattr(self.model, "config", None) is None:
                 raise SdlmvsError(f"{' and '.join(overrides)} need an SDL-MVS network (the model has no config)")
-            if any(getattr(config, k) != v for k, v in overrides.items()):
-                # a shallow copy (shared weights): a caller's network keeps its own config
-                self.model = copy.copy(self.model)
-                self.model.config = dataclasses.replace(config, **overrides)
+            self.model = with_config(self.model, **overrides)
 
     def depth(self, name: str) -> dict:
         """Network maps of ``name``; returns the input size (w, h) and the seconds taken."""

@@ -16,8 +16,6 @@ image, averaged; 0.5 = no better than chance), since fusion and the DSM weigh po
 """
 from __future__ import annotations
 
-import copy
-import dataclasses
 import os
 import time
 from dataclasses import dataclass
@@ -127,8 +125,8 @@ def evaluate(data: str | os.PathLike, options: EvalOptions | None = None, model=
     """
     from tqdm import tqdm
 
-    from .model import load_model
     from .model.data import DataOptions, WhuDataset
+    from .model.weights import load_model, with_config
 
     o = options or EvalOptions()
     if data_format not in ("whu", "luojia"):
@@ -139,9 +137,8 @@ def evaluate(data: str | os.PathLike, options: EvalOptions | None = None, model=
     if device.type == "cuda" and not torch.cuda.is_available():
         raise SdlmvsError("--device cuda requested but CUDA is not available")
     model = (model or load_model(o.weights, device=device)).to(device).eval()
-    if o.test_passes is not None and o.test_passes != model.config.test_passes:
-        model = copy.copy(model)  # shared weights: a caller's network keeps its own config
-        model.config = dataclasses.replace(model.config, test_passes=o.test_passes)
+    if o.test_passes is not None:
+        model = with_config(model, test_passes=o.test_passes)
     dataset = WhuDataset(data, DataOptions(views=o.views))
     indices = sample_indices(len(dataset), o.limit)
     rows, seen_rows, seconds = [], [], 0.0

@@ -7,6 +7,8 @@ sha256 in ``weights/weights.json``; loading them never touches the network.
 """
 from __future__ import annotations
 
+import copy
+import dataclasses
 import hashlib
 import json
 import os
@@ -70,6 +72,16 @@ def read_checkpoint(path: str | os.PathLike) -> dict:
     if not isinstance(ckpt, dict) or "config" not in ckpt or "model" not in ckpt:
         raise SdlmvsError(f"{path}: not an SDL-MVS weights file (no config/model entries)")
     return ckpt
+
+
+def with_config(model: SDLMVS, **fields) -> SDLMVS:
+    """``model`` with these ``SDLMVSConfig`` fields replaced: a shallow copy that shares the
+    weights, so the caller's network keeps its own config; ``model`` itself if none changes."""
+    if all(getattr(model.config, k) == v for k, v in fields.items()):
+        return model
+    out = copy.copy(model)
+    out.config = dataclasses.replace(model.config, **fields)
+    return out
 
 
 def load_model(weights: str | os.PathLike | None = "default", device: str | torch.device = "cpu",
