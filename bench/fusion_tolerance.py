@@ -49,6 +49,8 @@ def main() -> None:
     ap.add_argument("--gsd-factor", type=float, nargs="+", default=[2.0],
                     help="DsmOptions.gsd_factor: the DSM cell in depth-map GSDs")
     ap.add_argument("--min-cover", type=int, default=3, help="as end_to_end.py --min-cover")
+    ap.add_argument("--emit-once", nargs="+", default=["on"], choices=("on", "off"),
+                    help="FusionOptions.emit_once (off: every view emits its agreeing pixels)")
     args = ap.parse_args()
 
     from dsm_accuracy import inner_footprint_mask
@@ -67,17 +69,20 @@ def main() -> None:
         weights = json.loads((out / "dense" / "stereo" / "densify.json").read_text()).get("weights")
         dest = work / "fusion_tolerance"
         dest.mkdir(exist_ok=True)
-        for rel, reproj, sig, two in itertools.product(args.max_rel_depth, args.max_reproj, args.max_rel_sigma,
-                                                        args.two_view_sigma):
+        for rel, reproj, sig, two, once in itertools.product(args.max_rel_depth, args.max_reproj,
+                                                              args.max_rel_sigma, args.two_view_sigma,
+                                                              args.emit_once):
             t = time.perf_counter()
             sigma = None if sig == "off" else float(sig)
             two_view = None if two == "off" else float(two)
             opts = FusionOptions(max_rel_depth=rel, max_reproj_px=reproj, max_rel_sigma=sigma,
-                                 two_view_max_rel_sigma=two_view, write_laz=False)
-            tag = f"{rel:g}_{reproj:g}_{sig}_{two}"
+                                 two_view_max_rel_sigma=two_view, emit_once=once == "on", write_laz=False)
+            tag = f"{rel:g}_{reproj:g}_{sig}_{two}_{once}"
             ply = dest / f"fused_{tag}.ply"
             fuse(out, ply, opts)
-            grid = cloud_grid_vs_dsm(read_ply(ply).xyz + offset, flight / "dsm_gt.tif", mask=mask)
+            xyz = read_ply(ply).xyz
+            n_points = len(xyz)
+            grid = cloud_grid_vs_dsm(xyz + offset, flight / "dsm_gt.tif", mask=mask)
             for floor, pct, cmin, terrain, factor in itertools.product(
                     args.sigma_weight_floor, args.percentile, args.min_confidence_weight, args.fill_terrain,
                     args.gsd_factor):
@@ -88,11 +93,12 @@ def main() -> None:
                                               fill_terrain_window_m=window, gsd_factor=factor))
                 dsm = eval_dsm(tif, flight / "dsm_gt.tif", EvalOptions(mask=mask, buffer_m=args.buffer))
                 runs.append({"work": str(work), "weights": weights, "max_rel_depth": rel, "max_reproj_px": reproj,
-                             "max_rel_sigma": sigma, "two_view_max_rel_sigma": two_view,
+                             "max_rel_sigma": sigma, "two_view_max_rel_sigma": two_view, "emit_once": once == "on",
                              "sigma_weight_floor_m": None if floor == "off" else float(floor), "percentile": pct,
                              "min_confidence_weight": cmin, "fill_terrain_window_m": window, "gsd_factor": factor,
                              "seconds": round(time.perf_counter() - t, 1),
                              "dsm": {k: dsm[k] for k in ("completeness_1m", "median_abs_dz", "mean_dz")},
+                             "points": n_points,
                              "grid90": {k: grid[k] for k in ("completeness_1m", "median_abs_dz")}})
                 print(json.dumps(runs[-1]), file=sys.stderr, flush=True)
     print(json.dumps({"runs": runs}, indent=1))

@@ -4,8 +4,9 @@ Grid: cells of ``gsd`` metres in the georef CRS, edges on multiples of ``gsd`` (
 one area line up), north up. The default cell is ``gsd_factor`` (2) x the ground sample
 distance of the depth maps (median camera depth / focal length in map pixels; the image GSD
 for full-size maps). ODM caps DEM resolution to the GSD because a finer grid only adds
-interpolated cells; at exactly the GSD a cell gets about one fused point (fusion emits one
-point per surface pixel) and moire leaves every few cells empty, so the default takes two.
+interpolated cells; at exactly the GSD a cell gets about one fused point (fusion's primary
+points: one per surface pixel) and moire leaves every few cells empty, so the default takes
+two. The DSM reads the primary points only (``FusionOptions.emit_once``).
 
 Per cell with points p (heights z_p, per-point vertical sigma_p, confidence c_p):
 
@@ -305,7 +306,7 @@ def support_points(ws: DenseWorkspace, fusion: FusionOptions, min_views: int | N
     DSM is then filled by interpolation alone)."""
     if min_views is None or min_views >= fusion.min_views:
         return None
-    opts = replace(fusion, min_views=min_views)
+    opts = replace(fusion, min_views=min_views, emit_once=True)
     try:
         return remove_outliers(fuse_points(ws, opts), opts.outlier_neighbors, opts.outlier_std)
     except SdlmvsError as e:
@@ -669,10 +670,13 @@ def make_dsm(ws: str | Path, out_tif: str | Path, opts: DsmOptions | None = None
                           "(georef.json has no crs); rerun sfm with georeferencing on")
     if georef.crs is None:
         logger.warning("DSM in a local levelled frame: no CRS, heights and cells in COLMAP's arbitrary units")
+    # The primary points only: the further samples of a spot many views see would weight its
+    # surfaces by view count, and the hole fill's borders and terrain model would move with
+    # them (a scratch build that let them in lost filled completeness on both rig flights).
     if opts.points is not None:
-        points: FusedPoints = read_ply(opts.points)
+        points: FusedPoints = read_ply(opts.points).primaries()
     else:
-        points = fuse_points(workspace, opts.fusion)
+        points = fuse_points(workspace, replace(opts.fusion, emit_once=True))
         points = remove_outliers(points, opts.fusion.outlier_neighbors, opts.fusion.outlier_std)
     gsd = opts.gsd if opts.gsd is not None else opts.gsd_factor * estimate_gsd(workspace)
     raster = rasterize_cloud(points, np.asarray(georef.offset, float), gsd, opts)

@@ -12,9 +12,11 @@ fusion):
 A pixel is kept when ``min_views`` views (the reference included) agree, or with ``seeing``
 "unoccluded" when fewer views can see it, all of those (at least 2 views: the far field of
 oblique photos and ground beside tall buildings are in few); the fused point is
-the mean of X and the agreeing X_j. Source pixels that agreed with a kept point are marked
-used, so a later reference does not emit the same surface point again. All of it is
-vectorised numpy in float32 over the local (offset) frame, so coordinates stay small.
+the mean of X and the agreeing X_j. Source pixels that agreed with a kept pixel not yet
+used are marked used: the points of unused pixels are the *primary* points, each surface
+spot once (COLMAP's fusion); a later reference's used pixels give further samples of the
+same spots (``emit_once`` off), marked not primary. All of it is vectorised numpy in
+float32 over the local (offset) frame, so coordinates stay small.
 
 Per-point attributes carried to the DSM (stored as extra PLY/LAZ attributes):
 
@@ -25,6 +27,8 @@ Per-point attributes carried to the DSM (stored as extra PLY/LAZ attributes):
   the workspace has no sigma maps.
 * ``confidence``: the reference pixel's network confidence (1 without confidence maps).
 * ``n_views``: number of agreeing views, the reference included.
+* ``primary``: the first sample of its surface spot (above); the primary points alone are the
+  cloud fusion makes with ``emit_once``.
 """
 from __future__ import annotations
 
@@ -70,6 +74,14 @@ class FusionOptions:
     # family-A oblique flight the unfilled grid's completeness 42 -> 52 %, its median 0.067 ->
     # 0.078 m (bench/completeness.py, docs/results/completeness_A_oblique_seeing.json)
     seeing: str = "unoccluded"
+    # True: only the primary points (each surface spot once, COLMAP's fusion). False: every
+    # view also emits its agreeing pixels that earlier views already covered, marked not
+    # primary: up to n samples of a spot n views see, each on its own view's pixel lattice,
+    # so a fine grid of the cloud has fewer empty cells. The DSM and the Poisson mesh use the
+    # primary points alone, so they do not change. Family-A steep rig twin (tuning): the
+    # unfilled grid90 54.1 -> 59.0 %, its median 0.053 -> 0.055 m, 2.4 x the points
+    # (bench/fusion_tolerance.py --emit-once on off; fusion_emit_once_*_s32.json)
+    emit_once: bool = False
 
 
 @dataclass
@@ -78,7 +90,7 @@ class FusedPoints:
 
     xyz (N, 3) float64; rgb (N, 3) uint8; normal (N, 3) float32 unit, towards the cameras;
     sigma (N,) float32 vertical std in metres (NaN = unknown); confidence (N,) float32;
-    n_views (N,) uint8.
+    n_views (N,) uint8; primary (N,) bool (None: all primary).
     """
 
     xyz: np.ndarray
@@ -87,13 +99,22 @@ class FusedPoints:
     sigma: np.ndarray
     confidence: np.ndarray
     n_views: np.ndarray
+    primary: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.primary is None:
+            self.primary = np.ones(len(self.xyz), bool)
 
     def __len__(self) -> int:
         return len(self.xyz)
 
     def subset(self, mask: np.ndarray) -> "FusedPoints":
         return FusedPoints(self.xyz[mask], self.rgb[mask], self.normal[mask], self.sigma[mask],
-                           self.confidence[mask], self.n_views[mask])
+                           self.confidence[mask], self.n_views[mask], self.primary[mask])
+
+    def primaries(self) -> "FusedPoints":
+        """The primary points: each surface spot once (what fusion emits with ``emit_once``)."""
+        return self if self.primary.all() else self.subset(self.primary)
 
 
 @dataclass
@@ -104,6 +125,7 @@ class FusionResult:
     n_views_used: int
     n_outliers_removed: int
     georef: Georef
+    n_primary: int  # the points of the emit-once cloud, the DSM's
 
 
 class _Cam:
@@ -229,7 +251,7 @@ def fuse_points(ws: DenseWorkspace | str | Path, opts: FusionOptions | None = No
     for i, view in enumerate(views):
         cam, depth = cams[i], depths[i]
         sources = _select_sources(i, cams, depths, opts)
-        idx = np.flatnonzero((depth > 0) & ~used[i])
+        idx = np.flatnonzero((depth > 0) & ~used[i]) if opts.emit_once else np.flatnonzero(depth > 0)
         if len(idx) == 0 or len(sources) + 1 < opts.min_views:
             logger.debug("%s: %d candidate pixels, %d sources; nothing fused", view.name, len(idx), len(sources))
             continue
@@ -266,8 +288,9 @@ def fuse_points(ws: DenseWorkspace | str | Path, opts: FusionOptions | None = No
             sure = sigma_map.ravel()[idx] <= opts.two_view_max_rel_sigma * d0
             need = np.where(sure, np.minimum(need, 2), need)
         keep = count >= need
-        for j, sel, flat in agreed:
-            used[j].ravel()[flat[keep[sel]]] = True
+        first = ~used[i].ravel()[idx]
+        for j, sel, flat in agreed:  # only new spots consume: the primary points stay emit_once's
+            used[j].ravel()[flat[(keep & first)[sel]]] = True
         n_keep = int(keep.sum())
         logger.debug("%s: %d of %d pixels kept with %d sources", view.name, n_keep, len(idx), len(sources))
         if n_keep == 0:
@@ -290,29 +313,42 @@ def fuse_points(ws: DenseWorkspace | str | Path, opts: FusionOptions | None = No
         conf = ws.read_confidence(view, depth.shape)
         confidence = conf.ravel()[k_idx].astype(np.float32) if conf is not None else np.ones(n_keep, np.float32)
         chunks.append(FusedPoints(xyz.astype(np.float64), rgb, normal, sigma, confidence,
-                                  np.minimum(count[keep], 255).astype(np.uint8)))
+                                  np.minimum(count[keep], 255).astype(np.uint8), first[keep]))
     if not chunks:
         raise SdlmvsError(f"{ws.dense}: no point passed the consistency checks "
                           f"(min_views={opts.min_views}); check the depth maps or relax the thresholds")
     return FusedPoints(*(np.concatenate([getattr(c, f) for c in chunks]) for f in
-                         ("xyz", "rgb", "normal", "sigma", "confidence", "n_views")))
+                         ("xyz", "rgb", "normal", "sigma", "confidence", "n_views", "primary")))
 
 
 def remove_outliers(points: FusedPoints, neighbors: int, std_ratio: float,
                     strip_points: int = 2_000_000) -> FusedPoints:
     """Open3D statistical outlier removal on the positions; returns the inliers.
 
-    Open3D's k-NN search holds about 300 bytes a point, so large clouds are processed in
-    equal-count strips along their longer horizontal axis (``strip_points`` each, with a
-    margin of 5 % of the strip width whose points only serve as neighbours): 3 GB less peak
-    memory on 10 M points, the same decisions away from strip edges.
+    The primary points are judged among themselves, so they are the inliers of the emit-once
+    cloud and the DSM and Poisson mesh made of them do not change; the further samples are
+    judged among all points. Open3D's k-NN search holds about 300 bytes a point, so large
+    clouds are processed in equal-count strips along their longer horizontal axis
+    (``strip_points`` each, with a margin of 5 % of the strip width whose points only serve
+    as neighbours): 3 GB less peak memory on 10 M points, the same decisions away from strip edges.
     """
+    if neighbors <= 0 or len(points) <= neighbors:
+        return points
+    keep = _inliers(points.xyz, neighbors, std_ratio, strip_points)
+    if not points.primary.all():
+        first = np.flatnonzero(points.primary)
+        keep[first] = _inliers(points.xyz[first], neighbors, std_ratio, strip_points)
+    return points.subset(keep)
+
+
+def _inliers(xyz: np.ndarray, neighbors: int, std_ratio: float, strip_points: int) -> np.ndarray:
+    """(N,) bool: the statistical outlier test of :func:`remove_outliers` on positions (N, 3)."""
     import open3d as o3d
 
-    n = len(points)
-    if neighbors <= 0 or n <= neighbors:
-        return points
-    xyz = points.xyz.astype(np.float32)
+    n = len(xyz)
+    if n <= neighbors:
+        return np.ones(n, bool)
+    xyz = xyz.astype(np.float32)
     axis = int(np.ptp(xyz[:, 1]) > np.ptp(xyz[:, 0]))
     coord = xyz[:, axis]
     n_strips = max(1, int(np.ceil(n / strip_points)))
@@ -331,7 +367,7 @@ def remove_outliers(points: FusedPoints, neighbors: int, std_ratio: float,
         inlier = mask.numpy().astype(bool)
         core_sel = core[sel]
         keep[sel[core_sel]] = inlier[core_sel]
-    return points.subset(keep)
+    return keep
 
 
 def to_open3d(points: FusedPoints):
@@ -345,11 +381,13 @@ def to_open3d(points: FusedPoints):
     pcd.point.sigma = T(points.sigma.reshape(-1, 1).astype(np.float32))
     pcd.point.confidence = T(points.confidence.reshape(-1, 1).astype(np.float32))
     pcd.point.n_views = T(points.n_views.reshape(-1, 1).astype(np.uint8))
+    pcd.point.primary = T(points.primary.reshape(-1, 1).astype(np.uint8))
     return pcd
 
 
 def write_ply(points: FusedPoints, path: str | Path) -> Path:
-    """Binary PLY via Open3D with x y z, nx ny nz, red green blue (uchar), sigma, confidence, n_views."""
+    """Binary PLY via Open3D with x y z, nx ny nz, red green blue (uchar), sigma, confidence, n_views,
+    primary (uchar 0/1)."""
     import open3d as o3d
 
     path = Path(path)
@@ -382,7 +420,8 @@ def read_ply(path: str | Path) -> FusedPoints:
         normal=attr("normals", np.zeros((n, 3), np.float32)).astype(np.float32),
         sigma=attr("sigma", np.full((n, 1), np.nan, np.float32)).reshape(-1).astype(np.float32),
         confidence=attr("confidence", np.ones((n, 1), np.float32)).reshape(-1).astype(np.float32),
-        n_views=attr("n_views", np.ones((n, 1), np.uint8)).reshape(-1).astype(np.uint8))
+        n_views=attr("n_views", np.ones((n, 1), np.uint8)).reshape(-1).astype(np.uint8),
+        primary=attr("primary", np.ones((n, 1), np.uint8)).reshape(-1) != 0)
 
 
 def write_laz(points: FusedPoints, path: str | Path, georef: Georef) -> Path:
@@ -390,7 +429,8 @@ def write_laz(points: FusedPoints, path: str | Path, georef: Georef) -> Path:
 
     Header offsets = georef offset and scales = 1 mm, so the stored integers are the local
     coordinates in millimetres and X = local + offset exactly; the CRS goes in a WKT VLR.
-    sigma, confidence, n_views and the normals are extra-byte dimensions.
+    sigma, confidence, n_views and the normals are extra-byte dimensions; the points that are
+    not primary carry the LAS overlap flag (redundant samples, as in overlapping swaths).
     """
     import laspy
     import pyproj
@@ -415,6 +455,7 @@ def write_laz(points: FusedPoints, path: str | Path, georef: Georef) -> Path:
     las.red, las.green, las.blue = rgb16[:, 0], rgb16[:, 1], rgb16[:, 2]
     las.sigma, las.confidence, las.n_views = points.sigma, points.confidence, points.n_views
     las.normal_x, las.normal_y, las.normal_z = points.normal.T
+    las.overlap = (~points.primary).astype(np.uint8)
     with atomic_path(path) as tmp:
         las.write(str(tmp))
     return path
@@ -438,7 +479,8 @@ def fuse(ws: str | Path, out_ply: str | Path, opts: FusionOptions | None = None)
     laz = None
     if opts.write_laz and workspace.georef.crs is not None:
         laz = write_laz(points, out_ply.with_suffix(".laz"), workspace.georef)
-    logger.info("fused %d points from %d views (%d outliers removed) -> %s",
-                len(points), len(workspace.views), n_raw - len(points), out_ply)
+    logger.info("fused %d points (%d primary) from %d views (%d outliers removed) -> %s",
+                len(points), int(points.primary.sum()), len(workspace.views), n_raw - len(points), out_ply)
     return FusionResult(ply=out_ply, laz=laz, n_points=len(points), n_views_used=len(workspace.views),
-                        n_outliers_removed=n_raw - len(points), georef=workspace.georef)
+                        n_outliers_removed=n_raw - len(points), georef=workspace.georef,
+                        n_primary=int(points.primary.sum()))

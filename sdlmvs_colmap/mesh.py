@@ -16,7 +16,7 @@ Coordinates are the workspace's local frame (z up). The output format follows th
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -98,11 +98,11 @@ def _tsdf(ws, opts: MeshOptions):
 def _poisson(ws, opts: MeshOptions):
     import open3d as o3d
 
-    if opts.points is not None:
-        points = read_ply(opts.points)
+    if opts.points is not None:  # the primary points: the further samples add no surface
+        points = read_ply(opts.points).primaries()
     else:
-        points = remove_outliers(fuse_points(ws, opts.fusion), opts.fusion.outlier_neighbors,
-                                 opts.fusion.outlier_std)
+        points = remove_outliers(fuse_points(ws, replace(opts.fusion, emit_once=True)),
+                                 opts.fusion.outlier_neighbors, opts.fusion.outlier_std)
     if not np.any(points.normal):
         raise SdlmvsError("Poisson meshing needs a point cloud with normals")
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.xyz))

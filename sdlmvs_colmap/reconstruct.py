@@ -391,6 +391,7 @@ def _finish(images, out, opts, device, sfm_res, dens, fus, mes, dsm, stages, geo
         "densify": {k: dens.get(k) for k in ("n_images", "mean_valid_photometric", "mean_valid_geometric",
                                              "seconds_per_image", "device")},
         "points": None if fus is None else fus["n_points"],
+        "primary_points": None if fus is None else fus.get("n_primary"),
         "mesh": None if mes is None else {"vertices": mes["n_vertices"], "triangles": mes["n_triangles"],
                                           "method": mes["method"]},
         "dsm": None if dsm is None else {"crs": dsm["crs"], "frame": georef.get("frame", "crs"), "gsd_m": dsm["gsd"],

@@ -878,7 +878,7 @@ def _make_tiles(out: Path, blocks: list[Block], sims: list[Sim3], georef, core_c
             else:
                 write_ply(pts.subset(own), tiles / f"tile_{k:02d}.ply")
                 entry["ply"] = f"tiles/tile_{k:02d}.ply"
-        raster = rasterize_cloud(pts, offset, gsd, dopts)
+        raster = rasterize_cloud(pts.primaries(), offset, gsd, dopts)  # as make_dsm
         raster = drop_islands(raster, int(np.ceil(dopts.min_island_m2 / gsd ** 2)))
         write_cog(ws / "dsm_block.tif", np.where(np.isfinite(raster.height), raster.height, NODATA).astype(np.float32),
                   raster, georef.crs, NODATA)

@@ -10,7 +10,7 @@ from PIL import Image
 from sdlmvs_colmap.dsm import (FILLED, MEASURED, NODATA, SUPPORTED, DsmOptions, Raster, add_support, fill_gaps,
                                hillshade, make_dsm, rasterize, survey_footprint, write_cog)
 from sdlmvs_colmap.errors import SdlmvsError
-from sdlmvs_colmap.fusion import fuse
+from sdlmvs_colmap.fusion import FusionOptions, fuse, read_ply
 
 from sdlmvs_colmap.io.colmap_bin import read_array, write_array
 
@@ -268,7 +268,7 @@ def test_cog_has_internal_overviews(tmp_path):
 def test_images_and_points_input(ws, tmp_path):
     fused = fuse(ws, tmp_path / "fused.ply")
     res = make_dsm(ws, tmp_path / "out" / "d.tif", DsmOptions(points=fused.ply, gsd=1.0))
-    assert res.gsd == 1.0 and res.n_points == fused.n_points
+    assert res.gsd == 1.0 and res.n_points == read_ply(fused.ply).primary.sum() < fused.n_points
     shade = np.asarray(Image.open(res.hillshade))
     relief = np.asarray(Image.open(res.relief))
     assert shade.shape == res.shape and relief.shape == (*res.shape, 4)
@@ -277,6 +277,21 @@ def test_images_and_points_input(ws, tmp_path):
         mask = m.read(1)
     assert np.all(relief[nodata, 3] == 0) and np.all(relief[mask == MEASURED, 3] == 255)
     assert (mask == FILLED).any() and np.all(relief[mask == FILLED, 3] == 150)  # filled: half transparent
+
+
+def test_dsm_uses_the_primary_points_alone(ws, tmp_path):
+    """The further samples fusion adds without emit_once (outliers removed) leave the DSM as it was."""
+    rasters = []
+    for once in (True, False):
+        fusion = FusionOptions(emit_once=once)
+        fused = fuse(ws, tmp_path / f"fused_{once}.ply", fusion)
+        for points in (fused.ply, None):  # the cloud on disk, or fused by make_dsm itself
+            res = make_dsm(ws, tmp_path / f"d_{once}_{points is None}.tif",
+                           DsmOptions(points=points, fusion=fusion, gsd=1.0, images=False))
+            with rasterio.open(res.dsm) as ds:
+                rasters.append(ds.read(1))
+    for r in rasters[1:]:
+        np.testing.assert_array_equal(r, rasters[0])
 
 
 def test_dsm_without_a_support_cloud_warns_and_fills(ws, tmp_path, monkeypatch, caplog):

@@ -9,7 +9,7 @@ import open3d as o3d
 import pytest
 
 from sdlmvs_colmap.errors import SdlmvsError
-from sdlmvs_colmap.fusion import FusionOptions, fuse, fuse_points, read_ply, read_reliable_depth
+from sdlmvs_colmap.fusion import FusionOptions, fuse, fuse_points, read_ply, read_reliable_depth, remove_outliers
 from sdlmvs_colmap.io.colmap_bin import read_array, write_array
 from sdlmvs_colmap.workspace import open_workspace
 
@@ -44,7 +44,8 @@ def test_exact_depth_maps_fuse_onto_the_surface(ws):
 
 
 def test_used_pixels_are_not_fused_twice(ws):
-    pts = fuse_points(ws)
+    pts = fuse_points(ws, FusionOptions(emit_once=True))
+    assert pts.primary.all()
     n_pixels = 6 * 160 * 120
     # The 6 views overlap heavily: without the used masks every pixel would come back.
     assert len(pts) < 0.5 * n_pixels
@@ -52,6 +53,23 @@ def test_used_pixels_are_not_fused_twice(ws):
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts.xyz))
     down = pcd.voxel_down_sample(0.01)
     assert len(down.points) > 0.95 * len(pts)
+
+
+def test_every_view_emits_its_own_samples_without_emit_once(ws):
+    once = fuse_points(ws, FusionOptions(seeing="all", emit_once=True))
+    every = fuse_points(ws, FusionOptions(seeing="all", emit_once=False))
+    assert len(every) > 2 * len(once)
+    assert _on_surface(every) > 0.999
+    # The primary points are exactly the emit-once cloud; the rest are further samples.
+    first = every.primaries()
+    np.testing.assert_array_equal(first.xyz, once.xyz)
+    np.testing.assert_array_equal(first.n_views, once.n_views)
+    assert (~every.primary).sum() == len(every) - len(once)
+    # The extra samples fall between the first ones: more 2 cm cells of the roof hold a point.
+    def cells(pts):
+        roof = np.abs(pts.xyz[:, 2] - BOX[4]) < 1e-3
+        return len(np.unique(np.floor(pts.xyz[roof, :2] / 0.02).astype(np.int64), axis=0))
+    assert cells(every) > 1.2 * cells(once)
 
 
 def test_an_inconsistent_view_is_rejected(ws, tmp_path):
@@ -130,10 +148,11 @@ def test_too_few_views_is_a_clear_error(ws):
 def test_ply_carries_colours_normals_and_extra_attributes(ws, tmp_path):
     res = fuse(ws, tmp_path / "fused.ply")
     header = (tmp_path / "fused.ply").read_bytes()[:600].decode("latin1")
-    for prop in ("uchar red", "float nx", "float sigma", "float confidence", "uchar n_views"):
+    for prop in ("uchar red", "float nx", "float sigma", "float confidence", "uchar n_views", "uchar primary"):
         assert f"property {prop}" in header
     back = read_ply(res.ply)
     assert len(back) == res.n_points
+    assert 0 < back.primary.sum() < len(back)  # emit_once off: further samples ride along, flagged
     np.testing.assert_allclose(back.sigma, 0.05, atol=1e-6)
     assert back.n_views.min() >= 2  # seeing "unoccluded": 2 where only 2 views see a point
     assert res.n_outliers_removed >= 0 and res.n_views_used == 6
@@ -150,6 +169,8 @@ def test_laz_is_in_real_utm_with_crs(ws, tmp_path):
     np.testing.assert_allclose(xyz - np.asarray(OFFSET), ply.xyz, atol=1e-3)
     np.testing.assert_allclose(np.asarray(las.sigma), 0.05, atol=1e-6)
     assert las.red.max() == 200 * 257
+    # the points that are not primary carry the LAS overlap flag
+    np.testing.assert_array_equal(np.asarray(las.overlap) != 0, ~ply.primary)
 
 
 def test_unreferenced_workspace_writes_no_laz(tmp_path):
@@ -170,6 +191,11 @@ def test_cli(ws, tmp_path):
                         capture_output=True, text=True)
     assert ok.returncode == 0, ok.stderr
     assert (tmp_path / "f.ply").exists() and (tmp_path / "f.laz").exists()
+    once = subprocess.run(run + ["fuse", str(ws / "dense"), "-o", str(tmp_path / "o.ply"), "--min-views", "2",
+                                 "--emit-once", "--no-laz"], capture_output=True, text=True)
+    assert once.returncode == 0, once.stderr
+    dense, lean = read_ply(tmp_path / "f.ply"), read_ply(tmp_path / "o.ply")
+    assert lean.primary.all() and len(lean) == dense.primary.sum() < len(dense)
     bad = subprocess.run(run + ["fuse", str(tmp_path), "-o", str(tmp_path / "g.ply")], capture_output=True, text=True)
     assert bad.returncode == 2 and "not a dense workspace" in bad.stderr
 
@@ -186,7 +212,7 @@ def test_normals_from_depth_when_normal_maps_are_missing(ws, tmp_path):
 
 
 def test_outlier_removal_in_strips_matches_one_pass():
-    from sdlmvs_colmap.fusion import FusedPoints, remove_outliers
+    from sdlmvs_colmap.fusion import FusedPoints
 
     rng = np.random.default_rng(0)
     n = 20000
@@ -198,3 +224,10 @@ def test_outlier_removal_in_strips_matches_one_pass():
     strips = remove_outliers(pts, 16, 2.0, strip_points=5000)
     assert one.xyz[:, 2].max() < 1 and strips.xyz[:, 2].max() < 1  # the floating points go
     assert abs(len(one) - len(strips)) < 0.01 * n  # decisions agree but for strip-local statistics
+
+
+def test_outlier_removal_judges_the_primary_points_among_themselves(ws):
+    once = remove_outliers(fuse_points(ws, FusionOptions(emit_once=True)), 16, 2.0)
+    every = remove_outliers(fuse_points(ws, FusionOptions(emit_once=False)), 16, 2.0)
+    np.testing.assert_array_equal(every.primaries().xyz, once.xyz)
+    assert len(every) > 2 * len(once)

@@ -106,6 +106,7 @@ def test_kill_during_densify_then_resume(odd_input, tmp_path):
     # Fused point counts measure the network's accuracy (bench/end_to_end.py); here only that
     # the products hold data.
     assert report["points"] > 0 and report["mesh"]["triangles"] > 0
+    assert 0 < report["primary_points"] < report["points"]  # further samples ride along (emit_once off)
     assert report["dsm"]["crs"].startswith("EPSG:326")
     assert report["weights_sha256"] and len(report["weights_sha256"]) == 64
     assert set(report["stages"]) == {"sfm", "undistort", "densify", "fuse", "mesh", "dsm"}

@@ -25,6 +25,9 @@ def add_fusion_arguments(p, d) -> None:
     g.add_argument("--seeing", default=d.seeing, choices=["all", "unoccluded"],
                    help="unoccluded: a point that fewer than --min-views views can see (outside the "
                         "others' frames, or behind a nearer surface there) needs only those, at least 2")
+    g.add_argument("--emit-once", action="store_true", default=d.emit_once,
+                   help="each surface spot once (COLMAP's fusion): drop the further samples of spots "
+                        "that several views see (a lighter cloud with more empty cells on a fine grid)")
 
 
 def fusion_options(args):
@@ -34,7 +37,7 @@ def fusion_options(args):
                          max_rel_depth=args.max_rel_depth, min_confidence=args.min_confidence,
                          max_rel_sigma=args.max_rel_sigma, two_view_max_rel_sigma=args.two_view_sigma,
                          max_sources=args.max_sources, outlier_neighbors=args.outlier_neighbors,
-                         depth_type=args.depth_type, seeing=args.seeing)
+                         depth_type=args.depth_type, seeing=args.seeing, emit_once=args.emit_once)
 
 
 def register(subparsers) -> None:
@@ -55,5 +58,5 @@ def run(args) -> int:
     from ..fusion import fuse
 
     result = fuse(args.ws, args.output, replace(fusion_options(args), write_laz=not args.no_laz))
-    print(f"{result.n_points} points -> {result.ply}" + (f" and {result.laz}" if result.laz else ""))
+    print(f"{result.n_points} points ({result.n_primary} primary) -> {result.ply}" + (f" and {result.laz}" if result.laz else ""))
     return 0
