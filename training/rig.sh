@@ -24,7 +24,8 @@
 # SIGMA_LOSS=0.5 and nadir_sigma's data, to compare at equal steps).
 # LR=X sets the learning rate and INIT=CKPT the starting weights (snapshots hold no Adam state, so
 # the run counts from step 0; training/zncc_lr3e5: ZNCC=10 SIGMA_LOSS=0.5 and nadir_sigma's data from
-# training/zncc's step-1000 snapshot at LR=3e-5).
+# training/zncc's step-1000 snapshot at LR=3e-5; training/photo_tex_lr3e5: photo_tex's variables at
+# LR=3e-5 from the shipped default).
 # Stop cleanly with `kill -TERM <pid of the train process>`: it saves last.pt.
 set -euo pipefail
 cd "$(dirname "$0")/.."
