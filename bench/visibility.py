@@ -1,6 +1,7 @@
 """Where a flight can be measured at all: truth cells by how many photos see them, and the DSM there.
 
     nice -n 5 .venv/bin/python bench/visibility.py --work /tmp/e2e/B_rig [--dsm OTHER/dsm.tif] [--rel-depth 0.01]
+        [--cloud /tmp/e2e/B_rig/out/fused.ply]
 
 WORK is an ``end_to_end.py --work`` folder (``flight/`` with the truth, ``out/`` with the
 densified workspace and ``dsm.tif``). Each registered photo's view of the true surface is
@@ -14,6 +15,8 @@ and for each class the JSON gives:
 * the DSM's measured (either cloud) and filled shares, and the share within 1 m of each;
 * the same for its ground and raised cells (``dsm_breakdown.py``'s classes) and their
   filled ones (every share is of the class's cells);
+* with ``--cloud``, the unfilled 90th-percentile grid of that cloud (``end_to_end.py``'s
+  ``grid90``): the share of the class's cells that hold a point, and that are within 1 m;
 * the mean number of photos that see a cell, and of those whose raw (photometric) and kept
   (geometric) depth at the cell agrees with it to the same tolerance, and whose raw depth
   lies beyond it (farther along the ray: the cell put on what stands behind it), also for
@@ -58,8 +61,8 @@ def _looks(view, maps: list[np.ndarray], x: np.ndarray, y: np.ndarray, z: np.nda
     return inside, agrees, beyond
 
 
-def visibility(work: Path, dsm: Path, rel: float = 0.01, min_cover: int = 3) -> dict:
-    """The JSON of this bench for ``dsm`` on the run ``work``."""
+def visibility(work: Path, dsm: Path, rel: float = 0.01, min_cover: int = 3, cloud: Path | None = None) -> dict:
+    """The JSON of this bench for ``dsm`` on the run ``work`` (and the unfilled grid of ``cloud``)."""
     import rasterio
     from rasterio.enums import Resampling
     from scipy import ndimage
@@ -108,6 +111,13 @@ def visibility(work: Path, dsm: Path, rel: float = 0.01, min_cover: int = 3) -> 
     opening = ndimage.grey_opening(surface, size=max(3, int(40.0 / transform.a)))
     raised = (g - opening > 2.5)[rows, cols]
     ok = (np.abs(pred - g) < 1.0)[rows, cols]
+    grid = None
+    if cloud is not None:  # the yardstick's unfilled grid: does a cell hold a point, is it right
+        from sdlmvs_colmap.eval_dsm import cloud_grid
+        from sdlmvs_colmap.fusion import read_ply
+
+        grid = cloud_grid(read_ply(cloud).xyz + offset, flight / "dsm_gt.tif")[rows, cols]
+        grid_ok = np.abs(grid - g[rows, cols]) < 1.0
     st = state[rows, cols]
     measured, filled = (st == 1) | (st == 3), st == 2
     out = {"work": str(work), "dsm": str(dsm), "rel_depth": rel, "photos": len(raw.views),
@@ -133,6 +143,10 @@ def visibility(work: Path, dsm: Path, rel: float = 0.01, min_cover: int = 3) -> 
             "photos_raised_filled": photos(cls & raised & filled),
             "photos_raised_measured": photos(cls & raised & measured),
         }
+        if grid is not None:
+            out["classes"][name]["grid90"] = {
+                "with_point": float(np.isfinite(grid[cls]).mean()) if cls.any() else None,
+                "within_1m": float(grid_ok[cls].mean()) if cls.any() else None}
     cover = camera_cover(truth_json, transform, surface)[rows, cols]
     out["by_cover"] = {label: {
         "share": float(band.mean()), "within_1m": float(ok[band].mean()),
@@ -148,8 +162,11 @@ def main() -> None:
     ap.add_argument("--rel-depth", type=float, default=0.01,
                     help="a photo sees a cell when the cell lies within this x its depth of the ray-cast surface")
     ap.add_argument("--min-cover", type=int, default=3, help="as end_to_end.py --min-cover")
+    ap.add_argument("--cloud", type=Path, default=None,
+                    help="also the unfilled 90th-percentile grid of this fused PLY per class (e.g. WORK/out/fused.ply)")
     a = ap.parse_args()
-    print(json.dumps(visibility(a.work, a.dsm or a.work / "out" / "dsm.tif", a.rel_depth, a.min_cover), indent=1))
+    print(json.dumps(visibility(a.work, a.dsm or a.work / "out" / "dsm.tif", a.rel_depth, a.min_cover, a.cloud),
+                     indent=1))
 
 
 if __name__ == "__main__":

@@ -175,27 +175,15 @@ def cloud_vs_dsm(xyz: np.ndarray, gt: str | Path, mask: str | Path | None = None
             f"within_{within_m:g}m_after_bias": float((a_unbiased < within_m).mean())}
 
 
-def cloud_grid_vs_dsm(xyz: np.ndarray, gt: str | Path, mask: str | Path | None = None,
-                      percentile: float = 90.0, threshold_m: float = 1.0) -> dict:
-    """The yardstick's unfilled DSM: points ``xyz`` (M, 3, GT CRS) gridded on the GT raster's
-    cells, each cell the ``percentile`` of its heights, no gap filling; scored like
-    :func:`eval_dsm` (:func:`dz_metrics`) over the GT cells (those under ``mask`` if given).
-    A cell without a point counts against completeness."""
+def cloud_grid(xyz: np.ndarray, gt: str | Path, percentile: float = 90.0) -> np.ndarray:
+    """Points ``xyz`` (M, 3, GT CRS) gridded on the GT raster's cells: (H, W), each cell the
+    ``percentile`` of its heights, NaN where no point falls."""
     from .dsm import _cell_quantile
 
     xyz = np.asarray(xyz, np.float64).reshape(-1, 3)
     with _open(gt, "ground-truth") as g:
-        gt_h = g.read(1).astype(np.float64)
-        if g.nodata is not None:
-            gt_h[gt_h == g.nodata] = np.nan
         col, row = ~g.transform * (xyz[:, 0], xyz[:, 1])
         shape = g.shape
-        region = np.isfinite(gt_h)
-        if mask is not None:
-            with _open(mask, "mask") as m:
-                if m.shape != g.shape:
-                    raise SdlmvsError(f"{mask}: mask must be on the ground truth's grid")
-                region &= m.read(1) != 0
     r, c = np.floor(row).astype(np.int64), np.floor(col).astype(np.int64)
     inside = (r >= 0) & (c >= 0) & (r < shape[0]) & (c < shape[1])
     cell, z = r[inside] * shape[1] + c[inside], xyz[inside, 2]
@@ -204,5 +192,23 @@ def cloud_grid_vs_dsm(xyz: np.ndarray, gt: str | Path, mask: str | Path | None =
         order = np.lexsort((z, cell))
         uniq, start, counts = np.unique(cell[order], return_index=True, return_counts=True)
         grid[uniq] = _cell_quantile(z[order], start, counts, percentile / 100.0)
-    dz = (grid.reshape(shape) - gt_h)[region]
+    return grid.reshape(shape)
+
+
+def cloud_grid_vs_dsm(xyz: np.ndarray, gt: str | Path, mask: str | Path | None = None,
+                      percentile: float = 90.0, threshold_m: float = 1.0) -> dict:
+    """The yardstick's unfilled DSM: :func:`cloud_grid` of the points ``xyz`` (M, 3, GT CRS), no
+    gap filling; scored like :func:`eval_dsm` (:func:`dz_metrics`) over the GT cells (those
+    under ``mask`` if given). A cell without a point counts against completeness."""
+    with _open(gt, "ground-truth") as g:
+        gt_h = g.read(1).astype(np.float64)
+        if g.nodata is not None:
+            gt_h[gt_h == g.nodata] = np.nan
+        region = np.isfinite(gt_h)
+        if mask is not None:
+            with _open(mask, "mask") as m:
+                if m.shape != g.shape:
+                    raise SdlmvsError(f"{mask}: mask must be on the ground truth's grid")
+                region &= m.read(1) != 0
+    dz = (cloud_grid(xyz, gt, percentile) - gt_h)[region]
     return {"percentile": percentile, **dz_metrics(dz[np.isfinite(dz)], int(region.sum()), threshold_m)}
