@@ -79,10 +79,8 @@ def main() -> None:
                                  two_view_max_rel_sigma=two_view, emit_once=once == "on", write_laz=False)
             tag = f"{rel:g}_{reproj:g}_{sig}_{two}_{once}"
             ply = dest / f"fused_{tag}.ply"
-            fuse(out, ply, opts)
-            xyz = read_ply(ply).xyz
-            n_points = len(xyz)
-            grid = cloud_grid_vs_dsm(xyz + offset, flight / "dsm_gt.tif", mask=mask)
+            n_points = fuse(out, ply, opts).n_points
+            grid = cloud_grid_vs_dsm(read_ply(ply).xyz + offset, flight / "dsm_gt.tif", mask=mask)
             for floor, pct, cmin, terrain, factor in itertools.product(
                     args.sigma_weight_floor, args.percentile, args.min_confidence_weight, args.fill_terrain,
                     args.gsd_factor):

@@ -57,7 +57,7 @@ import numpy as np
 from . import logger
 from .atomic import atomic_path
 from .errors import SdlmvsError
-from .fusion import FusedPoints, FusionOptions, fuse_points, read_ply, remove_outliers
+from .fusion import FusedPoints, FusionOptions, primary_cloud, read_ply
 from .workspace import DenseWorkspace, open_workspace
 
 NODATA = -9999.0
@@ -306,9 +306,8 @@ def support_points(ws: DenseWorkspace, fusion: FusionOptions, min_views: int | N
     DSM is then filled by interpolation alone)."""
     if min_views is None or min_views >= fusion.min_views:
         return None
-    opts = replace(fusion, min_views=min_views, emit_once=True)
     try:
-        return remove_outliers(fuse_points(ws, opts), opts.outlier_neighbors, opts.outlier_std)
+        return primary_cloud(ws, replace(fusion, min_views=min_views))
     except SdlmvsError as e:
         logger.warning("DSM: no %d-view support cloud (%s); holes are interpolated only", min_views, e)
         return None
@@ -676,8 +675,7 @@ def make_dsm(ws: str | Path, out_tif: str | Path, opts: DsmOptions | None = None
     if opts.points is not None:
         points: FusedPoints = read_ply(opts.points).primaries()
     else:
-        points = fuse_points(workspace, replace(opts.fusion, emit_once=True))
-        points = remove_outliers(points, opts.fusion.outlier_neighbors, opts.fusion.outlier_std)
+        points = primary_cloud(workspace, opts.fusion)
     gsd = opts.gsd if opts.gsd is not None else opts.gsd_factor * estimate_gsd(workspace)
     raster = rasterize_cloud(points, np.asarray(georef.offset, float), gsd, opts)
     raster = drop_islands(raster, int(np.ceil(opts.min_island_m2 / gsd ** 2)))

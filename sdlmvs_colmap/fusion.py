@@ -32,7 +32,7 @@ Per-point attributes carried to the DSM (stored as extra PLY/LAZ attributes):
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -368,6 +368,13 @@ def _inliers(xyz: np.ndarray, neighbors: int, std_ratio: float, strip_points: in
         core_sel = core[sel]
         keep[sel[core_sel]] = inlier[core_sel]
     return keep
+
+
+def primary_cloud(ws: DenseWorkspace | str | Path, opts: FusionOptions) -> FusedPoints:
+    """The emit-once cloud of ``ws`` (``opts`` otherwise), outliers removed: what the DSM and the
+    Poisson mesh are made of, without the further samples they would drop anyway."""
+    opts = replace(opts, emit_once=True)
+    return remove_outliers(fuse_points(ws, opts), opts.outlier_neighbors, opts.outlier_std)
 
 
 def to_open3d(points: FusedPoints):

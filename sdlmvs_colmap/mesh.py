@@ -16,7 +16,7 @@ Coordinates are the workspace's local frame (z up). The output format follows th
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +24,7 @@ import numpy as np
 from . import logger
 from .atomic import atomic_path
 from .errors import SdlmvsError
-from .fusion import FusionOptions, fuse_points, read_ply, read_reliable_depth, remove_outliers
+from .fusion import FusionOptions, primary_cloud, read_ply, read_reliable_depth
 from .workspace import open_workspace
 
 SUFFIXES = (".ply", ".obj", ".glb")
@@ -101,8 +101,7 @@ def _poisson(ws, opts: MeshOptions):
     if opts.points is not None:  # the primary points: the further samples add no surface
         points = read_ply(opts.points).primaries()
     else:
-        points = remove_outliers(fuse_points(ws, replace(opts.fusion, emit_once=True)),
-                                 opts.fusion.outlier_neighbors, opts.fusion.outlier_std)
+        points = primary_cloud(ws, opts.fusion)
     if not np.any(points.normal):
         raise SdlmvsError("Poisson meshing needs a point cloud with normals")
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.xyz))

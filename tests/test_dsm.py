@@ -302,7 +302,7 @@ def test_dsm_without_a_support_cloud_warns_and_fills(ws, tmp_path, monkeypatch, 
     def no_points(*args, **kwargs):
         raise SdlmvsError("no point passed the consistency checks")
 
-    monkeypatch.setattr(dsm_module, "fuse_points", no_points)
+    monkeypatch.setattr(dsm_module, "primary_cloud", no_points)
     with caplog.at_level("WARNING", logger="sdlmvs_colmap"):
         res = make_dsm(ws, tmp_path / "d.tif", DsmOptions(points=fused.ply, gsd=1.0, images=False))
     assert res.dsm.exists() and res.supported_fraction == 0.0 and res.filled_fraction > 0

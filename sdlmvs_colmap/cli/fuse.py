@@ -58,5 +58,6 @@ def run(args) -> int:
     from ..fusion import fuse
 
     result = fuse(args.ws, args.output, replace(fusion_options(args), write_laz=not args.no_laz))
-    print(f"{result.n_points} points ({result.n_primary} primary) -> {result.ply}" + (f" and {result.laz}" if result.laz else ""))
+    print(f"{result.n_points} points ({result.n_primary} primary) -> {result.ply}"
+          + (f" and {result.laz}" if result.laz else ""))
     return 0
