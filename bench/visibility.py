@@ -16,7 +16,12 @@ and for each class the JSON gives:
 * the same for its ground and raised cells (``dsm_breakdown.py``'s classes) and their
   filled ones (every share is of the class's cells);
 * with ``--cloud``, the unfilled 90th-percentile grid of that cloud (``end_to_end.py``'s
-  ``grid90``): the share of the class's cells that hold a point, and that are within 1 m;
+  ``grid90``): the share of the class's cells that hold a point, and that are within 1 m; for
+  its empty cells (``empty``) the photo counts below, the shares that lie within 1.5 and 3
+  cells of a cell with a point (1.5: a pinhole between samples, not a hole), that two or more
+  photos' kept depth gets right, and the kept pixels they could hold: the cell's area in
+  pixels summed over the photos whose kept depth is right there (below 1: no photo's lattice
+  need drop a sample in it), also its median for the cells that hold a point;
 * the mean number of photos that see a cell, and of those whose raw (photometric) and kept
   (geometric) depth at the cell agrees with it to the same tolerance, and whose raw depth
   lies beyond it (farther along the ray: the cell put on what stands behind it), also for
@@ -61,6 +66,19 @@ def _looks(view, maps: list[np.ndarray], x: np.ndarray, y: np.ndarray, z: np.nda
     return inside, agrees, beyond
 
 
+def _cell_pixels(cam, x, y, z, half: float) -> np.ndarray:
+    """Area (N,) in pixels of the horizontal square of half-side ``half`` m centred on each
+    point, projected into ``cam`` (shoelace over its four corners): how many pixel centres of
+    that photo's map a cell holds on average, the most samples it can give that cell."""
+    corners = [cam.project(x + sx * half, y + sy * half, z)[:2]
+               for sx, sy in ((-1, -1), (1, -1), (1, 1), (-1, 1))]
+    area = np.zeros(len(x), np.float64)
+    for k in range(4):
+        (u1, v1), (u2, v2) = corners[k], corners[(k + 1) % 4]
+        area += u1.astype(np.float64) * v2 - u2.astype(np.float64) * v1
+    return np.abs(area) / 2
+
+
 def visibility(work: Path, dsm: Path, rel: float = 0.01, min_cover: int = 3, cloud: Path | None = None) -> dict:
     """The JSON of this bench for ``dsm`` on the run ``work`` (and the unfilled grid of ``cloud``)."""
     import rasterio
@@ -71,6 +89,7 @@ def visibility(work: Path, dsm: Path, rel: float = 0.01, min_cover: int = 3, clo
     from dsm_breakdown import _onto, cover_bands, mean_or_none
     from slab_depth import dsm_raycast
 
+    from sdlmvs_colmap.fusion import _Cam
     from sdlmvs_colmap.workspace import open_workspace
 
     flight = work / "flight"
@@ -94,6 +113,7 @@ def visibility(work: Path, dsm: Path, rel: float = 0.01, min_cover: int = 3, clo
     y = (np.asarray(ys) - offset[1]).astype(np.float32)
     z = (g[rows, cols] - offset[2]).astype(np.float32)
     seen, right_raw, right_kept, beyond_raw = (np.zeros(len(rows), np.int32) for _ in range(4))
+    kept_pixels = np.zeros(len(rows), np.float64)  # summed cell area (px) of photos whose kept depth is right
     surface = np.where(np.isfinite(g), g, np.nanmin(g))  # rays through nodata cells fall through
     for view in raw.views:
         d = raw.read_depth(view)
@@ -106,6 +126,7 @@ def visibility(work: Path, dsm: Path, rel: float = 0.01, min_cover: int = 3, clo
         seen += visible
         right_raw += visible & raw_ok
         right_kept += visible & kept_ok
+        kept_pixels += np.where(visible & kept_ok, _cell_pixels(_Cam(view, h, w), x, y, z, transform.a / 2), 0)
         beyond_raw += visible & raw_far
     # raised as in dsm_breakdown.py: more than 2.5 m above the truth's 40 m grey opening
     opening = ndimage.grey_opening(surface, size=max(3, int(40.0 / transform.a)))
@@ -116,7 +137,10 @@ def visibility(work: Path, dsm: Path, rel: float = 0.01, min_cover: int = 3, clo
         from sdlmvs_colmap.eval_dsm import cloud_grid
         from sdlmvs_colmap.fusion import read_ply
 
-        grid = cloud_grid(read_ply(cloud).xyz + offset, flight / "dsm_gt.tif")[rows, cols]
+        full = cloud_grid(read_ply(cloud).xyz + offset, flight / "dsm_gt.tif")
+        # how far (cells) an empty cell is from one with a point: 1 a pinhole between samples
+        gap = ndimage.distance_transform_edt(~np.isfinite(full))[rows, cols]
+        grid = full[rows, cols]
         grid_ok = np.abs(grid - g[rows, cols]) < 1.0
     st = state[rows, cols]
     measured, filled = (st == 1) | (st == 3), st == 2
@@ -144,9 +168,21 @@ def visibility(work: Path, dsm: Path, rel: float = 0.01, min_cover: int = 3, clo
             "photos_raised_measured": photos(cls & raised & measured),
         }
         if grid is not None:
+            empty = cls & ~np.isfinite(grid)
             out["classes"][name]["grid90"] = {
                 "with_point": float(np.isfinite(grid[cls]).mean()) if cls.any() else None,
-                "within_1m": float(grid_ok[cls].mean()) if cls.any() else None}
+                "within_1m": float(grid_ok[cls].mean()) if cls.any() else None,
+                # empty cells: too few photos right (the network or the geometric filter), or
+                # right but sampled too coarsely to drop a pixel in the cell (fusion's lattice)
+                "empty": {"photos": photos(empty),
+                          **{f"share_gap_to_{r}_cells": float((gap[empty] <= r).mean()) if empty.any() else None
+                             for r in (1.5, 3)},
+                          "kept_pixels_median": float(np.median(kept_pixels[empty])) if empty.any() else None,
+                          "share_kept_right_2plus": float((right_kept[empty] >= 2).mean()) if empty.any() else None,
+                          "share_kept_pixels_below_1": (float((kept_pixels[empty] < 1).mean())
+                                                        if empty.any() else None)},
+                "with_point_kept_pixels_median": (float(np.median(kept_pixels[cls & np.isfinite(grid)]))
+                                                  if (cls & np.isfinite(grid)).any() else None)}
     cover = camera_cover(truth_json, transform, surface)[rows, cols]
     out["by_cover"] = {label: {
         "share": float(band.mean()), "within_1m": float(ok[band].mean()),

@@ -29,6 +29,10 @@ Per-point attributes carried to the DSM (stored as extra PLY/LAZ attributes):
 * ``n_views``: number of agreeing views, the reference included.
 * ``primary``: the first sample of its surface spot (above); the primary points alone are the
   cloud fusion makes with ``emit_once``.
+* ``interpolated``: a sub-pixel sample (``max_spacing``): where a view's kept pixels lie
+  farther apart than the workspace's GSD (the far field of oblique photos), the depth
+  bilinear inside its 2x2 quads whose corners were all kept, in horizontal cells that no
+  measured point holds; never primary, with its quad corner's other attributes.
 """
 from __future__ import annotations
 
@@ -82,6 +86,19 @@ class FusionOptions:
     # unfilled grid90 54.1 -> 59.0 %, its median 0.053 -> 0.055 m, 2.4 x the points
     # (bench/fusion_tolerance.py --emit-once on off; fusion_emit_once_*_s32.json)
     emit_once: bool = False
+    # Where a view's kept samples of a surface lie farther apart than this many GSDs (the
+    # workspace's median spacing of neighbouring depth pixels), fusion adds samples inside
+    # its pixel quads whose four corners were all kept and agree within max_rel_depth: the
+    # depth bilinear between them, lifted on the sub-pixel ray. One a horizontal cell of that
+    # spacing, and only in cells that hold no measured point, so the far field of oblique
+    # photos gets the density of the near field and what was measured stays as it was. They
+    # are flagged ``interpolated`` and not primary (the DSM and the mesh ignore them); a quad
+    # never spans a hole or a depth step beyond max_rel_depth, so no gap is bridged. None: off.
+    # 1: the far field's quads split to the median GSD. Unfilled grid90 of the family-A steep
+    # rig twin (tuning) 59.0 -> 62.3 %, its median 0.055 -> 0.059 m, 2.4 % more points (1.5:
+    # 60.3 %); held-out B rig 56.5 -> 60.5 %, 0.108 -> 0.119 m; the DSM unchanged
+    # (bench/fusion_tolerance.py --max-spacing off 1.5 1; fusion_subpixel_*_s33.json)
+    max_spacing: float | None = 1.0
 
 
 @dataclass
@@ -90,7 +107,8 @@ class FusedPoints:
 
     xyz (N, 3) float64; rgb (N, 3) uint8; normal (N, 3) float32 unit, towards the cameras;
     sigma (N,) float32 vertical std in metres (NaN = unknown); confidence (N,) float32;
-    n_views (N,) uint8; primary (N,) bool (None: all primary).
+    n_views (N,) uint8; primary (N,) bool (None: all primary); interpolated (N,) bool (None:
+    none), the sub-pixel samples of ``FusionOptions.max_spacing``.
     """
 
     xyz: np.ndarray
@@ -100,21 +118,31 @@ class FusedPoints:
     confidence: np.ndarray
     n_views: np.ndarray
     primary: np.ndarray | None = None
+    interpolated: np.ndarray | None = None
 
     def __post_init__(self):
         if self.primary is None:
             self.primary = np.ones(len(self.xyz), bool)
+        if self.interpolated is None:
+            self.interpolated = np.zeros(len(self.xyz), bool)
 
     def __len__(self) -> int:
         return len(self.xyz)
 
     def subset(self, mask: np.ndarray) -> "FusedPoints":
-        return FusedPoints(self.xyz[mask], self.rgb[mask], self.normal[mask], self.sigma[mask],
-                           self.confidence[mask], self.n_views[mask], self.primary[mask])
+        return FusedPoints(*(getattr(self, f)[mask] for f in _FIELDS))
 
     def primaries(self) -> "FusedPoints":
         """The primary points: each surface spot once (what fusion emits with ``emit_once``)."""
         return self if self.primary.all() else self.subset(self.primary)
+
+
+_FIELDS = ("xyz", "rgb", "normal", "sigma", "confidence", "n_views", "primary", "interpolated")
+
+
+def concatenate(chunks: list[FusedPoints]) -> FusedPoints:
+    """The points of ``chunks`` in their order, as one cloud."""
+    return FusedPoints(*(np.concatenate([getattr(c, f) for c in chunks]) for f in _FIELDS))
 
 
 @dataclass
@@ -126,6 +154,7 @@ class FusionResult:
     n_outliers_removed: int
     georef: Georef
     n_primary: int  # the points of the emit-once cloud, the DSM's
+    n_interpolated: int = 0  # the sub-pixel samples (FusionOptions.max_spacing)
 
 
 class _Cam:
@@ -215,6 +244,116 @@ def _normals_from_depth(cam: _Cam, depth: np.ndarray, idx: np.ndarray) -> np.nda
     return n.astype(np.float32)
 
 
+def median_spacing(cams: list[_Cam], depths: list[np.ndarray], stride: int = 4) -> float:
+    """The workspace's GSD: the median world distance (m) between horizontally neighbouring
+    depth pixels (every ``stride``-th row) over all maps; NaN without any such pair."""
+    gaps = []
+    for cam, depth in zip(cams, depths):
+        d = depth[::stride]
+        v, u = np.mgrid[0:depth.shape[0]:stride, 0:depth.shape[1]].astype(np.float32)
+        X = np.stack(cam.to_world(u, v, d), -1)
+        both = (d[:, 1:] > 0) & (d[:, :-1] > 0)
+        gaps.append(np.linalg.norm(X[:, 1:] - X[:, :-1], axis=-1)[both])
+    gaps = np.concatenate(gaps) if gaps else np.empty(0)
+    return float(np.median(gaps)) if gaps.size else float("nan")
+
+
+def quad_samples(cam: _Cam, depth: np.ndarray, kept: np.ndarray, spacing: float, max_rel_depth: float,
+                 max_split: int = 4):
+    """Sub-pixel samples of one view's depth where its kept pixels lie more than ``spacing`` m apart.
+
+    A quad is 2x2 pixels (v, u)..(v+1, u+1), all ``kept`` (h, w) bool and within
+    ``max_rel_depth`` of each other in depth (so no depth step). One whose longest world edge
+    L > ``spacing`` is split n = min(ceil(L / spacing), ``max_split``) ways a side (L within 1 %
+    of ``spacing`` is not split); its samples are the depth bilinear between the corners at
+    (u + i/n, v + j/n), 0 <= i, j < n except the corner (0, 0) itself, lifted on that
+    sub-pixel's ray. Returns world (x, y, z) arrays (M,) and the flat pixel (M,) of each
+    sample's quad corner (v, u).
+    """
+    h, w = depth.shape
+    c = [depth[:-1, :-1], depth[:-1, 1:], depth[1:, :-1], depth[1:, 1:]]  # d00, d01, d10, d11
+    ok = kept[:-1, :-1] & kept[:-1, 1:] & kept[1:, :-1] & kept[1:, 1:]
+    ok &= np.maximum.reduce(c) <= (1 + max_rel_depth) * np.minimum.reduce(c)
+    vv, uu = np.nonzero(ok)
+    empty = np.empty(0, np.float32)
+    if len(vv) == 0:
+        return (empty, empty, empty), np.empty(0, np.int64)
+    d = [q[vv, uu] for q in c]
+    u0, v0 = uu.astype(np.float32), vv.astype(np.float32)
+    X = [np.stack(cam.to_world(u0 + du, v0 + dv, dq), -1) for dq, (du, dv) in zip(d, ((0, 0), (1, 0), (0, 1), (1, 1)))]
+    edge = np.maximum.reduce([np.linalg.norm(X[a] - X[b], axis=-1) for a, b in ((0, 1), (0, 2), (1, 3), (2, 3))])
+    n = np.minimum(np.ceil(edge / spacing - 0.01), max_split).astype(np.int32)  # 0.01: equal ones stay whole
+    xs, parents = [], []
+    for k in range(2, max_split + 1):
+        sel = np.flatnonzero(n == k)
+        if len(sel) == 0:
+            continue
+        for i in range(k):
+            for j in range(k):
+                if i == 0 and j == 0:
+                    continue
+                s, t = np.float32(i / k), np.float32(j / k)
+                dq = ((1 - s) * (1 - t) * d[0][sel] + s * (1 - t) * d[1][sel]
+                      + (1 - s) * t * d[2][sel] + s * t * d[3][sel])
+                xs.append(np.stack(cam.to_world(u0[sel] + s, v0[sel] + t, dq), -1))
+                parents.append(vv[sel].astype(np.int64) * w + uu[sel])
+    if not xs:
+        return (empty, empty, empty), np.empty(0, np.int64)
+    xyz = np.concatenate(xs)
+    return (xyz[:, 0], xyz[:, 1], xyz[:, 2]), np.concatenate(parents)
+
+
+def subpixel_samples(chunks: list[FusedPoints], kept: list[tuple[int, np.ndarray, int]], cams: list[_Cam],
+                     depths: list[np.ndarray], spacing: float, max_rel_depth: float,
+                     max_cells: int = 100_000_000) -> FusedPoints | None:
+    """The sub-pixel samples of ``FusionOptions.max_spacing`` for the fused points ``chunks``.
+
+    ``kept``: per view that kept pixels, its index, the flat pixels kept (sorted) and the chunk
+    of their fused points. Each view's :func:`quad_samples` are thinned to one per horizontal
+    ``spacing`` m cell that holds no fused point nor an earlier sample (an occupancy raster over
+    the fused points' extent, coarser where ``max_cells`` cells would not cover it; samples
+    outside it are dropped); each inherits its quad corner's attributes. None when there is none.
+    """
+    lo = np.min([c.xyz[:, :2].min(0) for c in chunks], 0)
+    hi = np.max([c.xyz[:, :2].max(0) for c in chunks], 0)
+    cell = max(spacing, float(np.sqrt(np.prod(hi - lo) / max_cells)))
+    shape = (int((hi[1] - lo[1]) / cell) + 1, int((hi[0] - lo[0]) / cell) + 1)
+
+    def cells(xyz: np.ndarray) -> np.ndarray:  # flat raster cell (N,), -1 outside
+        i = np.floor((xyz[:, 1] - lo[1]) / cell).astype(np.int64)
+        j = np.floor((xyz[:, 0] - lo[0]) / cell).astype(np.int64)
+        inside = (i >= 0) & (j >= 0) & (i < shape[0]) & (j < shape[1])
+        return np.where(inside, i * shape[1] + j, -1)
+
+    taken = np.zeros(shape[0] * shape[1], bool)
+    for c in chunks:
+        k = cells(c.xyz)
+        taken[k[k >= 0]] = True
+    out: list[FusedPoints] = []
+    for i, k_idx, c in kept:
+        mask = np.zeros(depths[i].size, bool)
+        mask[k_idx] = True
+        sub, corner = quad_samples(cams[i], depths[i], mask.reshape(depths[i].shape), spacing, max_rel_depth)
+        if len(corner) == 0:
+            continue
+        xyz = np.stack(sub, -1).astype(np.float64)
+        k = cells(xyz)
+        fresh = np.flatnonzero(k >= 0)
+        fresh = fresh[~taken[k[fresh]]]
+        if len(fresh) == 0:
+            continue
+        order = np.argsort(k[fresh], kind="stable")  # the first sample of each new cell
+        ks = k[fresh][order]
+        sel = np.sort(fresh[order[np.r_[True, ks[1:] != ks[:-1]]]])
+        taken[k[sel]] = True
+        more = chunks[c].subset(np.searchsorted(k_idx, corner[sel]))
+        more.xyz = xyz[sel]
+        more.primary[:] = False
+        more.interpolated[:] = True
+        out.append(more)
+    return concatenate(out) if out else None
+
+
 def read_reliable_depth(ws: DenseWorkspace, view: DenseView, opts: FusionOptions) -> np.ndarray:
     """``view``'s depth map (h, w), 0 where the network's confidence is below
     ``min_confidence`` or its DHD sigma above ``max_rel_sigma`` x depth (maps it lacks: no test)."""
@@ -248,6 +387,11 @@ def fuse_points(ws: DenseWorkspace | str | Path, opts: FusionOptions | None = No
         cams.append(_Cam(view, *d.shape))
     used = [np.zeros(d.shape, bool) for d in depths]
     chunks: list[FusedPoints] = []
+    spacing = None
+    if opts.max_spacing is not None:
+        spacing = opts.max_spacing * median_spacing(cams, depths)
+        spacing = spacing if np.isfinite(spacing) and spacing > 0 else None
+    kept: list[tuple[int, np.ndarray, int]] = []  # for the sub-pixel samples
     for i, view in enumerate(views):
         cam, depth = cams[i], depths[i]
         sources = _select_sources(i, cams, depths, opts)
@@ -314,11 +458,16 @@ def fuse_points(ws: DenseWorkspace | str | Path, opts: FusionOptions | None = No
         confidence = conf.ravel()[k_idx].astype(np.float32) if conf is not None else np.ones(n_keep, np.float32)
         chunks.append(FusedPoints(xyz.astype(np.float64), rgb, normal, sigma, confidence,
                                   np.minimum(count[keep], 255).astype(np.uint8), first[keep]))
+        if spacing is not None:
+            kept.append((i, k_idx, len(chunks) - 1))
     if not chunks:
         raise SdlmvsError(f"{ws.dense}: no point passed the consistency checks "
                           f"(min_views={opts.min_views}); check the depth maps or relax the thresholds")
-    return FusedPoints(*(np.concatenate([getattr(c, f) for c in chunks]) for f in
-                         ("xyz", "rgb", "normal", "sigma", "confidence", "n_views", "primary")))
+    more = subpixel_samples(chunks, kept, cams, depths, spacing, opts.max_rel_depth) if spacing else None
+    if more is not None:
+        logger.debug("%d sub-pixel samples where the views' pixels lie over %.3f m apart", len(more), spacing)
+        chunks.append(more)
+    return concatenate(chunks)
 
 
 def remove_outliers(points: FusedPoints, neighbors: int, std_ratio: float,
@@ -373,7 +522,7 @@ def _inliers(xyz: np.ndarray, neighbors: int, std_ratio: float, strip_points: in
 def primary_cloud(ws: DenseWorkspace | str | Path, opts: FusionOptions) -> FusedPoints:
     """The emit-once cloud of ``ws`` (``opts`` otherwise), outliers removed: what the DSM and the
     Poisson mesh are made of, without the further samples they would drop anyway."""
-    opts = replace(opts, emit_once=True)
+    opts = replace(opts, emit_once=True, max_spacing=None)
     return remove_outliers(fuse_points(ws, opts), opts.outlier_neighbors, opts.outlier_std)
 
 
@@ -389,12 +538,13 @@ def to_open3d(points: FusedPoints):
     pcd.point.confidence = T(points.confidence.reshape(-1, 1).astype(np.float32))
     pcd.point.n_views = T(points.n_views.reshape(-1, 1).astype(np.uint8))
     pcd.point.primary = T(points.primary.reshape(-1, 1).astype(np.uint8))
+    pcd.point.interpolated = T(points.interpolated.reshape(-1, 1).astype(np.uint8))
     return pcd
 
 
 def write_ply(points: FusedPoints, path: str | Path) -> Path:
     """Binary PLY via Open3D with x y z, nx ny nz, red green blue (uchar), sigma, confidence, n_views,
-    primary (uchar 0/1)."""
+    primary and interpolated (uchar 0/1)."""
     import open3d as o3d
 
     path = Path(path)
@@ -428,7 +578,8 @@ def read_ply(path: str | Path) -> FusedPoints:
         sigma=attr("sigma", np.full((n, 1), np.nan, np.float32)).reshape(-1).astype(np.float32),
         confidence=attr("confidence", np.ones((n, 1), np.float32)).reshape(-1).astype(np.float32),
         n_views=attr("n_views", np.ones((n, 1), np.uint8)).reshape(-1).astype(np.uint8),
-        primary=attr("primary", np.ones((n, 1), np.uint8)).reshape(-1) != 0)
+        primary=attr("primary", np.ones((n, 1), np.uint8)).reshape(-1) != 0,
+        interpolated=attr("interpolated", np.zeros((n, 1), np.uint8)).reshape(-1) != 0)
 
 
 def write_laz(points: FusedPoints, path: str | Path, georef: Georef) -> Path:
@@ -437,7 +588,8 @@ def write_laz(points: FusedPoints, path: str | Path, georef: Georef) -> Path:
     Header offsets = georef offset and scales = 1 mm, so the stored integers are the local
     coordinates in millimetres and X = local + offset exactly; the CRS goes in a WKT VLR.
     sigma, confidence, n_views and the normals are extra-byte dimensions; the points that are
-    not primary carry the LAS overlap flag (redundant samples, as in overlapping swaths).
+    not primary carry the LAS overlap flag (redundant samples, as in overlapping swaths), and
+    the sub-pixel samples of ``FusionOptions.max_spacing`` the synthetic flag as well.
     """
     import laspy
     import pyproj
@@ -463,6 +615,7 @@ def write_laz(points: FusedPoints, path: str | Path, georef: Georef) -> Path:
     las.sigma, las.confidence, las.n_views = points.sigma, points.confidence, points.n_views
     las.normal_x, las.normal_y, las.normal_z = points.normal.T
     las.overlap = (~points.primary).astype(np.uint8)
+    las.synthetic = points.interpolated.astype(np.uint8)
     with atomic_path(path) as tmp:
         las.write(str(tmp))
     return path
@@ -486,8 +639,9 @@ def fuse(ws: str | Path, out_ply: str | Path, opts: FusionOptions | None = None)
     laz = None
     if opts.write_laz and workspace.georef.crs is not None:
         laz = write_laz(points, out_ply.with_suffix(".laz"), workspace.georef)
-    logger.info("fused %d points (%d primary) from %d views (%d outliers removed) -> %s",
-                len(points), int(points.primary.sum()), len(workspace.views), n_raw - len(points), out_ply)
+    logger.info("fused %d points (%d primary, %d sub-pixel) from %d views (%d outliers removed) -> %s",
+                len(points), int(points.primary.sum()), int(points.interpolated.sum()), len(workspace.views),
+                n_raw - len(points), out_ply)
     return FusionResult(ply=out_ply, laz=laz, n_points=len(points), n_views_used=len(workspace.views),
                         n_outliers_removed=n_raw - len(points), georef=workspace.georef,
-                        n_primary=int(points.primary.sum()))
+                        n_primary=int(points.primary.sum()), n_interpolated=int(points.interpolated.sum()))

@@ -392,6 +392,7 @@ def _finish(images, out, opts, device, sfm_res, dens, fus, mes, dsm, stages, geo
                                              "seconds_per_image", "device")},
         "points": None if fus is None else fus["n_points"],
         "primary_points": None if fus is None else fus.get("n_primary"),
+        "interpolated_points": None if fus is None else fus.get("n_interpolated"),
         "mesh": None if mes is None else {"vertices": mes["n_vertices"], "triangles": mes["n_triangles"],
                                           "method": mes["method"]},
         "dsm": None if dsm is None else {"crs": dsm["crs"], "frame": georef.get("frame", "crs"), "gsd_m": dsm["gsd"],

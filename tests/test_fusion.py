@@ -9,7 +9,8 @@ import open3d as o3d
 import pytest
 
 from sdlmvs_colmap.errors import SdlmvsError
-from sdlmvs_colmap.fusion import FusionOptions, fuse, fuse_points, read_ply, read_reliable_depth, remove_outliers
+from sdlmvs_colmap.fusion import (FusionOptions, _Cam, fuse, fuse_points, quad_samples, read_ply, read_reliable_depth,
+                                  remove_outliers)
 from sdlmvs_colmap.io.colmap_bin import read_array, write_array
 from sdlmvs_colmap.workspace import open_workspace
 
@@ -70,6 +71,51 @@ def test_every_view_emits_its_own_samples_without_emit_once(ws):
         roof = np.abs(pts.xyz[:, 2] - BOX[4]) < 1e-3
         return len(np.unique(np.floor(pts.xyz[roof, :2] / 0.02).astype(np.int64), axis=0))
     assert cells(every) > 1.2 * cells(once)
+
+
+def test_quad_samples_split_coarse_quads_and_never_bridge_a_step():
+    from types import SimpleNamespace
+
+    K = np.array([[100.0, 0, 32], [0, 100.0, 24], [0, 0, 1]])
+    cam = _Cam(SimpleNamespace(K_at=lambda w, h: K, cam_from_world=np.eye(4)), 48, 64)  # world z = depth
+    depth = np.full((48, 64), 50.0, np.float32)  # fronto-parallel: 0.5 m pixels
+    depth[:, 40:] = 40.0  # a 20 % step: 0.4 m pixels beyond it
+    kept = np.ones(depth.shape, bool)
+    kept[10, 10] = False  # the four quads that share this pixel are not whole
+    (x, y, z), corner = quad_samples(cam, depth, kept, spacing=0.3, max_rel_depth=0.01)
+    # 0.5 and 0.4 m quads split 2 ways a side: 3 samples each, none across the step or the hole
+    assert len(z) == len(corner) == 3 * ((47 * 39 - 4) + 47 * 23)
+    assert np.all(np.isin(z, [40.0, 50.0]))
+    u, v = x / z * 100 + 32, y / z * 100 + 24
+    np.testing.assert_allclose(np.r_[u, v] * 2, np.rint(np.r_[u, v] * 2), atol=1e-3)  # half pixels
+    cu, cv = corner % 64, corner // 64
+    assert np.all((u - cu >= -1e-3) & (u - cu <= 0.5 + 1e-3) & (v - cv >= -1e-3) & (v - cv <= 0.5 + 1e-3))
+    assert not np.any((cu == 39) | ((cu >= 9) & (cu <= 10) & (cv >= 9) & (cv <= 10)))
+    # quads no coarser than the spacing stay whole; a fine spacing splits at most max_split ways
+    assert len(quad_samples(cam, depth, kept, spacing=0.5, max_rel_depth=0.01)[1]) == 0
+    assert len(quad_samples(cam, depth, kept, spacing=0.01, max_rel_depth=0.01, max_split=4)[1]) == 15 * (
+        (47 * 39 - 4) + 47 * 23)
+
+
+def test_subpixel_samples_fill_between_pixels_and_leave_the_measured_cloud(ws):
+    plain = fuse_points(ws, FusionOptions(max_spacing=None))
+    fine = fuse_points(ws, FusionOptions(max_spacing=0.4))
+    extra = fine.subset(fine.interpolated)
+    assert len(extra) > 0.1 * len(plain)
+    measured = fine.subset(~fine.interpolated)  # exactly the cloud without them
+    np.testing.assert_array_equal(measured.xyz, plain.xyz)
+    np.testing.assert_array_equal(measured.primary, plain.primary)
+    assert not extra.primary.any()  # the DSM and the mesh never see them
+    x, y, z = extra.xyz.T
+    assert np.mean(np.abs(z - gt_height(x, y)) < 1e-3) > 0.99  # on the roof and the ground
+    # one a 0.4-GSD column, never where a measured point is: on the roof (0.2 m pixels at 50 m)
+    roof = np.abs(fine.xyz[:, 2] - BOX[4]) < 1e-3
+    def cells(sel):
+        return {tuple(c) for c in np.floor(fine.xyz[roof & sel, :2] / 0.05).astype(np.int64)}
+    assert len(cells(fine.interpolated)) > 0.9 * (fine.interpolated & roof).sum()
+    assert len(cells(np.ones(len(fine), bool))) > 1.1 * len(cells(~fine.interpolated))
+    # nadir views at one height: the default spacing (1 GSD) adds next to nothing
+    assert fuse_points(ws).interpolated.sum() < 0.01 * len(plain)
 
 
 def test_an_inconsistent_view_is_rejected(ws, tmp_path):
@@ -148,11 +194,13 @@ def test_too_few_views_is_a_clear_error(ws):
 def test_ply_carries_colours_normals_and_extra_attributes(ws, tmp_path):
     res = fuse(ws, tmp_path / "fused.ply")
     header = (tmp_path / "fused.ply").read_bytes()[:600].decode("latin1")
-    for prop in ("uchar red", "float nx", "float sigma", "float confidence", "uchar n_views", "uchar primary"):
+    for prop in ("uchar red", "float nx", "float sigma", "float confidence", "uchar n_views", "uchar primary",
+                 "uchar interpolated"):
         assert f"property {prop}" in header
     back = read_ply(res.ply)
     assert len(back) == res.n_points
     assert 0 < back.primary.sum() < len(back)  # emit_once off: further samples ride along, flagged
+    assert back.interpolated.sum() == res.n_interpolated and not (back.interpolated & back.primary).any()
     np.testing.assert_allclose(back.sigma, 0.05, atol=1e-6)
     assert back.n_views.min() >= 2  # seeing "unoccluded": 2 where only 2 views see a point
     assert res.n_outliers_removed >= 0 and res.n_views_used == 6
@@ -171,6 +219,7 @@ def test_laz_is_in_real_utm_with_crs(ws, tmp_path):
     assert las.red.max() == 200 * 257
     # the points that are not primary carry the LAS overlap flag
     np.testing.assert_array_equal(np.asarray(las.overlap) != 0, ~ply.primary)
+    np.testing.assert_array_equal(np.asarray(las.synthetic) != 0, ply.interpolated)  # the sub-pixel samples
 
 
 def test_unreferenced_workspace_writes_no_laz(tmp_path):

@@ -107,6 +107,7 @@ def test_kill_during_densify_then_resume(odd_input, tmp_path):
     # the products hold data.
     assert report["points"] > 0 and report["mesh"]["triangles"] > 0
     assert 0 < report["primary_points"] < report["points"]  # further samples ride along (emit_once off)
+    assert 0 <= report["interpolated_points"] < report["points"] - report["primary_points"]
     assert report["dsm"]["crs"].startswith("EPSG:326")
     assert report["weights_sha256"] and len(report["weights_sha256"]) == 64
     assert set(report["stages"]) == {"sfm", "undistort", "densify", "fuse", "mesh", "dsm"}

@@ -1,9 +1,23 @@
 """``sdlmvs fuse WS -o fused.ply``: multi-view consistent fusion of the depth maps (PLY + LAZ)."""
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
 ORDER = 40
+
+
+def parse_spacing(text: str) -> float | None:
+    """--max-spacing: "off" (None) or a positive number of GSDs."""
+    if text == "off":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"takes 'off' or a number of GSDs, not {text!r}") from None
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"must be positive, not {value}")
+    return value
 
 
 def add_fusion_arguments(p, d) -> None:
@@ -28,6 +42,10 @@ def add_fusion_arguments(p, d) -> None:
     g.add_argument("--emit-once", action="store_true", default=d.emit_once,
                    help="each surface spot once (COLMAP's fusion): drop the further samples of spots "
                         "that several views see (a lighter cloud with more empty cells on a fine grid)")
+    g.add_argument("--max-spacing", type=parse_spacing, default=d.max_spacing, metavar="GSDS|off",
+                   help="where a view's kept pixels lie farther apart than this many GSDs (the far field "
+                        "of oblique photos), add samples inside their pixel quads, in horizontal cells no "
+                        "measured point holds; flagged interpolated (LAZ: synthetic), not in the DSM")
 
 
 def fusion_options(args):
@@ -37,7 +55,8 @@ def fusion_options(args):
                          max_rel_depth=args.max_rel_depth, min_confidence=args.min_confidence,
                          max_rel_sigma=args.max_rel_sigma, two_view_max_rel_sigma=args.two_view_sigma,
                          max_sources=args.max_sources, outlier_neighbors=args.outlier_neighbors,
-                         depth_type=args.depth_type, seeing=args.seeing, emit_once=args.emit_once)
+                         depth_type=args.depth_type, seeing=args.seeing, emit_once=args.emit_once,
+                         max_spacing=args.max_spacing)
 
 
 def register(subparsers) -> None:
@@ -58,6 +77,6 @@ def run(args) -> int:
     from ..fusion import fuse
 
     result = fuse(args.ws, args.output, replace(fusion_options(args), write_laz=not args.no_laz))
-    print(f"{result.n_points} points ({result.n_primary} primary) -> {result.ply}"
+    print(f"{result.n_points} points ({result.n_primary} primary, {result.n_interpolated} sub-pixel) -> {result.ply}"
           + (f" and {result.laz}" if result.laz else ""))
     return 0
