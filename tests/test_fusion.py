@@ -245,6 +245,16 @@ def test_cli(ws, tmp_path):
     assert once.returncode == 0, once.stderr
     dense, lean = read_ply(tmp_path / "f.ply"), read_ply(tmp_path / "o.ply")
     assert lean.primary.all() and len(lean) == dense.primary.sum() < len(dense)
+    fine = subprocess.run(run + ["fuse", str(ws / "dense"), "-o", str(tmp_path / "s.ply"), "--max-spacing", "0.5",
+                                 "--no-laz"], capture_output=True, text=True)
+    assert fine.returncode == 0, fine.stderr
+    assert read_ply(tmp_path / "s.ply").interpolated.sum() > dense.interpolated.sum()
+    off = subprocess.run(run + ["fuse", str(ws / "dense"), "-o", str(tmp_path / "n.ply"), "--max-spacing", "off",
+                                "--no-laz"], capture_output=True, text=True)
+    assert off.returncode == 0 and not read_ply(tmp_path / "n.ply").interpolated.any()
+    junk = subprocess.run(run + ["fuse", str(ws / "dense"), "-o", str(tmp_path / "j.ply"), "--max-spacing", "abc"],
+                          capture_output=True, text=True)
+    assert junk.returncode == 2 and "number of GSDs" in junk.stderr
     bad = subprocess.run(run + ["fuse", str(tmp_path), "-o", str(tmp_path / "g.ply")], capture_output=True, text=True)
     assert bad.returncode == 2 and "not a dense workspace" in bad.stderr
 

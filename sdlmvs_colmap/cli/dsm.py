@@ -7,23 +7,23 @@ from pathlib import Path
 ORDER = 44
 
 
-def _word_or_metres(word: str):
-    """An argparse type: ``word`` (None) or a positive number of metres."""
+def word_or_positive(word: str, unit: str = "metres"):
+    """An argparse type: ``word`` (None) or a positive number (of ``unit``)."""
     def parse(text: str) -> float | None:
         if text == word:
             return None
         try:
             value = float(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"takes {word!r} or metres, not {text!r}") from None
+            raise argparse.ArgumentTypeError(f"takes {word!r} or {unit}, not {text!r}") from None
         if value <= 0:
             raise argparse.ArgumentTypeError(f"must be positive, not {value}")
         return value
     return parse
 
 
-parse_gsd = _word_or_metres("auto")  # --gsd
-parse_off = _word_or_metres("off")  # --sigma-weight-floor, --terrain-window
+parse_gsd = word_or_positive("auto")  # --gsd
+parse_off = word_or_positive("off")  # --sigma-weight-floor, --terrain-window
 
 
 def register(subparsers) -> None:

@@ -1,23 +1,12 @@
 """``sdlmvs fuse WS -o fused.ply``: multi-view consistent fusion of the depth maps (PLY + LAZ)."""
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 
+from .dsm import word_or_positive
+
 ORDER = 40
-
-
-def parse_spacing(text: str) -> float | None:
-    """--max-spacing: "off" (None) or a positive number of GSDs."""
-    if text == "off":
-        return None
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"takes 'off' or a number of GSDs, not {text!r}") from None
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"must be positive, not {value}")
-    return value
+parse_spacing = word_or_positive("off", "a number of GSDs")  # --max-spacing
 
 
 def add_fusion_arguments(p, d) -> None:
