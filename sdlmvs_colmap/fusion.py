@@ -267,17 +267,17 @@ def quad_samples(cam: _Cam, depth: np.ndarray, kept: np.ndarray, spacing: float,
     L > ``spacing`` is split n = min(ceil(L / spacing), ``max_split``) ways a side (L within 1 %
     of ``spacing`` is not split); its samples are the depth bilinear between the corners at
     (u + i/n, v + j/n), 0 <= i, j < n except the corner (0, 0) itself, lifted on that
-    sub-pixel's ray. Returns world (x, y, z) arrays (M,) and the flat pixel (M,) of each
+    sub-pixel's ray. Returns the world points (M, 3) float32 and the flat pixel (M,) of each
     sample's quad corner (v, u).
     """
-    h, w = depth.shape
+    w = depth.shape[1]
     c = [depth[:-1, :-1], depth[:-1, 1:], depth[1:, :-1], depth[1:, 1:]]  # d00, d01, d10, d11
     ok = kept[:-1, :-1] & kept[:-1, 1:] & kept[1:, :-1] & kept[1:, 1:]
     ok &= np.maximum.reduce(c) <= (1 + max_rel_depth) * np.minimum.reduce(c)
     vv, uu = np.nonzero(ok)
-    empty = np.empty(0, np.float32)
+    none = np.empty((0, 3), np.float32), np.empty(0, np.int64)
     if len(vv) == 0:
-        return (empty, empty, empty), np.empty(0, np.int64)
+        return none
     d = [q[vv, uu] for q in c]
     u0, v0 = uu.astype(np.float32), vv.astype(np.float32)
     X = [np.stack(cam.to_world(u0 + du, v0 + dv, dq), -1) for dq, (du, dv) in zip(d, ((0, 0), (1, 0), (0, 1), (1, 1)))]
@@ -298,9 +298,8 @@ def quad_samples(cam: _Cam, depth: np.ndarray, kept: np.ndarray, spacing: float,
                 xs.append(np.stack(cam.to_world(u0[sel] + s, v0[sel] + t, dq), -1))
                 parents.append(vv[sel].astype(np.int64) * w + uu[sel])
     if not xs:
-        return (empty, empty, empty), np.empty(0, np.int64)
-    xyz = np.concatenate(xs)
-    return (xyz[:, 0], xyz[:, 1], xyz[:, 2]), np.concatenate(parents)
+        return none
+    return np.concatenate(xs), np.concatenate(parents)
 
 
 def subpixel_samples(chunks: list[FusedPoints], kept: list[tuple[int, np.ndarray, int]], cams: list[_Cam],
@@ -333,10 +332,10 @@ def subpixel_samples(chunks: list[FusedPoints], kept: list[tuple[int, np.ndarray
     for i, k_idx, c in kept:
         mask = np.zeros(depths[i].size, bool)
         mask[k_idx] = True
-        sub, corner = quad_samples(cams[i], depths[i], mask.reshape(depths[i].shape), spacing, max_rel_depth)
+        xyz, corner = quad_samples(cams[i], depths[i], mask.reshape(depths[i].shape), spacing, max_rel_depth)
         if len(corner) == 0:
             continue
-        xyz = np.stack(sub, -1).astype(np.float64)
+        xyz = xyz.astype(np.float64)
         k = cells(xyz)
         fresh = np.flatnonzero(k >= 0)
         fresh = fresh[~taken[k[fresh]]]

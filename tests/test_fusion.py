@@ -82,7 +82,8 @@ def test_quad_samples_split_coarse_quads_and_never_bridge_a_step():
     depth[:, 40:] = 40.0  # a 20 % step: 0.4 m pixels beyond it
     kept = np.ones(depth.shape, bool)
     kept[10, 10] = False  # the four quads that share this pixel are not whole
-    (x, y, z), corner = quad_samples(cam, depth, kept, spacing=0.3, max_rel_depth=0.01)
+    xyz, corner = quad_samples(cam, depth, kept, spacing=0.3, max_rel_depth=0.01)
+    x, y, z = xyz.T
     # 0.5 and 0.4 m quads split 2 ways a side: 3 samples each, none across the step or the hole
     assert len(z) == len(corner) == 3 * ((47 * 39 - 4) + 47 * 23)
     assert np.all(np.isin(z, [40.0, 50.0]))
