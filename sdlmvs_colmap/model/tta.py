@@ -4,9 +4,10 @@ Not in the paper. The CNN features are neither mirror- nor rotation-equivariant,
 set mirrored (or turned by 180 degrees) is a second, different opinion of the same depths.
 Each pass flips every view's image and camera alike; the depth map is flipped back, and
 each pixel takes the pass whose sigma (the spread of its last stage's depth distribution) is
-lowest. Held-out family-B crops, 3 views: MAE 1.231 m in one pass, 1.155 m in two, 1.122 m
-in four (``bench/zncc_prior.py --passes 1 2 4``). On a flight's DSM two passes lose: fewer
-gross errors, but fewer depths within 0.1 m (docs/MODEL_CARD.md, "Session 31").
+lowest. Held-out family-B crops, 3 views, session 29's weights: MAE 1.231 m in one pass,
+1.155 m in two, 1.122 m in four (``bench/zncc_prior.py --passes 1 2 4``). On a flight's DSM
+two passes lose: fewer gross errors, but fewer depths within 0.1 m (docs/MODEL_CARD.md,
+"Session 31").
 
 Conventions as :class:`~sdlmvs_colmap.model.network.SDLMVS`: pixel-centre intrinsics,
 OpenCV camera axes, world -> camera transforms.
