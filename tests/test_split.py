@@ -223,7 +223,9 @@ def test_split_merge_gives_one_continuous_dsm(split_run):
           for p in ("dsm.tif", "blocks/b00/dsm_block.tif", "blocks/b01/dsm_block.tif")}
     merged, own = ev["dsm.tif"], [ev["blocks/b00/dsm_block.tif"], ev["blocks/b01/dsm_block.tif"]]
     assert merged["n_compared"] > 0.9 * merged["n_region"]
-    assert all(merged["n_compared"] > 1.2 * e["n_compared"] for e in own)  # each block alone covers less
+    # each block alone covers less: b01 (15 of the 20 photos) covers 84 % of the region, the
+    # merged DSM all of it (session 34's default)
+    assert all(merged["n_compared"] > 1.1 * e["n_compared"] for e in own)
     assert merged["median_abs_dz"] < 1.1 * max(e["median_abs_dz"] for e in own) + 0.02, ev
     assert report["split"] and len(report["blocks"]) == 2 and report["dsm"]["shape"][0] > 100
 
