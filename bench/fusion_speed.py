@@ -4,9 +4,12 @@ The workspace is the ground-truth-depth workspace of ``bench/dsm_accuracy.py`` (
 1600 x 1200, full-resolution depth maps by default; built once, then reused). Each stage runs
 in its own process so its peak RSS is its own; ``rss_after_imports_mb`` is the same process
 before the stage starts (numpy, Open3D, rasterio loaded). ``dsm`` reads the fused PLY, as
-``sdlmvs dsm --points`` does. Prints one JSON object.
+``sdlmvs dsm --points`` does. ``--workspace WS`` runs the stages on an existing dense
+workspace instead (e.g. a ``bench/end_to_end.py`` run's ``out``; outputs in
+``WORK/speed_workspace``), ``--stages`` picks them. Prints one JSON object.
 
     nice -n 10 .venv/bin/python bench/fusion_speed.py --work /tmp/sdlmvs_bench
+    .venv/bin/python bench/fusion_speed.py --work /tmp/fs --workspace /tmp/e2e/B_rig/out --stages fuse
 """
 from __future__ import annotations
 
@@ -57,6 +60,8 @@ def main(argv=None) -> int:
     p.add_argument("--size", type=int, nargs=2, default=[1600, 1200], metavar=("W", "H"))
     p.add_argument("--depth-scale", type=float, default=1.0)
     p.add_argument("--seed", type=int, default=777)
+    p.add_argument("--workspace", type=Path, default=None, help="an existing dense workspace to run the stages on")
+    p.add_argument("--stages", nargs="+", choices=["fuse", "mesh", "dsm"], default=["fuse", "mesh", "dsm"])
     p.add_argument("--stage", choices=["fuse", "mesh", "dsm"], help=argparse.SUPPRESS)
     p.add_argument("--ws", type=Path, help=argparse.SUPPRESS)
     p.add_argument("--out", type=Path, help=argparse.SUPPRESS)
@@ -66,16 +71,20 @@ def main(argv=None) -> int:
         (args.out / f"{args.stage}.json").write_text(json.dumps(run_stage(args.stage, args.ws, args.out)))
         return 0
 
-    from dsm_accuracy import build_gt_workspace, make_flight
+    if args.workspace is not None:
+        ws, out = args.workspace, args.work / "speed_workspace"
+        result = {"workspace": str(ws)}
+    else:
+        from dsm_accuracy import build_gt_workspace, make_flight
 
-    flight, truth, opts = make_flight(args.work, args.images, *args.size, args.seed)
-    ws = build_gt_workspace(args.work, flight, truth, opts, args.depth_scale)
-    out = args.work / f"speed_{ws.name}"
+        flight, truth, opts = make_flight(args.work, args.images, *args.size, args.seed)
+        ws = build_gt_workspace(args.work, flight, truth, opts, args.depth_scale)
+        out = args.work / f"speed_{ws.name}"
+        result = {"workspace": str(ws), "images": len(truth["images"]),
+                  "depth_map_size": [round(args.size[0] * args.depth_scale), round(args.size[1] * args.depth_scale)]}
     out.mkdir(parents=True, exist_ok=True)
-    result = {"workspace": str(ws), "images": len(truth["images"]),
-              "depth_map_size": [round(args.size[0] * args.depth_scale), round(args.size[1] * args.depth_scale)],
-              "cpus": os.cpu_count(), "load_average_at_start": os.getloadavg()[0]}
-    for stage in ("fuse", "mesh", "dsm"):
+    result.update({"cpus": os.cpu_count(), "load_average_at_start": os.getloadavg()[0]})
+    for stage in args.stages:
         child = subprocess.run([sys.executable, __file__, "--stage", stage, "--ws", str(ws), "--out", str(out)],
                                capture_output=True, text=True)
         if child.returncode != 0:

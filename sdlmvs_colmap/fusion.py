@@ -132,6 +132,12 @@ class FusedPoints:
     def subset(self, mask: np.ndarray) -> "FusedPoints":
         return FusedPoints(*(getattr(self, f)[mask] for f in _FIELDS))
 
+    def keep_only(self, mask: np.ndarray) -> None:
+        """Drop the points outside ``mask`` in place, field by field: each old array is freed as
+        its subset is made, so memory grows by one field rather than by a second cloud."""
+        for f in _FIELDS:
+            setattr(self, f, getattr(self, f)[mask])
+
     def primaries(self) -> "FusedPoints":
         """The primary points: each surface spot once (what fusion emits with ``emit_once``)."""
         return self if self.primary.all() else self.subset(self.primary)
@@ -480,13 +486,19 @@ def remove_outliers(points: FusedPoints, neighbors: int, std_ratio: float,
     (``strip_points`` each, with a margin of 5 % of the strip width whose points only serve
     as neighbours): 3 GB less peak memory on 10 M points, the same decisions away from strip edges.
     """
+    return points.subset(outlier_free(points, neighbors, std_ratio, strip_points))
+
+
+def outlier_free(points: FusedPoints, neighbors: int, std_ratio: float,
+                 strip_points: int = 2_000_000) -> np.ndarray:
+    """(N,) bool: the inliers of :func:`remove_outliers`."""
     if neighbors <= 0 or len(points) <= neighbors:
-        return points
+        return np.ones(len(points), bool)
     keep = _inliers(points.xyz, neighbors, std_ratio, strip_points)
     if not points.primary.all():
         first = np.flatnonzero(points.primary)
         keep[first] = _inliers(points.xyz[first], neighbors, std_ratio, strip_points)
-    return points.subset(keep)
+    return keep
 
 
 def _inliers(xyz: np.ndarray, neighbors: int, std_ratio: float, strip_points: int) -> np.ndarray:
@@ -522,7 +534,9 @@ def primary_cloud(ws: DenseWorkspace | str | Path, opts: FusionOptions) -> Fused
     """The emit-once cloud of ``ws`` (``opts`` otherwise), outliers removed: what the DSM and the
     Poisson mesh are made of, without the further samples they would drop anyway."""
     opts = replace(opts, emit_once=True, max_spacing=None)
-    return remove_outliers(fuse_points(ws, opts), opts.outlier_neighbors, opts.outlier_std)
+    points = fuse_points(ws, opts)
+    points.keep_only(outlier_free(points, opts.outlier_neighbors, opts.outlier_std))
+    return points
 
 
 def to_open3d(points: FusedPoints):
@@ -581,7 +595,7 @@ def read_ply(path: str | Path) -> FusedPoints:
         interpolated=attr("interpolated", np.zeros((n, 1), np.uint8)).reshape(-1) != 0)
 
 
-def write_laz(points: FusedPoints, path: str | Path, georef: Georef) -> Path:
+def write_laz(points: FusedPoints, path: str | Path, georef: Georef, chunk: int = 1_000_000) -> Path:
     """LAS 1.4 point format 7 (compressed when ``path`` ends in .laz) in real CRS coordinates.
 
     Header offsets = georef offset and scales = 1 mm, so the stored integers are the local
@@ -589,6 +603,8 @@ def write_laz(points: FusedPoints, path: str | Path, georef: Georef) -> Path:
     sigma, confidence, n_views and the normals are extra-byte dimensions; the points that are
     not primary carry the LAS overlap flag (redundant samples, as in overlapping swaths), and
     the sub-pixel samples of ``FusionOptions.max_spacing`` the synthetic flag as well.
+    Written ``chunk`` points at a time: a record of the whole cloud at once was the fuse stage's
+    peak memory.
     """
     import laspy
     import pyproj
@@ -606,17 +622,20 @@ def write_laz(points: FusedPoints, path: str | Path, georef: Georef) -> Path:
         laspy.ExtraBytesParams("n_views", np.uint8, "views agreeing on the point"),
         laspy.ExtraBytesParams("normal_x", np.float32), laspy.ExtraBytesParams("normal_y", np.float32),
         laspy.ExtraBytesParams("normal_z", np.float32)])
-    las = laspy.LasData(header)
-    world = points.xyz + georef.offset
-    las.x, las.y, las.z = world[:, 0], world[:, 1], world[:, 2]
-    rgb16 = points.rgb.astype(np.uint16) * 257  # LAS colour is 16 bit
-    las.red, las.green, las.blue = rgb16[:, 0], rgb16[:, 1], rgb16[:, 2]
-    las.sigma, las.confidence, las.n_views = points.sigma, points.confidence, points.n_views
-    las.normal_x, las.normal_y, las.normal_z = points.normal.T
-    las.overlap = (~points.primary).astype(np.uint8)
-    las.synthetic = points.interpolated.astype(np.uint8)
     with atomic_path(path) as tmp:
-        las.write(str(tmp))
+        with laspy.open(tmp, mode="w", header=header, do_compress=path.suffix.lower() == ".laz") as writer:
+            for start in range(0, len(points), chunk):
+                part = points.subset(slice(start, start + chunk))
+                rec = laspy.ScaleAwarePointRecord.zeros(len(part), header=header)
+                world = part.xyz + georef.offset
+                rec.x, rec.y, rec.z = world[:, 0], world[:, 1], world[:, 2]
+                rgb16 = part.rgb.astype(np.uint16) * 257  # LAS colour is 16 bit
+                rec.red, rec.green, rec.blue = rgb16[:, 0], rgb16[:, 1], rgb16[:, 2]
+                rec.sigma, rec.confidence, rec.n_views = part.sigma, part.confidence, part.n_views
+                rec.normal_x, rec.normal_y, rec.normal_z = part.normal.T
+                rec.overlap = (~part.primary).astype(np.uint8)
+                rec.synthetic = part.interpolated.astype(np.uint8)
+                writer.write_points(rec)
     return path
 
 
@@ -633,7 +652,8 @@ def fuse(ws: str | Path, out_ply: str | Path, opts: FusionOptions | None = None)
     workspace = open_workspace(ws, opts.depth_type)
     points = fuse_points(workspace, opts)
     n_raw = len(points)
-    points = remove_outliers(points, opts.outlier_neighbors, opts.outlier_std)
+    # in place: a subset beside the whole cloud was the stage's peak memory
+    points.keep_only(outlier_free(points, opts.outlier_neighbors, opts.outlier_std))
     write_ply(points, out_ply)
     laz = None
     if opts.write_laz and workspace.georef.crs is not None:

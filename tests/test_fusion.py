@@ -223,6 +223,40 @@ def test_laz_is_in_real_utm_with_crs(ws, tmp_path):
     np.testing.assert_array_equal(np.asarray(las.synthetic) != 0, ply.interpolated)  # the sub-pixel samples
 
 
+def test_laz_written_in_chunks_holds_the_same_points(ws, tmp_path):
+    """Chunked writing (bounded memory) gives the points and header of a one-chunk write."""
+    from sdlmvs_colmap.fusion import write_laz
+
+    points = fuse_points(ws)
+    georef = open_workspace(ws).georef
+    whole = laspy.read(write_laz(points, tmp_path / "whole.laz", georef, chunk=len(points)))
+    parts = laspy.read(write_laz(points, tmp_path / "parts.laz", georef, chunk=997))
+    assert len(points) > 3 * 997 and parts.header.point_count == whole.header.point_count == len(points)
+    np.testing.assert_array_equal(parts.header.mins, whole.header.mins)
+    np.testing.assert_array_equal(parts.header.maxs, whole.header.maxs)
+    for name in whole.point_format.dimension_names:
+        np.testing.assert_array_equal(np.asarray(parts[name]), np.asarray(whole[name]), err_msg=name)
+
+
+def test_keep_only_is_subset_in_place(ws):
+    points = fuse_points(ws)
+    mask = np.random.default_rng(0).random(len(points)) < 0.5
+    expected = points.subset(mask)
+    points.keep_only(mask)
+    for f in ("xyz", "rgb", "normal", "sigma", "confidence", "n_views", "primary", "interpolated"):
+        np.testing.assert_array_equal(getattr(points, f), getattr(expected, f), err_msg=f)
+
+
+def test_fuse_writes_the_outlier_free_cloud(ws, tmp_path):
+    opts = FusionOptions()
+    expected = remove_outliers(fuse_points(ws, opts), opts.outlier_neighbors, opts.outlier_std)
+    res = fuse(ws, tmp_path / "fused.ply", opts)
+    back = read_ply(res.ply)
+    assert res.n_points == len(expected) and res.n_outliers_removed == len(fuse_points(ws, opts)) - len(expected)
+    np.testing.assert_allclose(back.xyz, expected.xyz, atol=1e-6)
+    np.testing.assert_array_equal(back.primary, expected.primary)
+
+
 def test_unreferenced_workspace_writes_no_laz(tmp_path):
     root = write_dense_workspace(tmp_path / "ws", crs=None)
     res = fuse(root, tmp_path / "out.ply")
