@@ -9,7 +9,9 @@ set). For every valid pixel (the paper's rule: ground truth inside the camera fi
 sources whose frame its true surface point lands in (``model/warping.sources_seeing``; no
 occlusion test), and the network's error there. Prints JSON: per count of sources, the fraction
 of pixels, within 0.6 m, median error, and the share of the MAE (errors over 100 intervals left
-out, as the metric does) those pixels carry.
+out, as the metric does) those pixels carry; then all pixels' within 0.6 m, and its ceiling
+were every pixel that some source frame holds within 0.6 m (no matching can do better there,
+though an occluded pixel can still count as held, so the true ceiling is lower).
 """
 from __future__ import annotations
 
@@ -66,8 +68,10 @@ def main() -> None:
             rows[str(k)] = {"fraction": float(s.mean()), "within_0.6m": float((err[s] < 0.6).mean()),
                             "median_error_m": float(np.median(err[s])),
                             "share_of_mae": float(share[s].sum() / share.sum())}
+    unseen_right = (n == 0) & (err < 0.6)
     print(json.dumps({"data": str(a.data), "views": a.views, "limit": a.limit, "weights": a.weights,
-                      "by_sources_seeing": rows}, indent=1))
+                      "by_sources_seeing": rows, "within_0.6m": float((err < 0.6).mean()),
+                      "within_0.6m_ceiling": float(((n > 0) | unseen_right).mean())}, indent=1))
 
 
 if __name__ == "__main__":

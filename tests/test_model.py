@@ -115,6 +115,30 @@ def test_interpolated_weights_lie_between_their_sources(tmp_path):
         weights_mod.interpolate_weights(paths[0], other, 0.5)
 
 
+def test_averaged_weights_are_the_mean_of_their_sources(tmp_path):
+    cfg = SDLMVSConfig(**SMALL, pss="off")
+    paths = []
+    for seed in (1, 2, 3):
+        torch.manual_seed(seed)
+        paths.append(tmp_path / f"w{seed}.pt")
+        torch.save({"config": cfg.to_dict(), "model": SDLMVS(cfg).state_dict(), "step": seed}, paths[-1])
+    states = [torch.load(p, weights_only=True)["model"] for p in paths]
+    mean = weights_mod.average_weights(paths)
+    assert mean["step"] == 3 and mean["averaged"]["coefficients"] == pytest.approx([1 / 3] * 3)
+    for k, v in mean["model"].items():
+        if v.is_floating_point():
+            assert torch.allclose(v, sum(s[k] for s in states) / 3, atol=1e-6), k
+        else:
+            assert torch.equal(v, states[0][k])               # batch counters from the first
+    out = tmp_path / "mean.pt"
+    torch.save(mean, out)
+    assert load_model(out).config == cfg
+    with pytest.raises(SdlmvsError, match="coefficients"):
+        weights_mod.average_weights(paths, [0.5, 0.5])
+    with pytest.raises(SdlmvsError, match="no weights"):
+        weights_mod.average_weights([])
+
+
 def test_missing_or_corrupt_file(tmp_path):
     with pytest.raises(SdlmvsError, match="not found"):
         load_model(tmp_path / "nope.pt")

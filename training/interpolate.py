@@ -1,10 +1,14 @@
-"""Interpolate a fine-tune with the weights it started from (WiSE-FT).
+"""Interpolate a fine-tune with the weights it started from (WiSE-FT), or average snapshots.
 
     .venv/bin/python training/interpolate.py sdlmvs_colmap/weights/default.pt \\
         training/rig/snapshots/step_002000.pt --alpha 0.5 -o /tmp/wise_0.5.pt
+    .venv/bin/python training/interpolate.py training/photo_tex_lr3e5/snapshots/step_00{7750,8000,8250,8500,8750,9000}.pt \\
+        -o /tmp/mean.pt
 
-writes ``(1 - alpha) * BASE + alpha * TUNED`` (model.weights.interpolate_weights) as a weights
-file that ``--weights`` and the benches read; alpha 0 is BASE, 1 is TUNED.
+With ``--alpha`` and two files, writes ``(1 - alpha) * BASE + alpha * TUNED``
+(model.weights.interpolate_weights; alpha 0 is BASE, 1 is TUNED); without it, the uniform mean
+of all the files (model.weights.average_weights). Either is a weights file that ``--weights``
+and the benches read.
 """
 from __future__ import annotations
 
@@ -16,18 +20,24 @@ import torch
 
 from sdlmvs_colmap.atomic import atomic_path
 from sdlmvs_colmap.errors import SdlmvsError
-from sdlmvs_colmap.model.weights import interpolate_weights
+from sdlmvs_colmap.model.weights import average_weights, interpolate_weights
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("base", type=Path, help="the weights the fine-tune started from")
-    p.add_argument("tuned", type=Path, help="the fine-tuned weights (snapshot or checkpoint)")
-    p.add_argument("--alpha", type=float, required=True, help="weight of TUNED, in [0, 1]")
+    p.add_argument("weights", type=Path, nargs="+",
+                   help="BASE TUNED with --alpha (the weights the fine-tune started from, then the fine-tune); "
+                        "otherwise the files to average")
+    p.add_argument("--alpha", type=float, help="weight of TUNED, in [0, 1]")
     p.add_argument("-o", "--output", type=Path, required=True)
     args = p.parse_args(argv)
     try:
-        weights = interpolate_weights(args.base, args.tuned, args.alpha)
+        if args.alpha is None:
+            weights = average_weights(args.weights)
+        elif len(args.weights) != 2:
+            raise SdlmvsError(f"--alpha interpolates two weights files, got {len(args.weights)}")
+        else:
+            weights = interpolate_weights(*args.weights, args.alpha)
     except SdlmvsError as e:
         print(f"interpolate: {e}", file=sys.stderr)
         return 2

@@ -130,20 +130,42 @@ def export_weights(checkpoint: str | os.PathLike, name: str, weights_dir: Path =
 def interpolate_weights(base: str | os.PathLike, tuned: str | os.PathLike, alpha: float) -> dict:
     """Weights ``(1 - alpha) * base + alpha * tuned`` of two networks of one config (WiSE-FT,
     Wortsman et al. 2022: a fine-tune interpolated with the weights it started from keeps
-    more of the start's robustness under distribution shift). Floating tensors, BatchNorm
-    statistics too, are interpolated; integer buffers (batch counters) come from ``base``.
+    more of the start's robustness under distribution shift). See :func:`average_weights`.
     Returns a weights dict for ``torch.save`` (config, model, and the two sources)."""
     if not 0.0 <= alpha <= 1.0:
         raise SdlmvsError(f"alpha must lie in [0, 1], got {alpha}")
-    a, b = read_checkpoint(base), read_checkpoint(tuned)
-    if SDLMVSConfig.from_dict(a["config"]) != SDLMVSConfig.from_dict(b["config"]):
-        raise SdlmvsError(f"{base} and {tuned} have different network configs")
-    if a["model"].keys() != b["model"].keys():
-        raise SdlmvsError(f"{base} and {tuned} have different parameters")
-    model = {k: torch.lerp(v.float(), b["model"][k].float(), alpha).to(v.dtype) if v.is_floating_point() else v
-             for k, v in a["model"].items()}
-    return {"config": a["config"], "model": model, "step": b.get("step"),
-            "interpolated": {"base": str(base), "tuned": str(tuned), "alpha": float(alpha)}}
+    weights = average_weights([base, tuned], [1.0 - alpha, alpha])
+    del weights["averaged"]
+    weights["interpolated"] = {"base": str(base), "tuned": str(tuned), "alpha": float(alpha)}
+    return weights
+
+
+def average_weights(paths: list[str | os.PathLike], coefficients: list[float] | None = None) -> dict:
+    """Weights ``sum_i c_i * w_i`` of networks of one config; ``coefficients`` default to the
+    uniform mean (checkpoint averaging along one run's low-rate stretch, as in SWA). Floating
+    tensors, BatchNorm statistics too, are mixed in float64; integer buffers (batch counters)
+    come from the first. Returns a weights dict for ``torch.save`` (config, model, step of the
+    last, and the sources)."""
+    if not paths:
+        raise SdlmvsError("no weights to average")
+    coefficients = [1.0 / len(paths)] * len(paths) if coefficients is None else list(coefficients)
+    if len(coefficients) != len(paths):
+        raise SdlmvsError(f"{len(paths)} weights but {len(coefficients)} coefficients")
+    ckpts = [read_checkpoint(p) for p in paths]
+    first = ckpts[0]
+    for path, ckpt in zip(paths[1:], ckpts[1:]):
+        if SDLMVSConfig.from_dict(first["config"]) != SDLMVSConfig.from_dict(ckpt["config"]):
+            raise SdlmvsError(f"{paths[0]} and {path} have different network configs")
+        if first["model"].keys() != ckpt["model"].keys():
+            raise SdlmvsError(f"{paths[0]} and {path} have different parameters")
+    model = {}
+    for k, v in first["model"].items():
+        if v.is_floating_point():
+            model[k] = sum(c * ckpt["model"][k].double() for c, ckpt in zip(coefficients, ckpts)).to(v.dtype)
+        else:
+            model[k] = v
+    return {"config": first["config"], "model": model, "step": ckpts[-1].get("step"),
+            "averaged": {"sources": [str(p) for p in paths], "coefficients": coefficients}}
 
 
 def reduce_pss(state: dict, config: SDLMVSConfig, points: int, stages: tuple[int, ...]):
