@@ -62,6 +62,7 @@ def main() -> None:
     ap.add_argument("--no-refine", action="store_true", help="reconstruct --no-refine (the network's depth as it is)")
     ap.add_argument("--zncc-weight", type=float, default=None, help="reconstruct --zncc-weight (the classical ZNCC prior)")
     ap.add_argument("--test-passes", type=int, default=None, help="reconstruct --test-passes (test-time flips)")
+    ap.add_argument("--test-scales", default=None, metavar="S,S,...", help="reconstruct --test-scales (test-time view scales)")
     ap.add_argument("--adapt", type=float, default=None, help="reconstruct --adapt MINUTES")
     ap.add_argument("--ray", default=None, metavar="ADDRESS|local",
                     help="reconstruct --ray (densify on Ray; peak RSS then misses the Ray workers)")
@@ -115,6 +116,7 @@ def main() -> None:
         cmd += ["--no-refine"] if args.no_refine else []
         cmd += ["--zncc-weight", str(args.zncc_weight)] if args.zncc_weight is not None else []
         cmd += ["--test-passes", str(args.test_passes)] if args.test_passes is not None else []
+        cmd += ["--test-scales", args.test_scales] if args.test_scales is not None else []
         cmd += ["--ray", args.ray] if args.ray else []
         cmd += ["--workers", str(args.workers)] if args.workers else []
         cmd += ["--precision", args.precision] if args.precision else []
@@ -143,7 +145,7 @@ def main() -> None:
                    "gps": args.gps, "seed": args.seed, "slope_deg": args.slope_deg,
                    "terrain_relief": args.terrain_relief},
         "poses": args.poses,
-        "slab": not args.no_slab, "refine": not args.no_refine, "zncc_weight": args.zncc_weight, "test_passes": args.test_passes, "adapt_minutes": args.adapt, "ray": args.ray, "workers": args.workers, "precision": args.precision, "images": args.images, "size": [width, height], "max_size": args.max_size, "views": args.views,
+        "slab": not args.no_slab, "refine": not args.no_refine, "zncc_weight": args.zncc_weight, "test_passes": args.test_passes, "test_scales": args.test_scales, "adapt_minutes": args.adapt, "ray": args.ray, "workers": args.workers, "precision": args.precision, "images": args.images, "size": [width, height], "max_size": args.max_size, "views": args.views,
         "weights": args.weights, "weights_sha256": report["weights_sha256"],
         "seconds_total": None if wall is None else round(wall, 1),
         "seconds_per_stage": {k: round(v["seconds"], 1) for k, v in report["stages"].items()},

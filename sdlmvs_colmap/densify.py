@@ -92,6 +92,12 @@ class DensifyOptions:
     # mirrored up-down (1-4), each pixel's lowest-sigma depth kept (SDLMVSConfig.test_passes, model/tta.py); None: the
     # weights' own (1 for the shipped default). Densify's network time grows with the passes.
     test_passes: int | None = None
+    # Each pass also at these view scales, e.g. (1, 0.75, 1.5) (SDLMVSConfig.test_scales); None:
+    # the weights' own ((1,) for the shipped default). The network time grows with the pixels.
+    # Off: (1, 0.75, 1.5) took the held-out B crops 1.221 -> 1.131 m at 3 views, but on the
+    # steep A rig twin the filled DSM 89.41 -> 87.18 % (grid90 62.83 -> 63.31 %) with densify
+    # 2.7x longer (bench/zncc_prior.py --scales, end_to_end_A_rig_steep_{,scales_}s35.json)
+    test_scales: tuple[float, ...] | None = None
     precision: str = "auto"
     volume_mb: float | None = 128.0
     view_options: ViewOptions = field(default_factory=ViewOptions)
@@ -306,6 +312,7 @@ class DensifyJob:
     refine: RefineOptions | None = None
     zncc_weight: float | None = None
     test_passes: int | None = None
+    test_scales: tuple[float, ...] | None = None
 
     @property
     def stereo(self) -> Path:
@@ -321,8 +328,8 @@ class DensifyJob:
 
         if self.model is None:
             self.model = load_model(self.weights, device=self.device)
-        overrides = {k: v for k, v in (("zncc_weight", self.zncc_weight), ("test_passes", self.test_passes))
-                     if v is not None}
+        overrides = {k: v for k, v in (("zncc_weight", self.zncc_weight), ("test_passes", self.test_passes),
+                                       ("test_scales", self.test_scales)) if v is not None}
         if overrides:
             if getattr(self.model, "config", None) is None:
                 raise SdlmvsError(f"{' and '.join(overrides)} need an SDL-MVS network (the model has no config)")
@@ -480,6 +487,7 @@ def densify(ws: Path, opts: DensifyOptions = DensifyOptions(), model=None) -> De
     import pycolmap
     from tqdm import tqdm
 
+    from .model.config import SDLMVSConfig
     from .model.weights import weights_checksum
 
     t0 = time.perf_counter()
@@ -487,6 +495,8 @@ def densify(ws: Path, opts: DensifyOptions = DensifyOptions(), model=None) -> De
         raise SdlmvsError(f"zncc_weight must be >= 0, got {opts.zncc_weight}")
     if opts.test_passes not in (None, 1, 2, 3, 4):
         raise SdlmvsError(f"test_passes must be 1-4, got {opts.test_passes}")
+    if opts.test_scales is not None:
+        SDLMVSConfig(test_scales=opts.test_scales)  # its checks, before any work
     dense = find_dense_workspace(ws)
     stereo = dense / "stereo"
     rec = pycolmap.Reconstruction(dense / "sparse")
@@ -512,6 +522,8 @@ def densify(ws: Path, opts: DensifyOptions = DensifyOptions(), model=None) -> De
         settings["zncc_weight"] = opts.zncc_weight
     if opts.test_passes is not None:
         settings["test_passes"] = opts.test_passes
+    if opts.test_scales is not None:
+        settings["test_scales"] = [float(x) for x in opts.test_scales]
     for sub in _MAP_DIRS:
         sweep_temporaries(stereo / sub)  # leftovers of a killed run
     force = opts.force
@@ -535,7 +547,7 @@ def densify(ws: Path, opts: DensifyOptions = DensifyOptions(), model=None) -> De
                      device=device, weights=opts.weights, model=model, min_consistent=opts.min_consistent,
                      max_reproj_px=opts.max_reproj_px, max_rel_depth=opts.max_rel_depth, precision=precision,
                      volume_mb=opts.volume_mb, filter_seeing=opts.filter_seeing, refine=opts.refine,
-                     zncc_weight=opts.zncc_weight, test_passes=opts.test_passes)
+                     zncc_weight=opts.zncc_weight, test_passes=opts.test_passes, test_scales=opts.test_scales)
     to_filter = [n for n in names if refilter or n in todo or any(s in todo for s in selections[n].sources)
                  or not all(_paths(stereo, n)[k].exists() for k in _GEOMETRIC)]
     workers = 1 if opts.ray else _local_workers(opts, device, model, len(todo))

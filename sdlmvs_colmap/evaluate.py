@@ -104,7 +104,8 @@ class EvalOptions:
     (spread evenly over the set) when > 0; device: "cpu" or "cuda" (AMP on CUDA); refine:
     score the depth after densify's photometric refinement (:mod:`sdlmvs_colmap.refine`)
     instead of the network's own; test_passes: the network's test-time flips
-    (``SDLMVSConfig.test_passes``, :mod:`sdlmvs_colmap.model.tta`), None: the weights' own."""
+    (``SDLMVSConfig.test_passes``, :mod:`sdlmvs_colmap.model.tta`), test_scales: its view scales
+    (``SDLMVSConfig.test_scales``); None: the weights' own."""
 
     views: int = 3
     weights: str | None = "default"
@@ -113,6 +114,7 @@ class EvalOptions:
     threads: int | None = None
     refine: RefineOptions | None = None
     test_passes: int | None = None
+    test_scales: tuple[float, ...] | None = None
 
 
 def evaluate(data: str | os.PathLike, options: EvalOptions | None = None, model=None,
@@ -137,8 +139,9 @@ def evaluate(data: str | os.PathLike, options: EvalOptions | None = None, model=
     if device.type == "cuda" and not torch.cuda.is_available():
         raise SdlmvsError("--device cuda requested but CUDA is not available")
     model = (model or load_model(o.weights, device=device)).to(device).eval()
-    if o.test_passes is not None:
-        model = with_config(model, test_passes=o.test_passes)
+    overrides = {k: v for k, v in (("test_passes", o.test_passes), ("test_scales", o.test_scales)) if v is not None}
+    if overrides:
+        model = with_config(model, **overrides)
     dataset = WhuDataset(data, DataOptions(views=o.views))
     indices = sample_indices(len(dataset), o.limit)
     rows, seen_rows, seconds = [], [], 0.0

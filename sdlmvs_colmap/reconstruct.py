@@ -71,6 +71,7 @@ class ReconstructOptions:
     refine: bool = True  # densify's photometric refinement (DensifyOptions.refine, refine.py)
     zncc_weight: float | None = None  # densify's classical ZNCC prior (DensifyOptions.zncc_weight)
     test_passes: int | None = None  # densify's network passes per image (DensifyOptions.test_passes)
+    test_scales: tuple[float, ...] | None = None  # densify's view scales per pass (DensifyOptions.test_scales)
     sfm: SfmOptions = field(default_factory=SfmOptions)
     fusion: FusionOptions = field(default_factory=FusionOptions)
     # Photos per block: a flight with more photos takes the split-merge path (split.py).
@@ -232,7 +233,7 @@ def densify_options(opts: ReconstructOptions, depth_size: int, weights: str | No
         ray=opts.ray, ray_workers=opts.ray_workers, ray_threads=opts.ray_threads, workers=opts.workers,
         precision=opts.precision, view_options=ViewOptions(slab=opts.slab),
         refine=RefineOptions() if opts.refine else None, zncc_weight=opts.zncc_weight,
-        test_passes=opts.test_passes)
+        test_passes=opts.test_passes, test_scales=opts.test_scales)
 
 
 def _run_stages(images: Path, out: Path, opts: ReconstructOptions, device: str, state: Path) -> dict:

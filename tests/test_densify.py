@@ -214,22 +214,25 @@ def test_zncc_prior_is_a_densify_setting(plane_ws):
         densify(root, DensifyOptions(views=3, max_size=64, device="cpu", weights=None, zncc_weight=-1))
 
 
-def test_test_passes_are_a_densify_setting(plane_ws):
+@pytest.mark.parametrize("option,value,recorded,bad", [("test_passes", 2, 2, 0),
+                                                       ("test_scales", (1.0, 2.0), [1.0, 2.0], (8.0,))])
+def test_test_time_passes_are_a_densify_setting(plane_ws, option, value, recorded, bad):
     root, cams = plane_ws
     stereo = root / "dense" / "stereo"
     target = stereo / "sigma_maps" / f"{cams[0]['name']}.bin"
     densify(root, DensifyOptions(views=3, max_size=64, device="cpu", weights=None, refine=None, force=True))
     plain = read_array(target)
-    res = densify(root, DensifyOptions(views=3, max_size=64, device="cpu", weights=None, refine=None, test_passes=2))
+    res = densify(root, DensifyOptions(views=3, max_size=64, device="cpu", weights=None, refine=None, **{option: value}))
     assert len(res.computed) == len(cams)  # maps of one pass are not reused
-    assert json.loads((stereo / "densify.json").read_text())["test_passes"] == 2
+    assert json.loads((stereo / "densify.json").read_text())[option] == recorded
     assert (read_array(target) <= plain).all() and not np.array_equal(read_array(target), plain)
     from sdlmvs_colmap.model import load_model
     mine = load_model(None)
-    densify(root, DensifyOptions(views=3, max_size=64, device="cpu", refine=None, test_passes=4, force=True), model=mine)
-    assert mine.config.test_passes == 1  # a caller's network is not changed
-    with pytest.raises(SdlmvsError, match="test_passes must be"):
-        densify(root, DensifyOptions(views=3, max_size=64, device="cpu", weights=None, test_passes=0))
+    before = getattr(mine.config, option)
+    densify(root, DensifyOptions(views=3, max_size=64, device="cpu", refine=None, force=True, **{option: value}), model=mine)
+    assert getattr(mine.config, option) == before  # a caller's network is not changed
+    with pytest.raises(SdlmvsError, match=f"{option} must be"):
+        densify(root, DensifyOptions(views=3, max_size=64, device="cpu", weights=None, **{option: bad}))
 
 
 def test_geometric_filter_drops_inconsistent_pixels():

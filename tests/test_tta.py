@@ -1,4 +1,4 @@
-"""Test-time flips (model/tta.py, ``SDLMVSConfig.test_passes``)."""
+"""Test-time flips and scales (model/tta.py, ``SDLMVSConfig.test_passes``, ``test_scales``)."""
 import dataclasses
 
 import pytest
@@ -6,7 +6,8 @@ import torch
 
 from sdlmvs_colmap.errors import SdlmvsError
 from sdlmvs_colmap.model import SDLMVSConfig, load_model
-from sdlmvs_colmap.model.tta import FLIPS, flip_views, lowest_sigma, unflip_maps
+from sdlmvs_colmap.model.tta import (FLIPS, flip_views, lowest_sigma, scale_views, scaled_size, unflip_maps,
+                                     unscale_maps)
 from sdlmvs_colmap.model.warping import ref_to_src
 from sdlmvs_colmap.model.zncc import zncc_volume
 
@@ -115,3 +116,75 @@ def test_test_passes_are_checked():
         SDLMVSConfig(test_passes=5)
     assert SDLMVSConfig.from_dict({k: v for k, v in SDLMVSConfig().to_dict().items()
                                    if k != "test_passes"}).test_passes == 1  # older weights files
+
+
+def test_a_resized_camera_sees_each_point_at_the_resized_pixel():
+    K, T = _cameras(2)
+    images = torch.rand(1, 2, 3, 48, 64)
+    dmin = torch.full((1, 48, 64), 40.0)
+    dmin[:, :24] = 30.0
+    size = scaled_size(48, 64, 0.5, 16)
+    assert size == (32, 32)  # 24 x 32 rounded to the stride: the two axes scale apart
+    im, K2, lo, hi = scale_views(images, K, dmin, dmin + 20, size)
+    assert im.shape == (1, 2, 3, 32, 32) and lo.shape == hi.shape == (1, 32, 32)
+    assert float(lo[0, 0, 0]) == 30.0 and float(lo[0, -1, 0]) == 40.0
+    X = torch.tensor([3.0, -2.0, 1.5])
+    for i in range(2):
+        (u, v), z = _project(K[0, i], T[0, i], X)
+        (u2, v2), z2 = _project(K2[0, i], T[0, i], X)
+        torch.testing.assert_close(torch.stack([u2, v2]), torch.stack([(u + 0.5) * 32 / 64 - 0.5,
+                                                                        (v + 0.5) * 32 / 48 - 0.5]))
+        assert float(z2) == float(z)
+    same = scale_views(images, K, dmin, dmin + 20, (48, 64))
+    assert same[0] is images and same[1] is K  # scale 1: nothing resized
+
+
+def test_unscaled_maps_keep_the_pass_values_and_types():
+    out = {"depth": torch.tensor([[[1.0, 2.0], [3.0, 4.0]]]), "sigma": torch.ones(1, 2, 2),
+           "confidence": torch.zeros(1, 2, 2), "sources": torch.tensor([[[0, 1], [2, 1]]]), "stages": []}
+    up = unscale_maps(out, (4, 4))
+    assert up["sources"].dtype == torch.int64 and up["depth"].shape == (1, 4, 4)
+    assert up["depth"][0, :2, :2].unique().tolist() == [1.0] and up["sources"][0, 2:, :2].unique().tolist() == [2]
+    assert "stages" not in up
+
+
+def test_the_network_keeps_each_pixels_lowest_sigma_scale_in_eval_only():
+    torch.manual_seed(0)
+    model = load_model(None).eval()
+    K, T = _cameras()
+    images = torch.rand(1, 3, 3, 64, 96, generator=torch.Generator().manual_seed(3))
+    K[..., 0, 2], K[..., 1, 2] = 47.5, 31.5
+    dmin, dmax = torch.tensor([40.0]), torch.tensor([60.0])
+    with torch.inference_mode():
+        one = model(images, K, T, dmin, dmax)
+        im, K2, lo, hi = scale_views(images, K, dmin, dmax, (32, 48))
+        half = unscale_maps(model(im, K2, T, lo, hi), (64, 96))
+        model.config = dataclasses.replace(model.config, test_scales=(1.0, 0.5))
+        both = model(images, K, T, dmin, dmax)
+    assert not torch.equal(half["depth"], one["depth"])  # a second opinion
+    for k in ("depth", "sigma", "confidence", "sources"):
+        torch.testing.assert_close(both[k], lowest_sigma([one, half])[k], atol=0, rtol=0)
+    assert both["depth"].shape == (1, 64, 96) and both["stages"][-1]["depth"].shape == (1, 64, 96)
+    model.train()  # training runs the views as given
+    scaled = model(images, K, T, dmin, dmax)["depth"]
+    model.config = dataclasses.replace(model.config, test_scales=(1.0,))
+    torch.testing.assert_close(scaled, model(images, K, T, dmin, dmax)["depth"], atol=0, rtol=0)
+
+
+def test_test_scales_are_checked():
+    for bad in ((), (0.1,), (1.0, 5.0)):
+        with pytest.raises(SdlmvsError, match="test_scales"):
+            SDLMVSConfig(test_scales=bad)
+    assert SDLMVSConfig(test_scales=[1, 0.75]).test_scales == (1.0, 0.75)
+    assert SDLMVSConfig.from_dict({k: v for k, v in SDLMVSConfig().to_dict().items()
+                                   if k != "test_scales"}).test_scales == (1.0,)  # older weights files
+
+
+def test_test_scales_on_the_command_line():
+    import argparse
+
+    from sdlmvs_colmap.cli.densify import scales_arg
+
+    assert scales_arg("1,0.75,1.5") == (1.0, 0.75, 1.5)
+    with pytest.raises(argparse.ArgumentTypeError, match="commas"):
+        scales_arg("1;0.75")

@@ -1,6 +1,7 @@
 """``sdlmvs densify WS``: SDL-MVS depth maps for a COLMAP dense workspace (WS or WS/dense)."""
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
 ORDER = 30
@@ -45,7 +46,18 @@ def register(subparsers) -> None:
                    help="network passes per image: as shot, mirrored left-right, turned 180 degrees, mirrored up-down; "
                         "each pixel keeps the lowest-sigma depth (default: the weights' own, 1; the network "
                         "time grows N-fold)")
+    p.add_argument("--test-scales", type=scales_arg, default=None, metavar="S,S,...",
+                   help="each pass also with the views resized by these factors, e.g. 1,0.75,1.5; each pixel keeps the "
+                        "lowest-sigma depth (default: the weights' own, 1; the network time grows with the pixels)")
     p.set_defaults(func=run)
+
+
+def scales_arg(text: str) -> tuple[float, ...]:
+    """``--test-scales`` "1,0.75,1.5" -> (1.0, 0.75, 1.5)."""
+    try:
+        return tuple(float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected factors separated by commas, e.g. 1,0.75,1.5; got {text!r}") from None
 
 
 def run(args) -> int:
@@ -63,5 +75,6 @@ def run(args) -> int:
                                     ray_threads=args.ray_threads, workers=args.workers,
                                     filter_seeing=not args.no_filter_seeing,
                                     refine=None if args.no_refine else RefineOptions(), zncc_weight=args.zncc_weight,
-                                    test_passes=args.test_passes, view_options=ViewOptions(slab=not args.no_slab)))
+                                    test_passes=args.test_passes, test_scales=args.test_scales,
+                                    view_options=ViewOptions(slab=not args.no_slab)))
     return 0

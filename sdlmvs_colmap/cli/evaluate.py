@@ -3,6 +3,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from .densify import scales_arg
+
 ORDER = 81
 
 
@@ -20,6 +22,9 @@ def register(subparsers) -> None:
     p.add_argument("--test-passes", type=int, choices=(1, 2, 3, 4), default=None, metavar="N",
                    help="network passes per sample, the views as shot and flipped (`sdlmvs densify --help`; "
                         "default: the weights' own, 1)")
+    p.add_argument("--test-scales", type=scales_arg, default=None, metavar="S,S,...",
+                   help="each pass also with the views resized by these factors (`sdlmvs densify --help`; default: "
+                        "the weights' own, 1)")
     p.set_defaults(func=run)
 
 
@@ -29,7 +34,7 @@ def run(args) -> int:
 
     result = evaluate(args.data, EvalOptions(views=args.views, weights=args.weights, limit=args.limit,
                                              device=args.device, threads=args.threads,
-                                             test_passes=args.test_passes),
+                                             test_passes=args.test_passes, test_scales=args.test_scales),
                       data_format=args.format)
     write_json(args.json, result)
     print(format_table({str(args.weights): result}))

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from .densify import scales_arg
 from .dsm import parse_gsd
 from .sfm import add_gcp_arguments, georef_options
 
@@ -52,6 +53,9 @@ def register(subparsers) -> None:
                         "10 for the shipped default; 0: off)")
     p.add_argument("--test-passes", type=int, default=None, choices=(1, 2, 3, 4), metavar="N",
                    help="densify's network passes per image (`sdlmvs densify --help`; default: the weights' own, 1)")
+    p.add_argument("--test-scales", type=scales_arg, default=None, metavar="S,S,...",
+                   help="densify's view scales per pass, e.g. 1,0.75,1.5 (`sdlmvs densify --help`; default: the "
+                        "weights' own, 1)")
     p.add_argument("--force", action="store_true",
                    help="redo every stage; also allows writing into a folder that holds something else")
     p.set_defaults(func=run)
@@ -67,7 +71,7 @@ def run(args) -> int:
         weights=args.weights, force=args.force, mesh_method=args.mesh, adapt_minutes=args.adapt, ray=args.ray,
         ray_workers=args.ray_workers, ray_threads=args.ray_threads, workers=args.workers, precision=args.precision, split=args.split, slab=not args.no_slab,
         refine=not args.no_refine, zncc_weight=args.zncc_weight,
-        test_passes=args.test_passes, split_options=SplitOptions(merged_laz=False) if args.no_merged_laz else None,
+        test_passes=args.test_passes, test_scales=args.test_scales, split_options=SplitOptions(merged_laz=False) if args.no_merged_laz else None,
         sfm=SfmOptions(refine_intrinsics=not args.fixed_intrinsics, gcp_file=args.gcp,
                        georef=georef_options(args), focal_from_relative_altitude=args.focal_from_relative_altitude)))
     return 0

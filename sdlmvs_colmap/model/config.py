@@ -56,6 +56,10 @@ class SDLMVSConfig:
     # views as shot, mirrored left-right, turned by 180 degrees, mirrored up-down (1-4), and
     # keeps each pixel's lowest-sigma depth. 1: one pass, as trained.
     test_passes: int = 1
+    # Not in the paper (model/tta.py): in eval mode, each of test_passes also runs with every
+    # view resized by each of these factors (sides rounded to the stride), and each pixel keeps
+    # its lowest-sigma depth over all. (1,): the views as given, as trained.
+    test_scales: tuple[float, ...] = (1.0,)
 
     def __post_init__(self):
         for name in ("planes", "feature_channels", "reg_channels", "loss_weights", "cost_groups"):
@@ -75,6 +79,9 @@ class SDLMVSConfig:
             raise SdlmvsError("zncc_weight must be >= 0, zncc_window odd and zncc_upsample >= 1")
         if self.test_passes not in (1, 2, 3, 4):
             raise SdlmvsError(f"test_passes must be 1-4, got {self.test_passes}")
+        self.test_scales = tuple(float(x) for x in self.test_scales)
+        if not self.test_scales or not all(0.25 <= x <= 4.0 for x in self.test_scales):
+            raise SdlmvsError(f"test_scales must be factors in [0.25, 4], got {self.test_scales}")
         if self.pss not in PSS_MODES:
             raise SdlmvsError(f"pss must be one of {PSS_MODES}, got {self.pss!r}")
         if self.interval not in INTERVALS:

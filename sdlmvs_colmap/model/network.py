@@ -11,23 +11,14 @@ from .config import SDLMVSConfig
 from .dhd import DHD, depth_statistics
 from .layers import CostRegularization, FeaturePyramid
 from .pss import PSS
-from .tta import FLIPS, flip_views, lowest_sigma, unflip_maps
-from .warping import ref_to_src, sources_seeing
+from .tta import FLIPS, flip_views, lowest_sigma, scale_views, scaled_size, unflip_maps, unscale_maps
+from .warping import ref_to_src, scale_intrinsics, sources_seeing
 from .zncc import grey_levels, zncc_volume
 
 STAGE_SCALES = (0.25, 0.5, 1.0)
 # Context rows added above and below each band of a banded forward pass (multiple of 4, the
 # 3D U-Net's pooling): the U-Net's receptive field is about +-15 rows, the PSS head's +-2.
 BAND_HALO = 16
-
-
-def scale_intrinsics(K: torch.Tensor, s: float) -> torch.Tensor:
-    """Pixel-centre K (..., 3, 3) of an image resized by ``s``: ``c' = (c + 0.5) s - 0.5``."""
-    K = K.clone()
-    K[..., :2, :] *= s
-    K[..., 0, 2] += 0.5 * s - 0.5
-    K[..., 1, 2] += 0.5 * s - 0.5
-    return K
 
 
 def photometric_confidence(prob: torch.Tensor) -> torch.Tensor:
@@ -94,8 +85,9 @@ class SDLMVS(nn.Module):
 
     With ``config.zncc_weight`` > 0 the stages in ``config.zncc_stages`` add a classical ZNCC
     score to their regularised cost before the softmax (:mod:`.zncc`; not in the paper).
-    In eval mode with ``config.test_passes`` > 1 the views are also run mirrored and turned
-    and each pixel keeps its lowest-sigma pass (:mod:`.tta`; not in the paper).
+    In eval mode with ``config.test_passes`` > 1 the views are also run mirrored and turned,
+    with ``config.test_scales`` other than (1,) resized too, and each pixel keeps its
+    lowest-sigma pass (:mod:`.tta`; not in the paper).
 
     Returns ``{"depth", "confidence", "sigma"}`` each (B, H, W) (metres, [0, 1], metres),
     ``"sources"`` (B, H, W) int64, how many sources see each pixel at its depth (0: the depth is
@@ -123,13 +115,19 @@ class SDLMVS(nn.Module):
     def forward(self, images: torch.Tensor, intrinsics: torch.Tensor, cam_from_world: torch.Tensor,
                 depth_min: torch.Tensor, depth_max: torch.Tensor, volume_mb: float | None = None) -> dict:
         self._check_inputs(images, intrinsics, cam_from_world, depth_min, depth_max)
-        passes = 1 if self.training else self.config.test_passes
-        if passes == 1:
+        passes, scales = (1, (1.0,)) if self.training else (self.config.test_passes, self.config.test_scales)
+        if passes == 1 and scales == (1.0,):
             return self._forward(images, intrinsics, cam_from_world, depth_min, depth_max, volume_mb)
-        outs = [self._forward(*flip_views(images, intrinsics, cam_from_world, depth_min, depth_max, fx, fy),
-                              volume_mb) for fx, fy in FLIPS[:passes]]
-        best = lowest_sigma([unflip_maps(out, fx, fy) for out, (fx, fy) in zip(outs, FLIPS)])
-        return {**best, "stages": outs[0]["stages"]}  # stage maps as shot: the first pass's
+        size = tuple(images.shape[-2:])
+        maps, stages = [], None
+        for scale in scales:
+            im, K, dmin, dmax = scale_views(images, intrinsics, depth_min, depth_max,
+                                            scaled_size(*size, scale, self.stride))
+            for fx, fy in FLIPS[:passes]:
+                out = self._forward(*flip_views(im, K, cam_from_world, dmin, dmax, fx, fy), volume_mb)
+                stages = stages or out["stages"]  # stage maps: the first pass's, as it saw the views
+                maps.append(unscale_maps(unflip_maps(out, fx, fy), size))
+        return {**lowest_sigma(maps), "stages": stages}
 
     def _forward(self, images, intrinsics, cam_from_world, depth_min, depth_max, volume_mb):
         """One pass of :meth:`forward` over the views as given."""

@@ -82,6 +82,18 @@ def pixel_grid(h: int, w: int, device, dtype=torch.float32):
     return u, v
 
 
+def scale_intrinsics(K: torch.Tensor, s: float, s_y: float | None = None) -> torch.Tensor:
+    """Pixel-centre K (..., 3, 3) of an image resized by ``s`` (``s_y`` down the rows, if
+    other): ``c' = (c + 0.5) s - 0.5``."""
+    s_y = s if s_y is None else s_y
+    K = K.clone()
+    K[..., 0, :] *= s
+    K[..., 1, :] *= s_y
+    K[..., 0, 2] += 0.5 * s - 0.5
+    K[..., 1, 2] += 0.5 * s_y - 0.5
+    return K
+
+
 def sources_seeing(Hs: list[torch.Tensor], depth: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
     """How many sources see each reference pixel at its depth: the point lands inside the
     source's ``size`` = (h, w) frame (no occlusion test, as the cost volume's visibility).
