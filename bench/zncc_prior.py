@@ -32,6 +32,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from sdlmvs_colmap.cli.densify import scales_arg  # noqa: E402
 from sdlmvs_colmap.evaluate import EvalOptions, evaluate  # noqa: E402
 from sdlmvs_colmap.model import load_model  # noqa: E402
 from sdlmvs_colmap.model.weights import read_checkpoint, resolve_weights  # noqa: E402
@@ -62,7 +63,7 @@ def main() -> None:
                     help="write --weights with the prior (the first --beta) here, for densify --weights; no scoring")
     ap.add_argument("--passes", type=int, nargs="+", default=[1], choices=(1, 2, 3, 4),
                     help="test-time passes (SDLMVSConfig.test_passes); --save writes the first")
-    ap.add_argument("--scales", nargs="+", default=["1"], type=lambda t: tuple(float(x) for x in t.split(",")),
+    ap.add_argument("--scales", nargs="+", default=[(1.0,)], type=scales_arg,
                     help="test-time scale sets, each a comma list (SDLMVSConfig.test_scales, e.g. 1,0.75,1.5); "
                          "--save writes the first")
     ap.add_argument("--views", type=int, default=3)

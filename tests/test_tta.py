@@ -87,13 +87,19 @@ def test_lowest_sigma_takes_each_pixel_from_its_surest_pass():
     assert torch.equal(best["confidence"], torch.tensor([[0.9, 0.6]]))
 
 
-def test_the_network_keeps_each_pixels_lowest_sigma_pass_in_eval_only():
+def _network_and_views():
+    """A seeded random network in eval mode and a (1, 3, 3, 64, 96) view set with its cameras
+    and depth range: the arguments of ``SDLMVS.forward``."""
     torch.manual_seed(0)
     model = load_model(None).eval()
     K, T = _cameras()
     images = torch.rand(1, 3, 3, 64, 96, generator=torch.Generator().manual_seed(3))
     K[..., 0, 2], K[..., 1, 2] = 47.5, 31.5
-    args = (images, K, T, torch.tensor([40.0]), torch.tensor([60.0]))
+    return model, (images, K, T, torch.tensor([40.0]), torch.tensor([60.0]))
+
+
+def test_the_network_keeps_each_pixels_lowest_sigma_pass_in_eval_only():
+    model, args = _network_and_views()
     with torch.inference_mode():
         one = model(*args)
         passes = [unflip_maps(model(*flip_views(*args, fx, fy)), fx, fy) for fx, fy in FLIPS[:2]]
@@ -149,12 +155,7 @@ def test_unscaled_maps_keep_the_pass_values_and_types():
 
 
 def test_the_network_keeps_each_pixels_lowest_sigma_scale_in_eval_only():
-    torch.manual_seed(0)
-    model = load_model(None).eval()
-    K, T = _cameras()
-    images = torch.rand(1, 3, 3, 64, 96, generator=torch.Generator().manual_seed(3))
-    K[..., 0, 2], K[..., 1, 2] = 47.5, 31.5
-    dmin, dmax = torch.tensor([40.0]), torch.tensor([60.0])
+    model, (images, K, T, dmin, dmax) = _network_and_views()
     with torch.inference_mode():
         one = model(images, K, T, dmin, dmax)
         im, K2, lo, hi = scale_views(images, K, dmin, dmax, (32, 48))
