@@ -26,6 +26,10 @@
 # the run counts from step 0; training/zncc_lr3e5: ZNCC=10 SIGMA_LOSS=0.5 and nadir_sigma's data from
 # training/zncc's step-1000 snapshot at LR=3e-5; training/photo_tex_lr3e5: photo_tex's variables at
 # LR=3e-5 from the shipped default).
+# CROP=WxH sets the training crop (default 256x128) and VAL_EVERY=N the steps between validations
+# (default 500); training/photo_tex_crop512: photo_tex_lr3e5's variables with CROP=512x256
+# VAL_EVERY=250, from the shipped default: four times the context per sample. THREADS=N: torch
+# threads (default 1, leaving the other core to benches).
 # Stop cleanly with `kill -TERM <pid of the train process>`: it saves last.pt.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -38,6 +42,9 @@ LR=${LR:-1e-4}
 INIT=${INIT:-sdlmvs_colmap/weights/default.pt}
 DATA=${DATA:-data/whu_train data/whu_tall data/whu_rig}
 PY=${PY:-.venv/bin/python}
+CROP=${CROP:-256x128}
+VAL_EVERY=${VAL_EVERY:-500}
+THREADS=${THREADS:-1}
 PHOTO_ARGS=()
 if [ -n "${PHOTOS:-}" ]; then PHOTO_ARGS=(--texture-photos "$PHOTOS"); fi
 # shellcheck disable=SC2086  # DATA is a list of roots
@@ -45,5 +52,5 @@ exec "$PY" -m sdlmvs_colmap train \
   --data $DATA --format whu \
   --views 5 --min-views 3 --scale-range 0.5,1 --colmap-range-prob 0.5 --slab-range-prob 0.5 \
   --randomize 0.25 --pss both --pss-stages 1,2 --pss-points 2 --dhd-range on --interval clid \
-  --crop 256x128 --threads 1 --precision auto --seed 0 --checkpoint-every 600 \
+  --crop "$CROP" --val-every "$VAL_EVERY" --threads "$THREADS" --precision auto --seed 0 --checkpoint-every 600 \
   --steps "$END" --lr "$LR" --sigma-loss "$SIGMA_LOSS" --retexture "$RETEXTURE" "${PHOTO_ARGS[@]}" --zncc-weight "$ZNCC" --init "$INIT" --out "$OUT"
