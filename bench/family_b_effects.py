@@ -5,7 +5,9 @@ one costs the network most, measured against the ZNCC floor on the same crops.
         [--limit 16] [--weights default] [--variants as_is no_shadows ...] [--threads 2]
 
 Every variant is the held-out test set of ``bench/ablation.py`` (its seed, 4 scenes of 4
-samples, 768 x 384: the same scenes, cameras and samples) rendered with one change:
+samples, 768 x 384) written with one change. The radiometric ones render the same scenes from
+the same cameras; the geometric ones change a scene or camera option, which redraws the rest of
+each scene too, so small differences between them are noise:
 
 * ``no_shadows`` / ``no_clouds`` / ``no_specular`` / ``no_camera``: the renderer's sun
   shadows, drifting cloud shadows, specular roofs, or camera effects (per-photo gain and white

@@ -1,5 +1,6 @@
-"""bench/family_b_effects.py: each variant changes what it names and nothing else. The photo
-textures' variant needs ``../shared/data`` (family B's photos); without it the check is left out."""
+"""bench/family_b_effects.py: the radiometric variants change the pixels and not the geometry,
+the geometric ones the scene or the camera. The photo textures' variant needs ``../shared/data``
+(family B's photos); without it that check is left out."""
 from __future__ import annotations
 
 import dataclasses
@@ -27,7 +28,7 @@ def variants(bench, tmp_path_factory):
         write_whu_dataset_b(root / name, scenes=1, views=3, seed=5, options=effects.variant_options(name, base))
         s = whu.list_samples(root / name, n_views=3)[0]
         out[name] = {"image": whu.read_image(s.images[0]).astype(np.int16), "depth": whu.read_depth(s.depth),
-                     "K": whu.read_camera(s.cams[0]).K, "T": whu.read_camera(s.cams[0]).cam_from_world}
+                     "T": whu.read_camera(s.cams[0]).cam_from_world}
     return out
 
 
