@@ -212,12 +212,50 @@ def test_whu_workers_give_the_same_bytes(tmp_path):
     assert _tree_bytes(tmp_path / "serial") == _tree_bytes(tmp_path / "parallel")
 
 
-@pytest.mark.parametrize("oblique,rig", [(0.0, 0.0), (30.0, 0.0), (0.0, 30.0)])
-def test_default_town_holds_every_footprint(oblique, rig):
+def test_tilted_samples_share_one_tilt_up_to_the_maximum(tmp_path):
+    from sdlmvs_colmap.synth.whu_writer import sample_cameras
+
+    o = WhuOptions(width=128, height=64, samples_per_scene=1, tilt_max_deg=15.0, town=TownOptions(size=300.0))
+    rng = np.random.default_rng(5)
+    tilts, azimuths = [], []
+    for _ in range(40):
+        axes = np.array([T[2, :3] for _, T in sample_cameras(rng, o, 5, 150.0)])
+        tilt = np.degrees(np.arccos(-axes[:, 2]))
+        assert np.all(tilt < 15.0 + 4.0) and np.ptp(tilt) < 6.0  # alike, up to the jitter
+        tilts.append(tilt[0])
+        azimuths.append(np.degrees(np.arctan2(axes[0, 1], axes[0, 0])))
+    assert min(tilts) < 4.0 and max(tilts) > 11.0  # spread over 0-15, not one fixed angle
+    assert np.histogram(azimuths, bins=4, range=(-180, 180))[0].min() > 0  # every direction
+    write_whu_dataset(tmp_path, scenes=1, views=5, seed=2, options=o)
+    (s,) = [s for s in whu.list_samples(tmp_path, 5) if s.views[0] == 0]
+    assert np.median(reprojection_disagreement(s)) < 1e-3
+    with pytest.raises(SdlmvsError, match="cannot be combined"):
+        write_whu_dataset(tmp_path / "x", options=WhuOptions(tilt_max_deg=10.0, rig_tilt_deg=30.0))
+
+
+def test_towers_are_tall_slender_and_off_by_default():
+    plain = TownOptions(size=200.0, tree_density=0.0)
+    towers = TownOptions(size=200.0, tree_density=0.0, tower_fraction=0.5)
+    np.testing.assert_array_equal(make_town(6, plain).vertices,
+                                  make_town(6, TownOptions(size=200.0, tree_density=0.0)).vertices)
+
+    def heights(town):
+        xs = -100 + np.arange(200) + 0.5
+        gx, gy = np.meshgrid(xs, xs[::-1])
+        return town.dsm(-100, -100, 100, 100, 1.0) - town.ground_height(gx, gy)
+
+    h0, h1 = heights(make_town(6, plain)), heights(make_town(6, towers))
+    assert h0.max() < 24.0 + 6.0  # building_height, plus a gable ridge and the slope of a plot
+    assert h1.max() > 25.0 and (h1 > 25.0).sum() > 4 * 36  # several towers of >= 6 x 6 m
+
+
+@pytest.mark.parametrize("oblique,rig,tilt", [(0.0, 0.0, 0.0), (30.0, 0.0, 0.0), (0.0, 30.0, 0.0),
+                                              (0.0, 0.0, 15.0)])
+def test_default_town_holds_every_footprint(oblique, rig, tilt):
     from sdlmvs_colmap.synth.cameras import ground_footprint
     from sdlmvs_colmap.synth.whu_writer import sample_cameras, town_options
 
-    o = WhuOptions(oblique_deg=oblique, rig_tilt_deg=rig)
+    o = WhuOptions(oblique_deg=oblique, rig_tilt_deg=rig, tilt_max_deg=tilt)
     half = town_options(o, 5).size / 2
     rng = np.random.default_rng(0)
     for _ in range(50):

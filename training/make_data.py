@@ -1,6 +1,6 @@
 """Write the synthetic training sets of the recipe (docs/MODEL_CARD.md) under DATA_DIR.
 
-    python training/make_data.py [DATA_DIR] [--sets A B C D] [--workers N] [--scenes-scale F]
+    python training/make_data.py [DATA_DIR] [--sets A B C D E F G] [--workers N] [--scenes-scale F]
 
 * A ``whu_train``  (seed 1000): WHU-like, 150 m, GSD 0.1 m; its last 2 scenes validate.
 * B ``whu_flight`` (seed 2000): flight-like, 80 m, GSD 0.12 m.
@@ -15,6 +15,9 @@
 * F ``whu_rig`` (seed 3300): every view, the reference too, one 30° oblique camera of a rig
   at five stations (as densify pairs a rig photo with the same camera's neighbours), 80 m,
   GSD 0.08 m: the far field, roofs against the ground behind them, facades.
+* G ``whu_towers`` (seed 3400): every view of a sample tilted alike by 0-15° in a random
+  direction, 100 m, GSD 0.08 m, a 5° slope under 20 m relief, 30 % of buildings 25-60 m
+  towers: the large disparities, occlusions and tilted references a held-out set costs most.
 
 Textures are the package's procedural ones only (no photo textures: those are held out).
 Complete scenes on disk are skipped, so a rerun resumes. ``--scenes-scale`` multiplies the
@@ -47,6 +50,10 @@ SETS = {
         altitude=80.0, gsd=0.08, samples_per_scene=8, rig_tilt_deg=30.0,
         town=TownOptions(size=300.0, terrain_relief=15.0, building_height=(4.0, 40.0),
                          building_fill=0.3, tree_density=0.02))),
+    "G": ("whu_towers", 16, 3400, WhuOptions(
+        altitude=100.0, gsd=0.08, samples_per_scene=8, tilt_max_deg=15.0,
+        town=TownOptions(size=300.0, terrain_relief=20.0, slope_deg=5.0, building_height=(4.0, 30.0),
+                         building_fill=0.3, tower_fraction=0.3, tree_density=0.015))),
 }
 
 

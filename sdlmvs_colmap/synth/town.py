@@ -47,6 +47,11 @@ class TownOptions:
     building_size: tuple[float, float] = (8.0, 26.0)
     building_height: tuple[float, float] = (4.0, 24.0)
     gable_fraction: float = 0.5
+    # Slender flat-roofed towers among the buildings: large disparities, long occlusion shadows
+    # in the sources and tall facades, what the blocks of building_height rarely give.
+    tower_fraction: float = 0.0         # chance that a placed building is a tower
+    tower_size: tuple[float, float] = (6.0, 16.0)
+    tower_height: tuple[float, float] = (25.0, 60.0)
     tree_density: float = 0.008         # trees per square metre of free ground
     ground_raster_cell: float = 0.25    # resolution of the ground class / colour raster
     sun_elevation_deg: tuple[float, float] = (30.0, 60.0)
@@ -297,8 +302,11 @@ def _place_buildings(mb, rng, o: TownOptions, coef, blocked: np.ndarray) -> np.n
     area, tries, margin = 0.0, 0, 12.0
     while area < target and tries < 4000:
         tries += 1
-        w = rng.uniform(*o.building_size)
-        d = rng.uniform(o.building_size[0], min(o.building_size[1], 1.6 * w))
+        # Drawn only when towers are on, so towns without them stay as they were.
+        tower = o.tower_fraction > 0 and rng.random() < o.tower_fraction
+        size = o.tower_size if tower else o.building_size
+        w = rng.uniform(*size)
+        d = rng.uniform(size[0], min(size[1], 1.6 * w))
         cx, cy = rng.uniform(-half + margin, half - margin, 2)
         x0, x1, y0, y1 = cx - w / 2, cx + w / 2, cy - d / 2, cy + d / 2
         # Keep 1.5 m between buildings and stay off (the surroundings of) roads.
@@ -309,8 +317,8 @@ def _place_buildings(mb, rng, o: TownOptions, coef, blocked: np.ndarray) -> np.n
         built[to_px(y0):to_px(y1), to_px(x0):to_px(x1)] = True
         corners_z = _terrain(np.array([x0, x1, x1, x0]), np.array([y0, y0, y1, y1]), coef, _slope_gradient(o))
         zb = corners_z.min() - 0.5          # sunk into the ground: no gap on slopes
-        ze = corners_z.max() + rng.uniform(*o.building_height)
-        gable = rng.random() < o.gable_fraction
+        ze = corners_z.max() + rng.uniform(*(o.tower_height if tower else o.building_height))
+        gable = not tower and rng.random() < o.gable_fraction
         roof_rgb = (_ROOF_RGB if gable else _FLAT_ROOF_RGB)[rng.integers(0, 5 if gable else 3)]
         roof_rgb = roof_rgb * rng.uniform(0.85, 1.15)
         facade_rgb = _FACADE_RGB[rng.integers(0, 5)] * rng.uniform(0.85, 1.1)

@@ -12,6 +12,9 @@ oblique cameras that look back at the reference footprint from that tilt (Maltes
 With ``rig_tilt_deg`` > 0 every view, the reference too, is the same oblique camera of a rig
 at the five stations: tilted by that angle forward, right, back or left of the heading (one
 of the four per sample), as a 5-camera oblique rig's photo and its densify sources are.
+With ``tilt_max_deg`` > 0 every view of a sample is tilted alike by a random angle up to that,
+towards a random direction (a gimbal left off nadir, a drone pitched into the wind): a tilted
+reference whose scalar depth range must span its near and far edges.
 View folder v of a scene holds view v of every sample; pair.txt (the same for all scenes)
 lists for each view the others, nearest first in baselines, so a 3-view reader keeps the
 reference's strip neighbours 1 and 2. Depth ranges per camera come from its own
@@ -53,6 +56,7 @@ class WhuOptions:
     side_overlap: float = 0.7           # between views 0 and 3/4, along image y
     oblique_deg: float = 0.0            # > 0: sources are oblique, looking at the reference
     rig_tilt_deg: float = 0.0           # > 0: all views tilted alike (an oblique rig camera)
+    tilt_max_deg: float = 0.0           # > 0: all views tilted alike by a random 0..this angle
     attitude_jitter_deg: float = 1.0
     position_jitter: float = 1.0
     depth_interval: float = 0.1
@@ -85,16 +89,17 @@ def _scene_seed(seed: int, i: int) -> int:
 _RIG_DIRECTIONS = (0.0, 90.0, 180.0, -90.0)
 
 
-def _shots(o: WhuOptions, views: int, rig_dir: float = 0.0):
+def _shots(o: WhuOptions, views: int, rig_dir: float = 0.0, tilt: float | None = None):
     """Nominal shots of one sample: ((right, forward) offset in metres, tilt, tilt direction).
-    ``rig_dir``: the tilt direction of every view when ``o.rig_tilt_deg`` > 0."""
+    ``rig_dir``: the tilt direction of every view when ``o.rig_tilt_deg`` > 0 or ``tilt`` (the
+    sample's common tilt when ``o.tilt_max_deg`` > 0) is given."""
     base_x = (1 - o.forward_overlap) * o.width * o.gsd
     base_y = (1 - o.side_overlap) * o.height * o.gsd
     reach = o.altitude * np.tan(np.radians(o.oblique_deg))
     shots = []
     for v, ((sr, sf), tilt_dir) in enumerate(_PATTERN[:views]):
-        if o.rig_tilt_deg:
-            shots.append(((sr * base_x, sf * base_y), o.rig_tilt_deg, rig_dir))
+        if o.rig_tilt_deg or tilt is not None:
+            shots.append(((sr * base_x, sf * base_y), o.rig_tilt_deg or tilt, rig_dir))
         elif o.oblique_deg and v:
             shots.append(((sr * reach, sf * reach), o.oblique_deg, tilt_dir))
         else:
@@ -106,8 +111,12 @@ def pattern_radius(o: WhuOptions, views: int) -> float:
     """Distance from a sample's centre to the farthest ground point any of its views sees."""
     K = pinhole_K(o.altitude / o.gsd, o.width, o.height)
     far = 0.0
-    for rig_dir in _RIG_DIRECTIONS if o.rig_tilt_deg else (0.0,):
-        for (dr, df), tilt, tilt_dir in _shots(o, views, rig_dir):
+    if o.tilt_max_deg:  # the worst case: the largest tilt, in eight directions
+        tilts = [(d, o.tilt_max_deg) for d in range(0, 360, 45)]
+    else:
+        tilts = [(d, None) for d in (_RIG_DIRECTIONS if o.rig_tilt_deg else (0.0,))]
+    for rig_dir, common in tilts:
+        for (dr, df), tilt, tilt_dir in _shots(o, views, rig_dir, common):
             T = aerial_camera([dr, df, o.altitude], 0.0, tilt, tilt_dir)
             far = max(far, float(np.linalg.norm(ground_footprint(K, T, o.width, o.height), axis=1).max()))
     # Attitude and position jitter move footprints by about altitude x angle (3 sigma).
@@ -134,9 +143,11 @@ def sample_cameras(rng: np.random.Generator, options: WhuOptions, views: int, ha
     right = np.array([np.cos(h), -np.sin(h), 0])
     forward = np.array([np.sin(h), np.cos(h), 0])
     centre = np.array([*rng.uniform(-lim, lim, 2), o.altitude])
-    rig_dir = _RIG_DIRECTIONS[rng.integers(4)] if o.rig_tilt_deg else 0.0
+    rig_dir, common = (_RIG_DIRECTIONS[rng.integers(4)] if o.rig_tilt_deg else 0.0), None
+    if o.tilt_max_deg:  # drawn only when on, so other sets' samples stay as they were
+        common, rig_dir = rng.uniform(0, o.tilt_max_deg), rng.uniform(-180, 180)
     cams = []
-    for (dr, df), tilt, tilt_dir in _shots(o, views, rig_dir):
+    for (dr, df), tilt, tilt_dir in _shots(o, views, rig_dir, common):
         pos = centre + dr * right + df * forward + rng.normal(0, o.position_jitter, 3)
         jitter = rng.normal(0, np.radians(o.attitude_jitter_deg), 3)
         cams.append((K, aerial_camera(pos, heading, tilt, tilt_dir, jitter)))
@@ -199,6 +210,8 @@ def write_whu_dataset(out_dir: str | os.PathLike, scenes: int = 1, views: int = 
         raise SdlmvsError(f"views must be 3 or 5, got {views}")
     if scenes < 1 or seed < 0:
         raise SdlmvsError(f"need scenes >= 1 and seed >= 0, got scenes={scenes} seed={seed}")
+    if o.tilt_max_deg and (o.rig_tilt_deg or o.oblique_deg):
+        raise SdlmvsError("tilt_max_deg cannot be combined with rig_tilt_deg or oblique_deg")
     if o.layout not in ("whu", "luojia"):
         raise SdlmvsError(f"unknown layout '{o.layout}' (use whu or luojia)")
     if o.altitude * 64 >= 65535 * 0.9:
