@@ -24,4 +24,3 @@ def test_every_set_sees_only_its_town(key):
     for _ in range(20):
         for K, T in sample_cameras(rng, o, 5, half):
             assert np.abs(ground_footprint(K, T, o.width, o.height)).max() < half
-

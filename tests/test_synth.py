@@ -236,8 +236,9 @@ def test_tilted_samples_share_one_tilt_up_to_the_maximum(tmp_path):
 def test_towers_are_tall_slender_and_off_by_default():
     plain = TownOptions(size=200.0, tree_density=0.0)
     towers = TownOptions(size=200.0, tree_density=0.0, tower_fraction=0.5)
-    np.testing.assert_array_equal(make_town(6, plain).vertices,
-                                  make_town(6, TownOptions(size=200.0, tree_density=0.0)).vertices)
+    # With the fraction at 0 the tower options draw nothing: the same town, whatever they say.
+    unused = TownOptions(size=200.0, tree_density=0.0, tower_size=(1.0, 2.0), tower_height=(90.0, 99.0))
+    np.testing.assert_array_equal(make_town(6, plain).vertices, make_town(6, unused).vertices)
 
     def heights(town):
         xs = -100 + np.arange(200) + 0.5

@@ -29,7 +29,10 @@
 # CROP=WxH sets the training crop (default 256x128) and VAL_EVERY=N the steps between validations
 # (default 500); training/photo_tex_crop512: photo_tex_lr3e5's variables with CROP=512x256
 # VAL_EVERY=250, from the shipped default: four times the context per sample. THREADS=N: torch
-# threads (default 1, leaving the other core to benches).
+# threads (default 1, leaving the other core to benches). training/towers_crop512 and
+# training/towers_256: photo_tex_crop512's and photo_tex_lr3e5's variables with set G (make_data.py
+# --sets G: 25-60 m towers, references tilted 0-15 deg) added, DATA="data/whu_train data/whu_tall
+# data/whu_towers", from the shipped default.
 # Stop cleanly with `kill -TERM <pid of the train process>`: it saves last.pt.
 set -euo pipefail
 cd "$(dirname "$0")/.."
