@@ -3,7 +3,8 @@
 * ``tiny_whu``: a WHU-MVS root (2 scenes x 2 samples, 5 views, 256 x 128, GSD 0.1 m).
 * ``tiny_flight``: a 12-image 640 x 480 drone flight (images/*.JPG with EXIF GPS,
   dsm_gt.tif, truth.json), seed 0.
-* ``bench``: loads a ``bench/`` script as a module (``bench("visibility")``).
+* ``bench``, ``training``: load a ``bench/`` or ``training/`` script as a module
+  (``bench("visibility")``, ``training("make_data")``).
 """
 from __future__ import annotations
 
@@ -13,19 +14,29 @@ from pathlib import Path
 
 import pytest
 
-BENCH = Path(__file__).resolve().parents[1] / "bench"
+ROOT = Path(__file__).resolve().parents[1]
 
 
-@pytest.fixture(scope="session")
-def bench():
+def _script_loader(folder: Path, on_path: bool):
     def load(name: str):
-        sys.path.insert(0, str(BENCH))  # the scripts import their siblings
-        spec = importlib.util.spec_from_file_location(name, BENCH / f"{name}.py")
+        if on_path:
+            sys.path.insert(0, str(folder))  # bench scripts import their siblings
+        spec = importlib.util.spec_from_file_location(name, folder / f"{name}.py")
         mod = importlib.util.module_from_spec(spec)
         sys.modules[name] = mod  # dataclasses look their module up there
         spec.loader.exec_module(mod)
         return mod
     return load
+
+
+@pytest.fixture(scope="session")
+def bench():
+    return _script_loader(ROOT / "bench", on_path=True)
+
+
+@pytest.fixture(scope="session")
+def training():
+    return _script_loader(ROOT / "training", on_path=False)
 
 
 @pytest.fixture(scope="session")

@@ -2,22 +2,14 @@
 the package download is replaced by the files it would yield)."""
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import cv2
 import numpy as np
 import pytest
 
-SCRIPT = Path(__file__).resolve().parents[1] / "training" / "texture_photos.py"
-
 
 @pytest.fixture(scope="module")
-def tp():
-    spec = importlib.util.spec_from_file_location("texture_photos", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+def tp(training):
+    return training("texture_photos")
 
 
 def _png(img: np.ndarray) -> bytes:

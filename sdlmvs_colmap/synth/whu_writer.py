@@ -143,8 +143,10 @@ def sample_cameras(rng: np.random.Generator, options: WhuOptions, views: int, ha
     right = np.array([np.cos(h), -np.sin(h), 0])
     forward = np.array([np.sin(h), np.cos(h), 0])
     centre = np.array([*rng.uniform(-lim, lim, 2), o.altitude])
-    rig_dir, common = (_RIG_DIRECTIONS[rng.integers(4)] if o.rig_tilt_deg else 0.0), None
-    if o.tilt_max_deg:  # drawn only when on, so other sets' samples stay as they were
+    rig_dir, common = 0.0, None  # drawn only when on, so other sets' samples stay as they were
+    if o.rig_tilt_deg:
+        rig_dir = _RIG_DIRECTIONS[rng.integers(4)]
+    if o.tilt_max_deg:
         common, rig_dir = rng.uniform(0, o.tilt_max_deg), rng.uniform(-180, 180)
     cams = []
     for (dr, df), tilt, tilt_dir in _shots(o, views, rig_dir, common):
