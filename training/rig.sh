@@ -32,7 +32,10 @@
 # threads (default 1, leaving the other core to benches). training/towers_crop512 and
 # training/towers_256: photo_tex_crop512's and photo_tex_lr3e5's variables with set G (make_data.py
 # --sets G: 25-60 m towers, references tilted 0-15 deg) added, DATA="data/whu_train data/whu_tall
-# data/whu_towers", from the shipped default.
+# data/whu_towers", from the shipped default. training/towers_s3: photo_tex's variables (LR=1e-4) with set G
+# added, from the stage-3 default (`git show d476e89:sdlmvs_colmap/weights/default.pt > training/towers_s3/init.pt`,
+# INIT=training/towers_s3/init.pt), as session 29's photo_tex started; training/towers_s3_lr3e5: the same at
+# LR=3e-5 from its step-3000 snapshot (INIT=training/towers_s3/snapshots/step_003000.pt), as photo_tex_lr3e5 went on.
 # Stop cleanly with `kill -TERM <pid of the train process>`: it saves last.pt.
 set -euo pipefail
 cd "$(dirname "$0")/.."
