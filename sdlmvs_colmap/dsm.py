@@ -89,6 +89,9 @@ class DsmOptions:
     fill_survey: bool = True  # also fill open gaps inside the photos' footprint (survey_footprint)
     survey_min_views: int = 2  # photos that must see a cell for it to count as surveyed
     survey_reach_m: float | None = 30.0  # open gaps are filled this far from data (water, margins stay empty)
+    # The survey's cells lie on terrain_model's bare earth with this window (m; None: one plane at
+    # the cloud's 5th-percentile height, which on a slope misplaces the footprint's uphill rim)
+    survey_terrain_window_m: float | None = 80.0
     min_confidence_weight: float = 0.05  # c_min of the uncertainty model
     # The cell's percentile weights points by 1 / max(sigma_z, this)^2 (rasterize); None: equal.
     # bench/fusion_tolerance.py, completeness@1 m / median: family-A rig 90.2 -> 90.6 % /
@@ -530,35 +533,49 @@ def _fill_linear(r: Raster, holes: np.ndarray, low_tolerance_m: float | None, gr
     return er[inside], ec[inside], hf + ref, np.sqrt(u ** 2 + spread2)
 
 
-def survey_footprint(ws: DenseWorkspace, r: Raster, ground_z: float, min_views: int = 2,
-                     max_off_nadir_deg: float = 75.0) -> np.ndarray:
-    """Cells of raster ``r`` that at least ``min_views`` photos see, on the horizontal plane
-    at ``ground_z`` (CRS height): (rows, cols) bool. Occlusion is ignored; image corners
-    more than ``max_off_nadir_deg`` from straight down (oblique skies) drop the view."""
-    import cv2
+def survey_footprint(ws: DenseWorkspace, r: Raster, ground_z: float | np.ndarray, min_views: int = 2,
+                     max_off_nadir_deg: float = 75.0, chunk_cells: int = 1 << 20) -> np.ndarray:
+    """Cells of raster ``r`` that at least ``min_views`` photos see: (rows, cols) bool.
 
+    Each cell's centre, at its height ``ground_z`` (CRS height: a scalar for one horizontal
+    plane, or (rows, cols) such as :func:`terrain_model`'s bare earth), is projected into every
+    photo; a photo sees it when it lands inside the frame, in front, on a ray at most
+    ``max_off_nadir_deg`` from straight down (an oblique photo's far field towards the horizon
+    drops, its near field counts). Per cell, not per frame corner on one plane: on a slope a
+    frame's footprint lies where the slope is, and a plane at the survey's low ground put the
+    uphill rim of the held-out rig flights outside it. Occlusion is ignored."""
     off = np.asarray(ws.georef.offset, np.float64)
     rows, cols = r.height.shape
-    count = np.zeros((rows, cols), np.uint16)
-    z = ground_z - off[2]
+    z = np.broadcast_to(np.asarray(ground_z, np.float64) - off[2], (rows, cols))
+    x = r.x0 + (np.arange(cols) + 0.5) * r.gsd - off[0]
+    y = r.y1 - (np.arange(rows) + 0.5) * r.gsd - off[1]
     cos_max = np.cos(np.radians(max_off_nadir_deg))
+    count = np.zeros((rows, cols), np.uint16)
+    step = max(1, chunk_cells // max(cols, 1))
     for v in ws.views:
         R, t = v.cam_from_world[:3, :3], v.cam_from_world[:3, 3]
         centre = -R.T @ t
-        corners = np.array([[-0.5, -0.5, 1], [v.width - 0.5, -0.5, 1],
-                            [v.width - 0.5, v.height - 0.5, 1], [-0.5, v.height - 0.5, 1]])
-        rays = corners @ np.linalg.inv(v.K).T @ R  # world directions (rows)
-        rays /= np.linalg.norm(rays, axis=1, keepdims=True)
-        if centre[2] <= z or np.any(-rays[:, 2] < cos_max):
-            continue
-        ground = centre + rays * ((z - centre[2]) / rays[:, 2])[:, None]
-        cx = (ground[:, 0] + off[0] - r.x0) / r.gsd - 0.5
-        cy = (r.y1 - ground[:, 1] - off[1]) / r.gsd - 0.5
-        poly = np.round(np.column_stack([cx, cy]) * 16).astype(np.int32)
-        layer = np.zeros((rows, cols), np.uint8)
-        cv2.fillPoly(layer, [poly], 1, lineType=cv2.LINE_8, shift=4)
-        count += layer
+        for r0 in range(0, rows, step):
+            r1 = min(rows, r0 + step)
+            ray = np.stack(np.broadcast_arrays(x[None, :], y[r0:r1, None], z[r0:r1]), -1) - centre
+            cam = ray @ R.T
+            pix = cam @ v.K.T
+            with np.errstate(divide="ignore", invalid="ignore"):
+                u, w = pix[..., 0] / pix[..., 2], pix[..., 1] / pix[..., 2]
+            count[r0:r1] += ((cam[..., 2] > 0) & (u >= -0.5) & (u <= v.width - 0.5) & (w >= -0.5)
+                             & (w <= v.height - 0.5) & (-ray[..., 2] >= cos_max * np.linalg.norm(ray, axis=-1)))
     return count >= min_views
+
+
+def survey_ground(r: Raster, points_z: np.ndarray, window_m: float | None) -> float | np.ndarray:
+    """The heights :func:`survey_footprint` projects ``r``'s cells at: :func:`terrain_model`'s
+    bare earth (window ``window_m``), or where that is off or has nothing to go on, one plane at
+    the 5th percentile of the points' CRS heights ``points_z`` (N,)."""
+    if window_m is not None:
+        terrain = terrain_model(r, window_m)
+        if np.isfinite(terrain).all():
+            return terrain
+    return float(np.percentile(points_z, 5))
 
 
 def hillshade(height: np.ndarray, gsd: float, azimuth: float = 315.0, altitude: float = 45.0) -> np.ndarray:
@@ -684,7 +701,7 @@ def make_dsm(ws: str | Path, out_tif: str | Path, opts: DsmOptions | None = None
         raster = raster_with_support(raster, support, np.asarray(georef.offset, float), opts)
         survey = None
         if opts.fill_survey:
-            ground = float(np.percentile(points.xyz[:, 2], 5) + georef.offset[2])
+            ground = survey_ground(raster, points.xyz[:, 2] + georef.offset[2], opts.survey_terrain_window_m)
             survey = survey_footprint(workspace, raster, ground, opts.survey_min_views)
         raster = fill_gaps(raster, opts.fill_low_tolerance_m, survey=survey, survey_reach_m=opts.survey_reach_m,
                            ground_tile_m=opts.fill_ground_tile_m, terrain_window_m=opts.fill_terrain_window_m)

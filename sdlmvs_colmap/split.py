@@ -856,7 +856,7 @@ def _make_tiles(out: Path, blocks: list[Block], sims: list[Sim3], georef, core_c
     """Per block: its cloud in the merged frame, the core part as a LAZ (or PLY) tile; its DSM
     over the whole block (saved as dsm_block.tif, measured cells) and the filled core as a DSM tile."""
     from .dsm import (DsmOptions, drop_islands, fill_gaps, raster_with_support, rasterize_cloud, support_points,
-                      survey_footprint, write_cog, write_dsm_products)
+                      survey_footprint, survey_ground, write_cog, write_dsm_products)
     from .fusion import read_ply, write_laz, write_ply
     from .workspace import open_workspace
 
@@ -888,7 +888,7 @@ def _make_tiles(out: Path, blocks: list[Block], sims: list[Sim3], georef, core_c
             raster = raster_with_support(raster, _to_merged(support, sims[k]), offset, dopts)
         survey = None
         if dopts.fill_survey:
-            ground = float(np.percentile(world[:, 2], 5))
+            ground = survey_ground(raster, world[:, 2], dopts.survey_terrain_window_m)
             # The block's cameras are in its own frame: its offset, near the merged one.
             survey = survey_footprint(block_ws, raster, ground, dopts.survey_min_views)
         raster = fill_gaps(raster, dopts.fill_low_tolerance_m, survey=survey, survey_reach_m=dopts.survey_reach_m,

@@ -80,11 +80,13 @@ def texture(pts: np.ndarray) -> np.ndarray:
 
 def write_dense_workspace(root: Path, width: int = 160, height: int = 120, focal: float = 120.0,
                           depth_scale: float = 1.0, centres=None, noise: float = 0.0,
-                          sigma: float = 0.05, crs: str | None = f"EPSG:{EPSG}", seed: int = 0) -> Path:
+                          sigma: float = 0.05, crs: str | None = f"EPSG:{EPSG}", seed: int = 0,
+                          hole: tuple[float, float, float] | None = None) -> Path:
     """Write ``root/dense/...`` and ``root/georef.json``; return ``root``.
 
     ``depth_scale`` < 1 writes maps smaller than the images (COLMAP's max_image_size case).
     ``noise``: std (metres) of Gaussian noise added to the depth maps.
+    ``hole``: (x, y, radius) of a disk no map has depth on (water, say): a hole for the DSM's fill.
     """
     rng = np.random.default_rng(seed)
     centres = centres or [(x, y) for y in (-8.0, 8.0) for x in (-12.0, 0.0, 12.0)]
@@ -107,7 +109,9 @@ def write_dense_workspace(root: Path, width: int = 160, height: int = 120, focal
                                          pycolmap.Rigid3d(T[:3]))
         _, pts_full, _ = raycast(K, T, width, height)
         cv2.imwrite(str(dense / "images" / name), texture(pts_full)[..., ::-1])
-        depth, _, n_world = raycast(Kd, T, dw, dh)
+        depth, pts, n_world = raycast(Kd, T, dw, dh)
+        if hole is not None:
+            depth[np.hypot(pts[..., 0] - hole[0], pts[..., 1] - hole[1]) < hole[2]] = 0.0
         if noise > 0:
             depth = np.where(depth > 0, depth + rng.normal(0, noise, depth.shape), 0).astype(np.float32)
         n_cam = n_world @ T[:3, :3].T

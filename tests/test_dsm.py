@@ -8,7 +8,7 @@ import rasterio
 from PIL import Image
 
 from sdlmvs_colmap.dsm import (FILLED, MEASURED, NODATA, SUPPORTED, DsmOptions, Raster, add_support, fill_gaps,
-                               hillshade, make_dsm, rasterize, survey_footprint, write_cog)
+                               hillshade, make_dsm, rasterize, survey_footprint, survey_ground, write_cog)
 from sdlmvs_colmap.errors import SdlmvsError
 from sdlmvs_colmap.fusion import FusionOptions, fuse, read_ply
 
@@ -16,10 +16,12 @@ from sdlmvs_colmap.io.colmap_bin import read_array, write_array
 
 from _dense_fixture import ALTITUDE, BOX, EPSG, OFFSET, gt_height, write_dense_workspace
 
+HOLE = (-20.0, 0.0, 3.0)  # a pond on the ground west of the building that no map has depth on
+
 
 @pytest.fixture(scope="module")
 def ws(tmp_path_factory):
-    return write_dense_workspace(tmp_path_factory.mktemp("ws"))
+    return write_dense_workspace(tmp_path_factory.mktemp("ws"), hole=HOLE)
 
 
 @pytest.fixture(scope="module")
@@ -49,9 +51,11 @@ def test_dsm_georeferencing_and_accuracy(dsm):
     err = np.abs(h[valid] - gt[valid])
     assert np.median(err) < 0.01
     assert np.mean(err > 1.0) < 0.03  # only roof-edge cells, half roof half ground
-    # measured / (measured + filled); the filled part includes the open strips at the edge of
-    # the photos' footprint (survey fill), accurate too (the error bounds above cover them)
+    # measured / (measured + filled): the pond with no depth is filled (accurate: the bounds above)
     assert dsm.completeness > 0.85 and dsm.filled_fraction > 0.0
+    with rasterio.open(dsm.mask) as m:
+        rows, cols = rasterio.transform.rowcol(m.transform, OFFSET[0] + HOLE[0], OFFSET[1] + HOLE[1])
+        assert m.read(1)[rows, cols] == FILLED
 
 
 def test_uncertainty_propagates_sigma_and_confidence(dsm):
@@ -248,6 +252,62 @@ def test_survey_footprint_of_nadir_photos():
     assert abs(int(one.sum()) - 150 * 100) <= 2 * (150 + 100)
 
 
+def _one_view_workspace(centre, R, f=100.0, size=100):
+    from sdlmvs_colmap.workspace import DenseView, DenseWorkspace, Georef
+
+    K = np.array([[f, 0, size / 2 - 0.5], [0, f, size / 2 - 0.5], [0, 0, 1]])
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, -R @ np.asarray(centre, float)
+    off = np.array([500000.0, 4000000.0, 10.0])
+    view = DenseView(name="0.jpg", K=K, cam_from_world=T, width=size, height=size)
+    grid = Raster(np.full((200, 200), np.nan, np.float32), np.full((200, 200), np.nan, np.float32),
+                  np.zeros((200, 200), np.uint8), off[0] - 100.0, off[1] + 100.0, 1.0)
+    return DenseWorkspace(dense=None, views=[view], georef=Georef("EPSG:32633", off), depth_type="geometric"), grid, off
+
+
+def test_survey_footprint_lies_on_the_slope():
+    """A nadir photo 100 m over ground rising 0.5 m per m to the east: its frame (half-width
+    0.5 x range) reaches 40 m east, where the ground is 20 m up, and 66.7 m west, where it is
+    33.3 m down. On one plane at the local zero it would reach 50 m either way."""
+    ws, grid, off = _one_view_workspace([0.0, 0.0, 100.0], np.diag([1.0, -1.0, -1.0]))
+    x = np.arange(200) - 100.0 + 0.5  # local east of each column's centre
+    slope = np.broadcast_to(off[2] + 0.5 * x, (200, 200))
+    on_slope = survey_footprint(ws, grid, ground_z=slope, min_views=1)[100]
+    on_plane = survey_footprint(ws, grid, ground_z=off[2], min_views=1)[100]
+    np.testing.assert_array_equal(on_slope, (x >= -66.67) & (x <= 40.0))
+    np.testing.assert_array_equal(on_plane, np.abs(x) <= 50.0)
+
+
+def test_survey_footprint_keeps_an_oblique_photos_near_field():
+    """A photo tilted 60 deg to the east, 90 deg field of view: its far edge looks 105 deg from
+    nadir (above the horizon), its near edge 15 deg. The cells under its near field count; those
+    past 75 deg off nadir (x > 100 tan 75 deg, beyond the grid) and behind it do not."""
+    c, s = np.cos(np.radians(60.0)), np.sin(np.radians(60.0))
+    # rows: the camera's axes in the world; image x up the tilt, y south, forward down and east
+    R = np.array([[c, 0.0, s], [0.0, -1.0, 0.0], [s, 0.0, -c]])
+    ws, grid, off = _one_view_workspace([0.0, 0.0, 100.0], R, f=50.0)
+    seen = survey_footprint(ws, grid, ground_z=off[2], min_views=1)
+    x = np.arange(200) - 100.0 + 0.5
+    row = seen[100]
+    near = 100 * np.tan(np.radians(15.0))  # the near edge, about 26.8 m east
+    assert not row[x < near - 1].any() and row[x > near + 1].all()
+
+
+def test_survey_ground_is_the_terrain_where_measured():
+    height = np.full((60, 60), np.nan)
+    mask = np.zeros((60, 60), np.uint8)
+    yy, xx = np.mgrid[0:60, 0:60].astype(np.float64)
+    ramp = 100.0 + 0.2 * xx  # a slope, measured on its left half
+    height[:, :30], mask[:, :30] = ramp[:, :30], MEASURED
+    r = Raster(height, np.zeros_like(height), mask, 0.0, 60.0, 1.0)
+    ground = survey_ground(r, ramp[:, :30].ravel(), window_m=20.0)
+    assert ground.shape == (60, 60) and np.isfinite(ground).all()
+    np.testing.assert_allclose(ground[:, 5:25], ramp[:, 5:25], atol=0.5)
+    assert survey_ground(r, np.array([1.0, 2.0, 3.0]), window_m=None) == pytest.approx(1.1)
+    empty = Raster(np.full((5, 5), np.nan), np.zeros((5, 5)), np.zeros((5, 5), np.uint8), 0.0, 5.0, 1.0)
+    assert survey_ground(empty, np.array([7.0]), window_m=20.0) == 7.0
+
+
 def test_hillshade_lights_slopes_facing_north_west():
     yy, xx = np.mgrid[0:10, 0:10].astype(np.float64)
     faces_nw = xx + yy  # rises to the east and to the south (rows go south): faces north-west
@@ -330,7 +390,8 @@ def test_cli(ws, tmp_path):
                          capture_output=True, text=True)
     assert bad.returncode == 2
     planes = subprocess.run([sys.executable, "-m", "sdlmvs_colmap", "dsm", str(ws), "-o", str(tmp_path / "p.tif"),
-                             "--gsd", "1", "--terrain-window", "off", "--no-images"], capture_output=True, text=True)
+                             "--gsd", "1", "--terrain-window", "off", "--survey-terrain", "off", "--no-images"],
+                            capture_output=True, text=True)
     assert planes.returncode == 0, planes.stderr
     bad = subprocess.run([sys.executable, "-m", "sdlmvs_colmap", "dsm", str(ws), "-o", str(out),
                           "--terrain-window", "-5"], capture_output=True, text=True)

@@ -49,6 +49,9 @@ def register(subparsers) -> None:
                    help="fill only holes enclosed by data, not open gaps inside the photos' footprint")
     p.add_argument("--survey-reach", type=float, default=d.survey_reach_m, metavar="M",
                    help="fill open gaps only this far (m) from measured cells (default %(default)s)")
+    p.add_argument("--survey-terrain", type=parse_off, default=d.survey_terrain_window_m, metavar="off|M",
+                   help="count the photos that see a cell at a ground model opened over this many metres "
+                        "(default %(default)s; off: on one plane at the cloud's low ground)")
     p.add_argument("--terrain-window", type=parse_off, default=d.fill_terrain_window_m, metavar="off|M",
                    help="holes bordering the terrain are filled no higher than a ground model opened over "
                         "this many metres (default %(default)s; off: a plane through each hole's border)")
@@ -67,7 +70,7 @@ def run(args) -> int:
     r = make_dsm(args.ws, args.output, DsmOptions(
         gsd=args.gsd, percentile=args.percentile, sigma_weight_floor_m=args.sigma_weight_floor, fill=not args.no_fill,
         support_min_views=None if args.no_support else DsmOptions().support_min_views, fill_survey=not args.no_survey_fill,
-        survey_reach_m=args.survey_reach, fill_terrain_window_m=args.terrain_window, min_island_m2=args.min_island,
+        survey_reach_m=args.survey_reach, survey_terrain_window_m=args.survey_terrain, fill_terrain_window_m=args.terrain_window, min_island_m2=args.min_island,
         points=args.points,
         fusion=fusion_options(args), images=not args.no_images))
     print(f"DSM {r.shape[1]}x{r.shape[0]} cells at {r.gsd:.3f} m, {r.crs}, "
