@@ -547,24 +547,52 @@ def survey_footprint(ws: DenseWorkspace, r: Raster, ground_z: float | np.ndarray
     off = np.asarray(ws.georef.offset, np.float64)
     rows, cols = r.height.shape
     z = np.broadcast_to(np.asarray(ground_z, np.float64) - off[2], (rows, cols))
+    z_lo, z_hi = float(z.min()), float(z.max())
     x = r.x0 + (np.arange(cols) + 0.5) * r.gsd - off[0]
     y = r.y1 - (np.arange(rows) + 0.5) * r.gsd - off[1]
     cos_max = np.cos(np.radians(max_off_nadir_deg))
     count = np.zeros((rows, cols), np.uint16)
-    step = max(1, chunk_cells // max(cols, 1))
     for v in ws.views:
         R, t = v.cam_from_world[:3, :3], v.cam_from_world[:3, 3]
         centre = -R.T @ t
-        for r0 in range(0, rows, step):
-            r1 = min(rows, r0 + step)
-            ray = np.stack(np.broadcast_arrays(x[None, :], y[r0:r1, None], z[r0:r1]), -1) - centre
+        # Only the cells under the frame between the lowest and highest ground are projected: a
+        # survey's photo sees a small part of its raster.
+        (ra, rb), (ca, cb) = _frame_window(v, R, centre, z_lo, z_hi, max_off_nadir_deg, r, off)
+        step = max(1, chunk_cells // max(cb - ca, 1))
+        for r0 in range(ra, rb, step):
+            r1 = min(rb, r0 + step)
+            ray = np.stack(np.broadcast_arrays(x[None, ca:cb], y[r0:r1, None], z[r0:r1, ca:cb]), -1) - centre
             cam = ray @ R.T
             pix = cam @ v.K.T
             with np.errstate(divide="ignore", invalid="ignore"):
                 u, w = pix[..., 0] / pix[..., 2], pix[..., 1] / pix[..., 2]
-            count[r0:r1] += ((cam[..., 2] > 0) & (u >= -0.5) & (u <= v.width - 0.5) & (w >= -0.5)
-                             & (w <= v.height - 0.5) & (-ray[..., 2] >= cos_max * np.linalg.norm(ray, axis=-1)))
+            count[r0:r1, ca:cb] += ((cam[..., 2] > 0) & (u >= -0.5) & (u <= v.width - 0.5) & (w >= -0.5)
+                                    & (w <= v.height - 0.5) & (-ray[..., 2] >= cos_max * np.linalg.norm(ray, axis=-1)))
     return count >= min_views
+
+
+def _frame_window(v, R: np.ndarray, centre: np.ndarray, z_lo: float, z_hi: float, max_off_nadir_deg: float,
+                  r: Raster, off: np.ndarray) -> tuple[tuple[int, int], tuple[int, int]]:
+    """(row start, stop), (col start, stop) of the cells of ``r`` that view ``v`` can see on
+    ground between local heights ``z_lo`` and ``z_hi``: when every frame corner looks down within
+    ``max_off_nadir_deg``, the frame's cross-sections at the two heights bound it (a frustum's
+    sections between two planes lie in their hull); else the disc that cone reaches."""
+    if centre[2] <= z_hi:
+        return (0, r.height.shape[0]), (0, r.height.shape[1])
+    corners = np.array([[-0.5, -0.5, 1], [v.width - 0.5, -0.5, 1],
+                        [v.width - 0.5, v.height - 0.5, 1], [-0.5, v.height - 0.5, 1]])
+    rays = corners @ np.linalg.inv(v.K).T @ R  # world directions (rows)
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    if np.all(-rays[:, 2] >= np.cos(np.radians(max_off_nadir_deg))):
+        xy = np.concatenate([centre[:2] + rays[:, :2] * ((zz - centre[2]) / rays[:, 2])[:, None] for zz in (z_lo, z_hi)])
+    else:
+        reach = (centre[2] - z_lo) * np.tan(np.radians(max_off_nadir_deg))
+        xy = centre[:2] + np.array([[-reach, -reach], [reach, reach]])
+    c = (xy[:, 0] + off[0] - r.x0) / r.gsd
+    rr = (r.y1 - xy[:, 1] - off[1]) / r.gsd
+    rows, cols = r.height.shape
+    return ((int(np.clip(np.floor(rr.min()) - 1, 0, rows)), int(np.clip(np.ceil(rr.max()) + 1, 0, rows))),
+            (int(np.clip(np.floor(c.min()) - 1, 0, cols)), int(np.clip(np.ceil(c.max()) + 1, 0, cols))))
 
 
 def survey_ground(r: Raster, points_z: np.ndarray, window_m: float | None) -> float | np.ndarray:
