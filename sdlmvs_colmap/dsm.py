@@ -584,7 +584,8 @@ def _frame_window(v, R: np.ndarray, centre: np.ndarray, z_lo: float, z_hi: float
     rays = corners @ np.linalg.inv(v.K).T @ R  # world directions (rows)
     rays /= np.linalg.norm(rays, axis=1, keepdims=True)
     if np.all(-rays[:, 2] >= np.cos(np.radians(max_off_nadir_deg))):
-        xy = np.concatenate([centre[:2] + rays[:, :2] * ((zz - centre[2]) / rays[:, 2])[:, None] for zz in (z_lo, z_hi)])
+        xy = np.concatenate([centre[:2] + rays[:, :2] * ((zz - centre[2]) / rays[:, 2])[:, None]
+                             for zz in (z_lo, z_hi)])
     else:
         reach = (centre[2] - z_lo) * np.tan(np.radians(max_off_nadir_deg))
         xy = centre[:2] + np.array([[-reach, -reach], [reach, reach]])

@@ -70,7 +70,8 @@ def run(args) -> int:
     r = make_dsm(args.ws, args.output, DsmOptions(
         gsd=args.gsd, percentile=args.percentile, sigma_weight_floor_m=args.sigma_weight_floor, fill=not args.no_fill,
         support_min_views=None if args.no_support else DsmOptions().support_min_views, fill_survey=not args.no_survey_fill,
-        survey_reach_m=args.survey_reach, survey_terrain_window_m=args.survey_terrain, fill_terrain_window_m=args.terrain_window, min_island_m2=args.min_island,
+        survey_reach_m=args.survey_reach, survey_terrain_window_m=args.survey_terrain,
+        fill_terrain_window_m=args.terrain_window, min_island_m2=args.min_island,
         points=args.points,
         fusion=fusion_options(args), images=not args.no_images))
     print(f"DSM {r.shape[1]}x{r.shape[0]} cells at {r.gsd:.3f} m, {r.crs}, "
