@@ -72,7 +72,10 @@ class DsmOptions:
     fill: bool = True  # interpolate holes (empty regions enclosed by data)
     min_island_m2: float = 4.0  # measured patches smaller than this (m^2), cut off from the rest, are dropped
     fill_low_tolerance_m: float | None = 1.0  # "low" hole filling (see fill_gaps); None = plain linear
-    fill_ground_tile_m: float = 100.0  # one ground plane per hole and block of this size (fill_gaps)
+    # One ground plane per hole and block of this size (fill_gaps). bench/dsm_options.py, filled
+    # DSM completeness@1 m with the terrain survey footprint, 100 -> 150: steep A twin (tuning;
+    # 50-300 swept) 89.37 -> 91.20 %; held-out B rigs 83.79 -> 83.90 % and 81.56 -> 84.46 %
+    fill_ground_tile_m: float = 150.0
     # Holes that border the terrain take the lower of their plane and terrain_model (window in m;
     # None: planes only). bench/fusion_tolerance.py --fill-terrain, completeness@1 m: family-A
     # rig 91.81 -> 92.00 %, its steep twin (8 deg slope, 10 m relief) 87.23 -> 89.00 % (both
