@@ -230,20 +230,29 @@ def test_survey_fill_closes_open_gaps_inside_the_photos_footprint_only():
     assert np.all(r.mask[:, 4:6] == FILLED) and np.all(r.mask[:, :4] == 0)
 
 
-def test_survey_footprint_of_nadir_photos():
-    """Two nadir photos 100 m up, 100 px at f = 100 px: 100 m squares on the ground, 50 m apart."""
+def _survey_workspace(cameras, f=100.0, size=100):
+    """A workspace of square photos (f, size in px), one per (centre, R) in ``cameras``, over a
+    200 x 200 grid of 1 m cells centred on the local origin; returns it, the grid and the offset."""
     from sdlmvs_colmap.workspace import DenseView, DenseWorkspace, Georef
 
-    K = np.array([[100.0, 0, 49.5], [0, 100.0, 49.5], [0, 0, 1]])
+    K = np.array([[f, 0, size / 2 - 0.5], [0, f, size / 2 - 0.5], [0, 0, 1]])
     views = []
-    for i, x in enumerate((0.0, 50.0)):
-        T = np.diag([1.0, -1.0, -1.0, 1.0])  # looking down, image y towards -north
-        T[:3, 3] = -T[:3, :3] @ np.array([x, 0.0, 100.0])
-        views.append(DenseView(name=f"{i}.jpg", K=K, cam_from_world=T, width=100, height=100))
+    for i, (centre, R) in enumerate(cameras):
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R, -R @ np.asarray(centre, float)
+        views.append(DenseView(name=f"{i}.jpg", K=K, cam_from_world=T, width=size, height=size))
     off = np.array([500000.0, 4000000.0, 10.0])
-    ws = DenseWorkspace(dense=None, views=views, georef=Georef("EPSG:32633", off), depth_type="geometric")
     grid = Raster(np.full((200, 200), np.nan, np.float32), np.full((200, 200), np.nan, np.float32),
                   np.zeros((200, 200), np.uint8), off[0] - 100.0, off[1] + 100.0, 1.0)
+    return DenseWorkspace(dense=None, views=views, georef=Georef("EPSG:32633", off), depth_type="geometric"), grid, off
+
+
+NADIR = np.diag([1.0, -1.0, -1.0])  # looking down, image y towards -north
+
+
+def test_survey_footprint_of_nadir_photos():
+    """Two nadir photos 100 m up, 100 px at f = 100 px: 100 m squares on the ground, 50 m apart."""
+    ws, grid, off = _survey_workspace([([x, 0.0, 100.0], NADIR) for x in (0.0, 50.0)])
     both = survey_footprint(ws, grid, ground_z=off[2], min_views=2)
     one = survey_footprint(ws, grid, ground_z=off[2], min_views=1)
     # overlap x in [0, 50], y in [-50, 50] (local) -> columns 100..150, rows 50..150
@@ -252,24 +261,11 @@ def test_survey_footprint_of_nadir_photos():
     assert abs(int(one.sum()) - 150 * 100) <= 2 * (150 + 100)
 
 
-def _one_view_workspace(centre, R, f=100.0, size=100):
-    from sdlmvs_colmap.workspace import DenseView, DenseWorkspace, Georef
-
-    K = np.array([[f, 0, size / 2 - 0.5], [0, f, size / 2 - 0.5], [0, 0, 1]])
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = R, -R @ np.asarray(centre, float)
-    off = np.array([500000.0, 4000000.0, 10.0])
-    view = DenseView(name="0.jpg", K=K, cam_from_world=T, width=size, height=size)
-    grid = Raster(np.full((200, 200), np.nan, np.float32), np.full((200, 200), np.nan, np.float32),
-                  np.zeros((200, 200), np.uint8), off[0] - 100.0, off[1] + 100.0, 1.0)
-    return DenseWorkspace(dense=None, views=[view], georef=Georef("EPSG:32633", off), depth_type="geometric"), grid, off
-
-
 def test_survey_footprint_lies_on_the_slope():
     """A nadir photo 100 m over ground rising 0.5 m per m to the east: its frame (half-width
     0.5 x range) reaches 40 m east, where the ground is 20 m up, and 66.7 m west, where it is
     33.3 m down. On one plane at the local zero it would reach 50 m either way."""
-    ws, grid, off = _one_view_workspace([0.0, 0.0, 100.0], np.diag([1.0, -1.0, -1.0]))
+    ws, grid, off = _survey_workspace([([0.0, 0.0, 100.0], NADIR)])
     x = np.arange(200) - 100.0 + 0.5  # local east of each column's centre
     slope = np.broadcast_to(off[2] + 0.5 * x, (200, 200))
     on_slope = survey_footprint(ws, grid, ground_z=slope, min_views=1)[100]
@@ -285,7 +281,7 @@ def test_survey_footprint_keeps_an_oblique_photos_near_field():
     c, s = np.cos(np.radians(60.0)), np.sin(np.radians(60.0))
     # rows: the camera's axes in the world; image x up the tilt, y south, forward down and east
     R = np.array([[c, 0.0, s], [0.0, -1.0, 0.0], [s, 0.0, -c]])
-    ws, grid, off = _one_view_workspace([0.0, 0.0, 100.0], R, f=50.0)
+    ws, grid, off = _survey_workspace([([0.0, 0.0, 100.0], R)], f=50.0)
     seen = survey_footprint(ws, grid, ground_z=off[2], min_views=1)
     x = np.arange(200) - 100.0 + 0.5
     row = seen[100]
